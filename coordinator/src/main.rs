@@ -1,0 +1,23 @@
+//! `tandem`: the command-line tool, a thin layer over the `tandem` library.
+
+// Every failure a user can cause must be reported, not panic.
+#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used))]
+
+mod cli;
+mod commands;
+mod output;
+mod plot;
+
+use clap::Parser;
+use std::process::ExitCode;
+
+fn main() -> ExitCode {
+    let cli = cli::Cli::parse();
+    match commands::run(cli.command) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {}", output::error_report(&e));
+            ExitCode::FAILURE
+        }
+    }
+}

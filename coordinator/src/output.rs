@@ -1,0 +1,146 @@
+//! Writing results: atomic file replacement and the stdout/file choice.
+
+use anyhow::{Context, Result};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// The directory a new file at `path` lives in (`.` for a bare name).
+fn parent_dir(path: &Path) -> PathBuf {
+    match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    }
+}
+
+/// Fails early, naming `flag`, when `path`'s directory does not exist, so
+/// a long computation is not thrown away (or half reported) at the end.
+pub fn check_parent_dir(path: &Path, flag: &str) -> Result<()> {
+    let dir = parent_dir(path);
+    if !dir.is_dir() {
+        anyhow::bail!(
+            "{flag} {}: directory {} does not exist",
+            path.display(),
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
+/// Creates a temporary file next to `path` (same directory, so the final
+/// rename stays on one file system and is atomic), keeping `path`'s
+/// extension: some writers pick the format from it.
+pub fn temp_beside(path: &Path) -> Result<tempfile::NamedTempFile> {
+    let dir = parent_dir(path);
+    let suffix = path
+        .extension()
+        .map(|e| format!(".{}", e.to_string_lossy()))
+        .unwrap_or_default();
+    let mut b = tempfile::Builder::new();
+    b.prefix(".tandem-").suffix(&suffix);
+    // tempfile defaults to 0600; a result file should get the usual
+    // 0666 & !umask, like any file the user creates.
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        b.permissions(std::fs::Permissions::from_mode(0o666));
+    }
+    b.tempfile_in(&dir)
+        .with_context(|| format!("cannot create a temporary file in {}", dir.display()))
+}
+
+/// Moves a finished temporary file onto `path`, replacing it atomically.
+pub fn persist(tmp: tempfile::NamedTempFile, path: &Path) -> Result<()> {
+    tmp.persist(path)
+        .map_err(|e| e.error)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(())
+}
+
+/// Writes `bytes` to `path` so that readers see the old file or the whole
+/// new one, never a partial write; on failure the temporary is removed.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let mut tmp = temp_beside(path)?;
+    tmp.write_all(bytes)
+        .and_then(|_| tmp.as_file().sync_all())
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    persist(tmp, path)
+}
+
+/// Writes `text` to `out` atomically, or to stdout when `out` is `None`.
+pub fn emit(out: Option<&Path>, text: &str) -> Result<()> {
+    match out {
+        Some(p) => write_atomic(p, text.as_bytes()),
+        None => {
+            let mut so = std::io::stdout().lock();
+            match so.write_all(text.as_bytes()).and_then(|_| so.flush()) {
+                // The reader went away (`| head`): not an error of ours.
+                Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+                r => r.context("cannot write to stdout"),
+            }
+        }
+    }
+}
+
+/// An error and its causes on one line, skipping a cause whose text the
+/// message already contains (the library's errors embed their sources).
+pub fn error_report(err: &anyhow::Error) -> String {
+    let mut msg = err.to_string();
+    for cause in err.chain().skip(1) {
+        let c = cause.to_string();
+        if !msg.contains(&c) {
+            msg.push_str(": ");
+            msg.push_str(&c);
+        }
+    }
+    msg
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn atomic_write_replaces_and_leaves_no_temporaries() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.csv");
+        write_atomic(&p, b"one").unwrap();
+        write_atomic(&p, b"two").unwrap();
+        assert_eq!(std::fs::read(&p).unwrap(), b"two");
+        let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().collect();
+        assert_eq!(names.len(), 1);
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            // Readable by others unless the umask forbids it; never 0600.
+            let mode = std::fs::metadata(&p).unwrap().permissions().mode() & 0o777;
+            assert_ne!(mode, 0o600, "{mode:o}");
+        }
+    }
+
+    #[test]
+    fn atomic_write_into_missing_directory_fails_cleanly() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("missing").join("a.csv");
+        let e = write_atomic(&p, b"x").unwrap_err();
+        assert!(error_report(&e).contains("missing"), "{e:#}");
+        assert!(!p.exists());
+    }
+
+    #[test]
+    fn parent_dir_check_names_the_flag() {
+        let dir = tempfile::tempdir().unwrap();
+        assert!(check_parent_dir(&dir.path().join("a.csv"), "--out").is_ok());
+        assert!(check_parent_dir(Path::new("bare.csv"), "--out").is_ok());
+        let e = check_parent_dir(&dir.path().join("no/a.csv"), "--plot").unwrap_err();
+        assert!(e.to_string().starts_with("--plot "), "{e}");
+    }
+
+    #[test]
+    fn report_skips_duplicated_causes() {
+        let inner = std::io::Error::other("disk full");
+        let e = anyhow::Error::new(inner).context("cannot write x: disk full");
+        assert_eq!(error_report(&e), "cannot write x: disk full");
+        let e = anyhow::Error::new(std::io::Error::other("denied")).context("cannot write y");
+        assert_eq!(error_report(&e), "cannot write y: denied");
+    }
+}

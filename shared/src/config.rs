@@ -1,0 +1,582 @@
+//! Job configuration: every number of SPEC.md as a field, the embedded
+//! presets, and validation that names the field and the rule it breaks.
+//!
+//! Units at this edge are the ones a user writes (degrees, metres, seconds);
+//! the `*_rad` helpers convert for the models, which work in radians.
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// A configuration problem, always naming the field (dotted TOML path).
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("config field `{field}`: {rule}")]
+    Invalid { field: String, rule: String },
+    #[error("config file {path}: {source}")]
+    Parse {
+        path: String,
+        #[source]
+        source: Box<toml::de::Error>,
+    },
+    #[error("config file {path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("unknown preset `{0}` (known: paper, quick)")]
+    UnknownPreset(String),
+}
+
+fn invalid(field: &str, rule: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        field: field.to_string(),
+        rule: rule.into(),
+    }
+}
+
+/// The complete, resolved configuration of a job.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Job seed: every random stream is derived from it (SPEC 9).
+    pub seed: u64,
+    pub timing: Timing,
+    pub uav: UavConfig,
+    pub roll_library: RollLibraryConfig,
+    pub target: TargetConfig,
+    pub sensor: SensorConfig,
+    pub mesh: MeshConfig,
+    pub partition: PartitionConfig,
+    pub regression: RegressionConfig,
+    pub evaluation: EvaluationConfig,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Timing {
+    /// Control period `Ts` in seconds (zero-order hold).
+    pub ts: f64,
+    /// Horizon `K` in steps.
+    pub horizon: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UavConfig {
+    /// Gravitational acceleration, m/s^2.
+    pub gravity: f64,
+    /// Mean airspeed `mu_s`, m/s.
+    pub airspeed_mean: f64,
+    /// Airspeed standard deviation `sigma_s`, m/s (symmetric triangle).
+    pub airspeed_std: f64,
+    /// Roll set `C` in degrees, strictly increasing, symmetric about 0.
+    pub roll_set_deg: Vec<f64>,
+    /// Setpoint increment `Delta` in degrees; every element of C is a multiple.
+    pub roll_step_deg: f64,
+    /// Altitudes above the target `(h1, h2)`, m.
+    pub altitudes: [f64; 2],
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RollLibraryConfig {
+    /// CSV file (`r_deg,u_deg,traj,t_s,phi_deg`) to import; when absent the
+    /// default library is synthesised from the reduced roll-loop model below.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub file: Option<String>,
+    /// Trajectories per (r, u) pair, `N_phi`.
+    pub trajectories: usize,
+    /// Natural frequency range `wn ~ U[lo, hi]`, rad/s.
+    pub wn: [f64; 2],
+    /// Damping range `zeta ~ U[lo, hi]`.
+    pub zeta: [f64; 2],
+    /// Ornstein-Uhlenbeck gust time constant, s.
+    pub gust_tau: f64,
+    /// Gust stationary standard deviation, deg/s^2.
+    pub gust_std_deg: f64,
+    /// Fine integration step of the synthesis, s.
+    pub integration_dt: f64,
+    /// Stored grid step (at most 0.05 s), s.
+    pub grid_dt: f64,
+    /// Trajectories with |phi(Ts) - u| above this are redrawn, deg.
+    pub settle_tol_deg: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TargetConfig {
+    /// Acceleration bound `alpha`, m/s^2.
+    pub accel_max: f64,
+    /// Speed bounds `[v_min, v_max]`, m/s.
+    pub v_min: f64,
+    pub v_max: f64,
+    /// Minimum turning radius `rho`, m.
+    pub turn_radius_min: f64,
+    /// Turn-rate bound `w_a`, rad/s.
+    pub turn_rate_max: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorConfig {
+    /// Variance of each camera Euler angle `sigma_theta^2`, deg^2.
+    pub attitude_var_deg2: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MeshConfig {
+    /// Mean planar distance `mu_rho`, m.
+    pub rho_mean: f64,
+    /// Planar distance standard deviation `sigma_rho`, m.
+    pub rho_std: f64,
+    /// Radii are kept in `(0, mu_rho + truncation * sigma_rho]`.
+    pub truncation: f64,
+    /// Barrier starts at `mu_rho + barrier_sigmas * sigma_rho` (SPEC 4).
+    pub barrier_sigmas: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PartitionConfig {
+    /// Cells along each coordinate of `chi = (x1, y1, psir1, x2, y2, psir2, v)`.
+    pub cells: [usize; 7],
+    /// Mesh points per kept cell, `m`.
+    pub points_per_cell: usize,
+}
+
+/// Which symmetries reduce the problem (SPEC 6).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Symmetry {
+    Paper,
+    Exact,
+    None,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RegressionConfig {
+    /// Square-root lasso penalty; 0 means plain least squares.
+    pub lambda: f64,
+    pub symmetry: Symmetry,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvaluationConfig {
+    /// Steady-state runs `N`.
+    pub runs: usize,
+    /// Steps per steady-state run (12 minutes at Ts = 2 s).
+    pub steps: usize,
+    /// Steps dropped before averaging (2 minutes).
+    pub warmup: usize,
+    /// Per-step cost threshold whose exceedance frequency is reported, m^2.
+    pub cost_threshold: f64,
+    /// Transient initial state `(x1, y1, psir1_deg, r1_deg, x2, y2, psir2_deg, r2_deg, v)`.
+    pub transient_z0: [f64; 9],
+    /// Transient runs.
+    pub transient_runs: usize,
+}
+
+const PAPER_TOML: &str = include_str!("../presets/paper.toml");
+const QUICK_TOML: &str = include_str!("../presets/quick.toml");
+
+/// Names of the embedded presets.
+pub const PRESETS: [&str; 2] = ["paper", "quick"];
+
+impl Config {
+    /// An embedded preset, validated.
+    pub fn preset(name: &str) -> Result<Self, ConfigError> {
+        let text = match name {
+            "paper" => PAPER_TOML,
+            "quick" => QUICK_TOML,
+            other => return Err(ConfigError::UnknownPreset(other.to_string())),
+        };
+        Self::from_toml_str(text, &format!("<preset {name}>"))
+    }
+
+    /// Parses and validates TOML text; `origin` names the source in errors.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: origin.to_string(),
+            source: Box::new(e),
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Reads, parses and validates a TOML file.
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Io {
+            path: path.display().to_string(),
+            source: e,
+        })?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// The resolved configuration as TOML (round-trips through `from_toml_str`).
+    pub fn to_toml(&self) -> String {
+        // Serialising plain data structs to TOML cannot fail: no maps with
+        // non-string keys, no NaN-only constraints.
+        toml::to_string_pretty(self).unwrap_or_else(|e| format!("# cannot serialise config: {e}\n"))
+    }
+
+    /// Checks every rule SPEC implies; the first violation is returned.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let t = &self.timing;
+        positive("timing.ts", t.ts)?;
+        if t.horizon == 0 {
+            return Err(invalid("timing.horizon", "must be at least 1 step"));
+        }
+
+        let u = &self.uav;
+        positive("uav.gravity", u.gravity)?;
+        positive("uav.airspeed_mean", u.airspeed_mean)?;
+        non_negative("uav.airspeed_std", u.airspeed_std)?;
+        // The triangle's support must stay away from zero airspeed: g/s blows up.
+        let s_lo = u.airspeed_mean - u.airspeed_std * 6f64.sqrt();
+        if s_lo <= 0.0 {
+            return Err(invalid(
+                "uav.airspeed_std",
+                format!("airspeed support mu_s - sigma_s*sqrt(6) = {s_lo} m/s must be positive"),
+            ));
+        }
+        positive("uav.roll_step_deg", u.roll_step_deg)?;
+        validate_roll_set(&u.roll_set_deg, u.roll_step_deg)?;
+        for (i, h) in u.altitudes.iter().enumerate() {
+            positive(&format!("uav.altitudes[{i}]"), *h)?;
+        }
+
+        let r = &self.roll_library;
+        if let Some(f) = &r.file {
+            if f.trim().is_empty() {
+                return Err(invalid("roll_library.file", "must be a non-empty path"));
+            }
+        }
+        if r.trajectories == 0 {
+            return Err(invalid("roll_library.trajectories", "must be at least 1"));
+        }
+        range("roll_library.wn", r.wn, true)?;
+        range("roll_library.zeta", r.zeta, true)?;
+        positive("roll_library.gust_tau", r.gust_tau)?;
+        non_negative("roll_library.gust_std_deg", r.gust_std_deg)?;
+        positive("roll_library.integration_dt", r.integration_dt)?;
+        positive("roll_library.grid_dt", r.grid_dt)?;
+        if r.grid_dt > 0.05 + 1e-12 {
+            return Err(invalid(
+                "roll_library.grid_dt",
+                "must be at most 0.05 s (SPEC 2.1)",
+            ));
+        }
+        if !divides(r.grid_dt, t.ts) {
+            return Err(invalid(
+                "roll_library.grid_dt",
+                format!("must divide timing.ts = {} s into whole steps", t.ts),
+            ));
+        }
+        if !divides(r.integration_dt, r.grid_dt) {
+            return Err(invalid(
+                "roll_library.integration_dt",
+                format!(
+                    "must divide roll_library.grid_dt = {} s into whole steps",
+                    r.grid_dt
+                ),
+            ));
+        }
+        positive("roll_library.settle_tol_deg", r.settle_tol_deg)?;
+
+        let g = &self.target;
+        positive("target.accel_max", g.accel_max)?;
+        positive("target.v_min", g.v_min)?;
+        finite("target.v_max", g.v_max)?;
+        if g.v_min >= g.v_max {
+            return Err(invalid(
+                "target.v_min",
+                format!("must be below target.v_max ({} >= {})", g.v_min, g.v_max),
+            ));
+        }
+        positive("target.turn_radius_min", g.turn_radius_min)?;
+        positive("target.turn_rate_max", g.turn_rate_max)?;
+
+        non_negative("sensor.attitude_var_deg2", self.sensor.attitude_var_deg2)?;
+        if self.sensor.attitude_var_deg2 == 0.0 {
+            return Err(invalid(
+                "sensor.attitude_var_deg2",
+                "must be positive (a perfect camera makes the fused cost zero)",
+            ));
+        }
+
+        let m = &self.mesh;
+        positive("mesh.rho_mean", m.rho_mean)?;
+        positive("mesh.rho_std", m.rho_std)?;
+        positive("mesh.truncation", m.truncation)?;
+        non_negative("mesh.barrier_sigmas", m.barrier_sigmas)?;
+
+        let p = &self.partition;
+        for (i, &l) in p.cells.iter().enumerate() {
+            if l == 0 {
+                return Err(invalid(&format!("partition.cells[{i}]"), "must be at least 1"));
+            }
+        }
+        for i in [0usize, 1, 3, 4] {
+            if p.cells[i] > 2 {
+                return Err(invalid(
+                    &format!("partition.cells[{i}]"),
+                    "position coordinates are split by sign: 1 or 2 cells",
+                ));
+            }
+        }
+        if p.points_per_cell < 37 {
+            return Err(invalid(
+                "partition.points_per_cell",
+                "must exceed the 36 basis coefficients (SPEC recommends >= 100 per coefficient)",
+            ));
+        }
+
+        let reg = &self.regression;
+        non_negative("regression.lambda", reg.lambda)?;
+
+        let e = &self.evaluation;
+        if e.runs == 0 {
+            return Err(invalid("evaluation.runs", "must be at least 1"));
+        }
+        if e.warmup >= e.steps {
+            return Err(invalid(
+                "evaluation.warmup",
+                format!("must be below evaluation.steps ({} >= {})", e.warmup, e.steps),
+            ));
+        }
+        positive("evaluation.cost_threshold", e.cost_threshold)?;
+        for (i, x) in e.transient_z0.iter().enumerate() {
+            finite(&format!("evaluation.transient_z0[{i}]"), *x)?;
+        }
+        for (i, idx) in [(3usize, "r1"), (7, "r2")] {
+            let r = e.transient_z0[i];
+            if !u.roll_set_deg.iter().any(|c| (c - r).abs() < 1e-9) {
+                return Err(invalid(
+                    &format!("evaluation.transient_z0[{i}]"),
+                    format!("roll {idx} = {r} deg is not in uav.roll_set_deg"),
+                ));
+            }
+        }
+        let v0 = e.transient_z0[8];
+        if v0 < g.v_min || v0 > g.v_max {
+            return Err(invalid(
+                "evaluation.transient_z0[8]",
+                format!("target speed {v0} outside [target.v_min, target.v_max]"),
+            ));
+        }
+        if e.transient_runs == 0 {
+            return Err(invalid("evaluation.transient_runs", "must be at least 1"));
+        }
+        Ok(())
+    }
+
+    /// `sigma_theta^2` in rad^2.
+    pub fn attitude_var_rad2(&self) -> f64 {
+        self.sensor.attitude_var_deg2 * (std::f64::consts::PI / 180.0).powi(2)
+    }
+
+    /// Barrier radius `mu_rho + barrier_sigmas * sigma_rho`, m.
+    pub fn barrier_radius(&self) -> f64 {
+        self.mesh.rho_mean + self.mesh.barrier_sigmas * self.mesh.rho_std
+    }
+}
+
+fn finite(field: &str, x: f64) -> Result<(), ConfigError> {
+    if x.is_finite() {
+        Ok(())
+    } else {
+        Err(invalid(field, format!("must be a finite number, got {x}")))
+    }
+}
+
+fn positive(field: &str, x: f64) -> Result<(), ConfigError> {
+    finite(field, x)?;
+    if x > 0.0 {
+        Ok(())
+    } else {
+        Err(invalid(field, format!("must be positive, got {x}")))
+    }
+}
+
+fn non_negative(field: &str, x: f64) -> Result<(), ConfigError> {
+    finite(field, x)?;
+    if x >= 0.0 {
+        Ok(())
+    } else {
+        Err(invalid(field, format!("must not be negative, got {x}")))
+    }
+}
+
+fn range(field: &str, r: [f64; 2], strictly_positive: bool) -> Result<(), ConfigError> {
+    finite(field, r[0])?;
+    finite(field, r[1])?;
+    if r[0] > r[1] {
+        return Err(invalid(
+            field,
+            format!("lower bound {} exceeds upper bound {}", r[0], r[1]),
+        ));
+    }
+    if strictly_positive && r[0] <= 0.0 {
+        return Err(invalid(
+            field,
+            format!("must be positive, got lower bound {}", r[0]),
+        ));
+    }
+    Ok(())
+}
+
+/// True when `whole / part` is (numerically) a positive integer.
+fn divides(part: f64, whole: f64) -> bool {
+    let n = whole / part;
+    n >= 1.0 - 1e-9 && (n - n.round()).abs() < 1e-6
+}
+
+fn validate_roll_set(set: &[f64], delta: f64) -> Result<(), ConfigError> {
+    const F: &str = "uav.roll_set_deg";
+    if set.is_empty() {
+        return Err(invalid(F, "must not be empty"));
+    }
+    if set.len() > 64 {
+        return Err(invalid(F, "at most 64 roll levels are supported"));
+    }
+    for (i, &c) in set.iter().enumerate() {
+        finite(&format!("{F}[{i}]"), c)?;
+        if c.abs() >= 90.0 {
+            return Err(invalid(
+                &format!("{F}[{i}]"),
+                format!("|roll| must be below 90 deg, got {c}"),
+            ));
+        }
+        let n = c / delta;
+        if (n - n.round()).abs() > 1e-9 {
+            return Err(invalid(
+                &format!("{F}[{i}]"),
+                format!("{c} deg is not a multiple of uav.roll_step_deg = {delta} deg"),
+            ));
+        }
+    }
+    for (i, w) in set.windows(2).enumerate() {
+        if ((w[1] - w[0]) - delta).abs() > 1e-9 {
+            return Err(invalid(
+                F,
+                format!(
+                    "consecutive rolls must differ by uav.roll_step_deg = {delta} deg (elements {i} and {})",
+                    i + 1
+                ),
+            ));
+        }
+    }
+    // Reflection symmetry (SPEC 6) maps r to -r: the set must be symmetric.
+    let n = set.len();
+    for i in 0..n {
+        if (set[i] + set[n - 1 - i]).abs() > 1e-9 {
+            return Err(invalid(F, "must be symmetric about 0 (reflection maps r to -r)"));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn paper() -> Config {
+        Config::preset("paper").expect("paper preset is valid")
+    }
+
+    fn expect_field(cfg: &Config, field: &str) {
+        match cfg.validate() {
+            Err(ConfigError::Invalid { field: f, .. }) => assert_eq!(f, field),
+            other => panic!("expected error on {field}, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn presets_are_valid_and_roundtrip() {
+        for name in PRESETS {
+            let c = Config::preset(name).unwrap();
+            let back = Config::from_toml_str(&c.to_toml(), "roundtrip").unwrap();
+            assert_eq!(c, back);
+        }
+    }
+
+    #[test]
+    fn paper_preset_matches_spec() {
+        let c = paper();
+        assert_eq!(c.timing.ts, 2.0);
+        assert_eq!(c.timing.horizon, 15);
+        assert_eq!(c.uav.roll_set_deg, vec![-30.0, -15.0, 0.0, 15.0, 30.0]);
+        assert_eq!(c.uav.altitudes, [40.0, 45.0]);
+        assert_eq!(c.partition.cells, [2, 2, 4, 2, 2, 4, 2]);
+        assert_eq!(c.partition.points_per_cell, 10_000);
+        assert_eq!(c.regression.lambda, 3.0);
+        assert_eq!(c.regression.symmetry, Symmetry::Paper);
+        assert_eq!(c.roll_library.trajectories, 100);
+    }
+
+    #[test]
+    fn rejects_impossible_values() {
+        let mut c = paper();
+        c.timing.ts = 0.0;
+        expect_field(&c, "timing.ts");
+
+        let mut c = paper();
+        c.target.v_min = 13.0;
+        expect_field(&c, "target.v_min");
+
+        let mut c = paper();
+        c.uav.roll_set_deg.clear();
+        expect_field(&c, "uav.roll_set_deg");
+
+        let mut c = paper();
+        c.uav.roll_step_deg = 10.0; // -30 is a multiple of 10, -15 is not
+        expect_field(&c, "uav.roll_set_deg[1]");
+
+        let mut c = paper();
+        c.uav.roll_set_deg = vec![-30.0, 0.0, 30.0];
+        expect_field(&c, "uav.roll_set_deg");
+
+        let mut c = paper();
+        c.uav.roll_set_deg = vec![-15.0, 0.0, 15.0, 30.0];
+        expect_field(&c, "uav.roll_set_deg");
+
+        let mut c = paper();
+        c.sensor.attitude_var_deg2 = -1.0;
+        expect_field(&c, "sensor.attitude_var_deg2");
+
+        let mut c = paper();
+        c.uav.airspeed_std = -0.1;
+        expect_field(&c, "uav.airspeed_std");
+
+        let mut c = paper();
+        c.uav.altitudes[1] = 0.0;
+        expect_field(&c, "uav.altitudes[1]");
+
+        let mut c = paper();
+        c.roll_library.grid_dt = 0.3;
+        expect_field(&c, "roll_library.grid_dt");
+
+        let mut c = paper();
+        c.partition.cells[0] = 3;
+        expect_field(&c, "partition.cells[0]");
+
+        let mut c = paper();
+        c.evaluation.warmup = c.evaluation.steps;
+        expect_field(&c, "evaluation.warmup");
+
+        let mut c = paper();
+        c.mesh.rho_std = f64::NAN;
+        expect_field(&c, "mesh.rho_std");
+    }
+
+    #[test]
+    fn unknown_fields_are_rejected_with_their_name() {
+        let text = paper().to_toml().replace("seed =", "sede = 1\nseed =");
+        let err = Config::from_toml_str(&text, "x.toml").unwrap_err().to_string();
+        assert!(err.contains("sede"), "{err}");
+    }
+}

@@ -1,0 +1,59 @@
+//! Tandem: optimal coordination of two camera UAVs tracking a ground target.
+//!
+//! This crate is the library every binary stands on: the models of SPEC.md
+//! (UAV roll library and kinematics, target, fused geolocation error), the
+//! configuration, the random streams and the batched transition kernel. It
+//! knows no RPC, no CLI and no async runtime: everything is a plain function
+//! or type.
+
+pub mod config;
+pub mod gec;
+pub mod kernel;
+pub mod rng;
+pub mod roll;
+pub mod state;
+pub mod target;
+pub mod trig;
+pub mod uav;
+
+pub use config::{Config, ConfigError, Symmetry};
+pub use gec::{CostKind, Gec};
+pub use kernel::{StateBatch, TransitionKernel};
+pub use rng::{Purpose, Stream, StreamKey};
+pub use roll::{RollIndex, RollLibrary, RollSet};
+pub use state::{JointAction, RollPair, State, UavRel};
+pub use target::{TargetModel, TargetState};
+pub use uav::{UavModel, UavPose};
+
+use std::f64::consts::{PI, TAU};
+
+/// Wraps an angle into [-pi, pi).
+#[inline(always)]
+pub fn wrap_angle(a: f64) -> f64 {
+    // Branch-free (selects only) so the kernel's loops vectorise; angles in
+    // [-pi, pi) come back unchanged, bit for bit.
+    let r = a - TAU * trig::round_even(a * (1.0 / TAU));
+    let r = if r >= PI { r - TAU } else { r };
+    if r < -PI {
+        r + TAU
+    } else {
+        r
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wrap_angle_range_and_identity() {
+        for a in [-10.0, -PI, -3.0, 0.0, 1.0, PI - 1e-16, PI, 3.5, 100.0] {
+            let w = wrap_angle(a);
+            assert!((-PI..PI).contains(&w), "{a} -> {w}");
+            assert!(((w - a) / TAU - ((w - a) / TAU).round()).abs() < 1e-12);
+        }
+        assert_eq!(wrap_angle(0.5), 0.5);
+        assert_eq!(wrap_angle(-PI), -PI);
+        assert_eq!(wrap_angle(PI), -PI);
+    }
+}
