@@ -30,6 +30,116 @@ pub enum Command {
     /// Sample vehicle transitions from the models.
     #[command(subcommand)]
     Sample(SampleCommand),
+    /// Train a coordinated policy (regression Monte Carlo backward pass).
+    Train(TrainArgs),
+    /// Inspect, query and export trained policies.
+    #[command(subcommand)]
+    Policy(PolicyCommand),
+}
+
+/// Default policy store: a directory beside the working directory.
+pub const DEFAULT_STORE: &str = "./tandem-store";
+
+#[derive(Debug, Args)]
+pub struct StoreArg {
+    /// Policy store: a directory, file:///abs/dir or memory://.
+    #[arg(long, value_name = "DIR|URL", default_value = DEFAULT_STORE)]
+    pub store: String,
+}
+
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    #[command(flatten)]
+    pub source: ConfigSource,
+    /// Job name in the store [default: the preset's name, or the config file's stem].
+    #[arg(long, value_name = "NAME")]
+    pub job: Option<String>,
+    #[command(flatten)]
+    pub store: StoreArg,
+    /// Worker threads [default: all cores].
+    #[arg(long, value_name = "N", value_parser = parse_at_least_one)]
+    pub threads: Option<u64>,
+    /// Continue the job from its last committed step (inputs must match).
+    #[arg(long)]
+    pub resume: bool,
+    /// No progress bar (logs one line per step instead).
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum PolicyCommand {
+    /// Jobs in the store and their state.
+    List {
+        #[command(flatten)]
+        store: StoreArg,
+    },
+    /// Digest, provenance and fit diagnostics of JOB[@VERSION].
+    Show {
+        /// JOB or JOB@VERSION (manifest version; default the newest).
+        #[arg(value_name = "JOB[@VERSION]")]
+        job: String,
+        #[command(flatten)]
+        store: StoreArg,
+    },
+    /// The roll setpoints mu_0 chooses for a state.
+    Query(QueryArgs),
+    /// Write the compact deployment policy (Q_0 only) of a trained job.
+    Export {
+        #[arg(value_name = "JOB[@VERSION]")]
+        job: String,
+        #[command(flatten)]
+        store: StoreArg,
+        /// Output file (written atomically).
+        #[arg(long, value_name = "FILE")]
+        out: PathBuf,
+    },
+}
+
+#[derive(Debug, Args)]
+pub struct QueryArgs {
+    /// Trained job in the store (JOB or JOB@VERSION).
+    #[arg(
+        long,
+        value_name = "JOB[@VERSION]",
+        conflicts_with = "policy",
+        required_unless_present = "policy"
+    )]
+    pub job: Option<String>,
+    /// A deployment policy file from `tandem policy export`.
+    #[arg(long, value_name = "FILE")]
+    pub policy: Option<PathBuf>,
+    #[command(flatten)]
+    pub store: StoreArg,
+    /// State x1,y1,psi1,r1,x2,y2,psi2,r2,v: positions (m) relative to the
+    /// target in its frame (x forward, y left), headings relative to the
+    /// target's (deg), roll states (deg, elements of the roll set), target
+    /// speed (m/s).
+    #[arg(long, value_name = "X1,Y1,PSI1,R1,X2,Y2,PSI2,R2,V", allow_hyphen_values = true, value_parser = parse_state9)]
+    pub state: [f64; 9],
+}
+
+/// Parses nine comma-separated finite numbers.
+pub fn parse_state9(s: &str) -> Result<[f64; 9], String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    if parts.len() != 9 {
+        return Err(format!(
+            "expected 9 comma-separated numbers x1,y1,psi1,r1,x2,y2,psi2,r2,v, got {}",
+            parts.len()
+        ));
+    }
+    let names = ["x1", "y1", "psi1", "r1", "x2", "y2", "psi2", "r2", "v"];
+    let mut out = [0.0; 9];
+    for (k, p) in parts.iter().enumerate() {
+        let x: f64 = p
+            .parse()
+            .map_err(|_| format!("{} = `{p}` is not a number", names[k]))?;
+        if !x.is_finite() {
+            return Err(format!("{} = `{p}` is not finite", names[k]));
+        }
+        out[k] = x;
+    }
+    Ok(out)
 }
 
 /// Where the configuration comes from: an embedded preset or a TOML file.
@@ -188,6 +298,14 @@ mod tests {
         assert!(parse_at_least_one("0").unwrap_err().contains("at least 1"));
         assert!(parse_at_least_one("-1").is_err());
         assert!(parse_at_least_one("2.5").is_err());
+    }
+
+    #[test]
+    fn state9_parses_and_names_bad_fields() {
+        assert_eq!(parse_state9("1,2,3,0,5,6,7,-15,8.5").unwrap()[7], -15.0);
+        assert!(parse_state9("1,2,3").unwrap_err().contains("9"));
+        assert!(parse_state9("1,2,3,0,5,6,x,0,8").unwrap_err().contains("psi2"));
+        assert!(parse_state9("1,2,3,0,5,6,7,0,inf").unwrap_err().contains("v ="));
     }
 
     #[test]

@@ -83,7 +83,9 @@ pub struct UavConfig {
 pub struct RollLibraryConfig {
     /// CSV file (`r_deg,u_deg,traj,t_s,phi_deg`) to import; when absent the
     /// default library is synthesised from the reduced roll-loop model below.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    /// (No `skip_serializing_if`: binary formats need every field; TOML
+    /// simply omits a `None`.)
+    #[serde(default)]
     pub file: Option<String>,
     /// Trajectories per (r, u) pair, `N_phi`.
     pub trajectories: usize,
@@ -337,6 +339,13 @@ impl Config {
 
         let reg = &self.regression;
         non_negative("regression.lambda", reg.lambda)?;
+        // Symmetry reductions act on quadrants: they need every position sign split.
+        if reg.symmetry != Symmetry::None && [0usize, 1, 3, 4].iter().any(|&i| p.cells[i] != 2) {
+            return Err(invalid(
+                "regression.symmetry",
+                "`paper` and `exact` need partition.cells = 2 for x1, y1, x2, y2 (quadrant splits); use `none`",
+            ));
+        }
 
         let e = &self.evaluation;
         if e.runs == 0 {
@@ -567,6 +576,12 @@ mod tests {
         let mut c = paper();
         c.evaluation.warmup = c.evaluation.steps;
         expect_field(&c, "evaluation.warmup");
+
+        let mut c = paper();
+        c.partition.cells[4] = 1;
+        expect_field(&c, "regression.symmetry");
+        c.regression.symmetry = Symmetry::None;
+        assert!(c.validate().is_ok());
 
         let mut c = paper();
         c.mesh.rho_std = f64::NAN;

@@ -17,11 +17,11 @@ use crate::config::Config;
 #[derive(Debug, Clone, Copy)]
 pub struct Gec {
     /// `sigma_theta^2`, rad^2.
-    pub sigma2: f64,
+    sigma2: f64,
     /// Squared altitudes above the target, m^2.
-    pub h2: [f64; 2],
+    h2: [f64; 2],
     /// Barrier radius `mu_rho + 2 sigma_rho`, m.
-    pub barrier_radius: f64,
+    barrier_radius: f64,
     /// `1 / sigma2`, so the hot path multiplies.
     inv_sigma2: f64,
 }
@@ -53,6 +53,25 @@ impl Gec {
             barrier_radius,
             inv_sigma2: 1.0 / sigma2,
         }
+    }
+
+    /// The same cameras at other altitudes above the target (m).
+    pub fn with_altitudes(self, altitudes: [f64; 2]) -> Self {
+        Gec::from_parts(self.sigma2, altitudes, self.barrier_radius)
+    }
+
+    /// `sigma_theta^2`, rad^2.
+    pub fn sigma2(&self) -> f64 {
+        self.sigma2
+    }
+
+    /// Squared altitudes, m^2.
+    pub fn h2(&self) -> [f64; 2] {
+        self.h2
+    }
+
+    pub fn barrier_radius(&self) -> f64 {
+        self.barrier_radius
     }
 
     /// The 2x2 covariance `P_j` of UAV `j` at planar offset (x, y), as

@@ -6,13 +6,22 @@
 //! knows no RPC, no CLI and no async runtime: everything is a plain function
 //! or type.
 
+pub mod basis;
+pub mod closed_loop;
 pub mod config;
 pub mod gec;
 pub mod kernel;
+pub mod lasso;
+pub mod mesh;
+pub mod partition;
+pub mod policy;
 pub mod rng;
 pub mod roll;
 pub mod state;
+pub mod store;
+pub mod symmetry;
 pub mod target;
+pub mod training;
 pub mod trig;
 pub mod uav;
 

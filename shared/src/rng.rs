@@ -179,6 +179,7 @@ mod tests {
         // every policy digest, so it must be deliberate.
         let mut s = Stream::new(1, Purpose::Test, &[]);
         let first = s.next_u64();
+        assert_eq!(first, 0xfaa8_b792_f31a_a528);
         let mut again = Stream::new(1, Purpose::Test, &[]);
         assert_eq!(first, again.next_u64());
         let key = StreamKey::new(1, Purpose::Test, &[]);

@@ -167,67 +167,52 @@ impl RollLibrary {
     }
 
     /// Synthesises the default library (SPEC 2.1) from the config's reduced
-    /// roll-loop model, seeded by the job seed; one stream per (r, u).
+    /// roll-loop model, seeded by the job seed.
+    ///
+    /// The library is made mirror-symmetric, as the model is: trajectories
+    /// are drawn for one pair of each mirror pair `(r, u), (-r, -u)` (one
+    /// stream per drawn pair) and negated for the other; the self-mirror
+    /// pair `(0, 0)` gets `ceil(N/2)` draws plus the negation of the first
+    /// `floor(N/2)`. With the same draws a mirrored state then takes the
+    /// mirrored path, so reflection (SPEC 6) is an exact symmetry of the
+    /// default model, not only a statistical one.
     pub fn synthesize(cfg: &Config) -> Result<Self, RollLibraryError> {
         let rolls = RollSet::from_config(cfg);
         let p = &cfg.roll_library;
-        let ts = cfg.timing.ts;
-        let substeps = (p.grid_dt / p.integration_dt).round() as usize;
-        let n_grid = (ts / p.grid_dt).round() as usize;
-        let h = p.grid_dt / substeps as f64;
-        let gust_sd = p.gust_std_deg.to_radians();
-        let decay = crate::trig::exp(-h / p.gust_tau);
-        let innov = gust_sd * (1.0 - decay * decay).sqrt();
-        let tol = p.settle_tol_deg.to_radians();
+        let n = p.trajectories;
         let mut slots = vec![Vec::new(); 3 * rolls.len()];
         for (r, u) in rolls.pairs() {
+            let (mr, mu) = (rolls.mirror(r), rolls.mirror(u));
+            if (mr, mu) < (r, u) {
+                continue; // filled as the mirror of (mr, mu)
+            }
             let key = StreamKey::new(cfg.seed, Purpose::RollLibrary, &[r as u64, u as u64]);
             let mut rng = key.stream(0);
-            let (r0, u0) = (rolls.rad(r), rolls.rad(u));
-            let mut out = Vec::with_capacity(p.trajectories);
-            let mut attempts = 0usize;
-            while out.len() < p.trajectories {
-                attempts += 1;
-                if attempts > 1000 * p.trajectories {
-                    return Err(RollLibraryError::Library {
-                        origin: "<synthetic>".into(),
-                        msg: format!(
-                            "fewer than 1 in 1000 trajectories for ({} -> {} deg) settle within \
-                             roll_library.settle_tol_deg = {} deg: the roll-loop parameters cannot meet it",
-                            rolls.deg(r),
-                            rolls.deg(u),
-                            p.settle_tol_deg
-                        ),
-                    });
-                }
-                let wn = rng.uniform_in(p.wn[0], p.wn[1]);
-                let zeta = rng.uniform_in(p.zeta[0], p.zeta[1]);
-                // Gust starts from its stationary law; held over each fine
-                // step and advanced by the exact OU transition.
-                let mut gust = gust_sd * rng.normal();
-                let (mut phi, mut rate) = (r0, 0.0f64);
-                let mut samples = Vec::with_capacity(n_grid + 1);
-                samples.push(phi);
-                for _ in 0..n_grid {
-                    for _ in 0..substeps {
-                        (phi, rate) = rk4_roll(phi, rate, u0, wn, zeta, gust, h);
-                        gust = gust * decay + innov * rng.normal();
-                    }
-                    samples.push(phi);
-                }
-                if (phi - u0).abs() <= tol && samples.iter().all(|x| x.abs() < 1.5) {
-                    let mut phi_deg: Vec<f64> = samples.iter().map(|x| x.to_degrees()).collect();
-                    // The start is the roll state exactly (no conversion noise).
-                    phi_deg[0] = rolls.deg(r);
-                    out.push(RollTrajectory {
-                        dt: p.grid_dt,
-                        phi_deg,
-                    });
-                }
+            let own = if (mr, mu) == (r, u) { n.div_ceil(2) } else { n };
+            let mut out = Vec::with_capacity(n);
+            for _ in 0..own {
+                out.push(draw_trajectory(cfg, &rolls, r, u, &mut rng)?);
+            }
+            let mirrored: Vec<RollTrajectory> = out
+                .iter()
+                .map(|t| {
+                    let mut phi_deg: Vec<f64> = t.phi_deg.iter().map(|x| -x).collect();
+                    phi_deg[0] = rolls.deg(mr);
+                    RollTrajectory { dt: t.dt, phi_deg }
+                })
+                .collect();
+            if (mr, mu) == (r, u) {
+                out.extend(mirrored.into_iter().take(n - own));
+            } else {
+                slots[RollSet::pair_slot(mr, mu)] = mirrored;
             }
             slots[RollSet::pair_slot(r, u)] = out;
         }
-        Ok(RollLibrary { rolls, ts, slots })
+        Ok(RollLibrary {
+            rolls,
+            ts: cfg.timing.ts,
+            slots,
+        })
     }
 
     /// The library a job uses: the configured CSV file, or the synthetic one.
@@ -454,6 +439,61 @@ impl RollLibrary {
     }
 }
 
+/// One settled trajectory from `r` toward `u` (redrawn while it does not settle).
+fn draw_trajectory(
+    cfg: &Config,
+    rolls: &RollSet,
+    r: RollIndex,
+    u: RollIndex,
+    rng: &mut crate::rng::Stream,
+) -> Result<RollTrajectory, RollLibraryError> {
+    let p = &cfg.roll_library;
+    let substeps = (p.grid_dt / p.integration_dt).round() as usize;
+    let n_grid = (cfg.timing.ts / p.grid_dt).round() as usize;
+    let h = p.grid_dt / substeps as f64;
+    let gust_sd = p.gust_std_deg.to_radians();
+    let decay = crate::trig::exp(-h / p.gust_tau);
+    let innov = gust_sd * (1.0 - decay * decay).sqrt();
+    let tol = p.settle_tol_deg.to_radians();
+    let (r0, u0) = (rolls.rad(r), rolls.rad(u));
+    for _ in 0..1000 {
+        let wn = rng.uniform_in(p.wn[0], p.wn[1]);
+        let zeta = rng.uniform_in(p.zeta[0], p.zeta[1]);
+        // Gust starts from its stationary law; held over each fine step and
+        // advanced by the exact OU transition.
+        let mut gust = gust_sd * rng.normal();
+        let (mut phi, mut rate) = (r0, 0.0f64);
+        let mut samples = Vec::with_capacity(n_grid + 1);
+        samples.push(phi);
+        for _ in 0..n_grid {
+            for _ in 0..substeps {
+                (phi, rate) = rk4_roll(phi, rate, u0, wn, zeta, gust, h);
+                gust = gust * decay + innov * rng.normal();
+            }
+            samples.push(phi);
+        }
+        if (phi - u0).abs() <= tol && samples.iter().all(|x| x.abs() < 1.5) {
+            let mut phi_deg: Vec<f64> = samples.iter().map(|x| x.to_degrees()).collect();
+            // The start is the roll state exactly (no conversion noise).
+            phi_deg[0] = rolls.deg(r);
+            return Ok(RollTrajectory {
+                dt: p.grid_dt,
+                phi_deg,
+            });
+        }
+    }
+    Err(RollLibraryError::Library {
+        origin: "<synthetic>".into(),
+        msg: format!(
+            "1000 draws in a row for ({} -> {} deg) failed to settle within roll_library.settle_tol_deg = {} deg: \
+             the roll-loop parameters cannot meet it",
+            rolls.deg(r),
+            rolls.deg(u),
+            p.settle_tol_deg
+        ),
+    })
+}
+
 fn slot_pair(slot: usize) -> (RollIndex, RollIndex) {
     let r = slot / 3;
     let u = r + slot % 3 - 1;
@@ -522,6 +562,44 @@ mod tests {
                 assert_eq!(tr.phi_deg.len(), 41);
                 assert_eq!(tr.phi_deg[0], a.rolls.deg(r));
                 assert!((tr.phi_deg[40] - a.rolls.deg(u)).abs() <= 3.0);
+            }
+        }
+    }
+
+    #[test]
+    fn paper_library_hash_is_pinned() {
+        // The default library is a job input whose hash is in every policy's
+        // provenance; a change to synthesis must be deliberate (and noted).
+        let lib = RollLibrary::synthesize(&Config::preset("paper").unwrap()).unwrap();
+        assert_eq!(
+            lib.content_hash(),
+            "496d65c5c64065ca7f49aade0d20a888c468a90b7987cb8a97185614354ba3bb"
+        );
+    }
+
+    #[test]
+    fn synthetic_library_is_mirror_symmetric() {
+        let lib = RollLibrary::synthesize(&quick()).unwrap();
+        let rs = &lib.rolls;
+        for (r, u) in rs.pairs() {
+            let a = lib.trajectories(r, u);
+            let b = lib.trajectories(rs.mirror(r), rs.mirror(u));
+            assert_eq!(a.len(), b.len());
+            if (rs.mirror(r), rs.mirror(u)) == (r, u) {
+                // Self-mirror pair: the second half mirrors the first.
+                let h = a.len().div_ceil(2);
+                for j in 0..a.len() - h {
+                    assert!(a[j]
+                        .phi_deg
+                        .iter()
+                        .zip(&a[h + j].phi_deg)
+                        .skip(1)
+                        .all(|(x, y)| *x == -*y));
+                }
+            } else {
+                for (x, y) in a.iter().zip(b) {
+                    assert!(x.phi_deg.iter().zip(&y.phi_deg).all(|(p, q)| *p == -*q));
+                }
             }
         }
     }

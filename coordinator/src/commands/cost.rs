@@ -7,8 +7,7 @@ use tandem::Gec;
 
 /// `(fused, uav1, uav2)` traces in m^2; target at the origin, `[x, y, h]` per UAV.
 pub fn traces(gec: &Gec, a: [f64; 3], b: [f64; 3]) -> (f64, f64, f64) {
-    let mut g = *gec;
-    g.h2 = [a[2] * a[2], b[2] * b[2]];
+    let g = gec.with_altitudes([a[2], b[2]]);
     // The traces depend on the offset only through its outer product, so
     // UAV-minus-target and target-minus-UAV give the same value.
     (

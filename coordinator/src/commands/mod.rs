@@ -3,10 +3,12 @@
 
 pub mod config;
 pub mod cost;
+pub mod policy;
 pub mod roll_library;
 pub mod sample;
+pub mod train;
 
-use crate::cli::{Command, ConfigCommand, ConfigSource, SampleCommand, DEFAULT_PRESET};
+use crate::cli::{Command, ConfigCommand, ConfigSource, PolicyCommand, SampleCommand, DEFAULT_PRESET};
 use anyhow::Result;
 use tandem::Config;
 
@@ -18,7 +20,33 @@ pub fn run(cmd: Command) -> Result<()> {
         Command::Cost(args) => cost::run(&args),
         Command::Sample(SampleCommand::Uav(args)) => sample::uav(&args),
         Command::Sample(SampleCommand::Target(args)) => sample::target(&args),
+        Command::Train(args) => train::run(&args),
+        Command::Policy(PolicyCommand::List { store }) => policy::list(&store.store),
+        Command::Policy(PolicyCommand::Show { job, store }) => policy::show(&job, &store.store),
+        Command::Policy(PolicyCommand::Query(args)) => policy::query(&args),
+        Command::Policy(PolicyCommand::Export { job, store, out }) => {
+            policy::export(&job, &store.store, &out)
+        }
     }
+}
+
+/// The name a job gets when `--job` is not given.
+pub fn default_job_name(src: &ConfigSource) -> String {
+    match (&src.config, &src.preset) {
+        (Some(path), _) => path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "job".into()),
+        (None, Some(name)) => name.clone(),
+        (None, None) => DEFAULT_PRESET.to_string(),
+    }
+}
+
+/// A runtime for the store's async API (the CPU work runs on rayon).
+pub fn runtime() -> Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?)
 }
 
 /// The validated configuration named on the command line.

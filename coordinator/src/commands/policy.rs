@@ -1,0 +1,182 @@
+//! `tandem policy list | show | query | export`.
+
+use crate::cli::QueryArgs;
+use crate::output;
+use anyhow::{bail, Context, Result};
+use std::path::Path;
+use tandem::policy::{Controller, DeployedPolicy, PolicyData};
+use tandem::store::{Manifest, PolicyStore};
+use tandem::{RollSet, State, UavRel};
+
+/// Splits `JOB[@VERSION]`.
+fn parse_job_ref(s: &str) -> Result<(&str, Option<u64>)> {
+    match s.split_once('@') {
+        None => Ok((s, None)),
+        Some((job, v)) => {
+            let v: u64 = v
+                .parse()
+                .map_err(|_| anyhow::anyhow!("`{s}`: version after '@' must be a manifest number"))?;
+            Ok((job, Some(v)))
+        }
+    }
+}
+
+fn manifest(store: &PolicyStore, rt: &tokio::runtime::Runtime, job_ref: &str) -> Result<Manifest> {
+    let (job, version) = parse_job_ref(job_ref)?;
+    rt.block_on(async {
+        match version {
+            Some(v) => Ok(store.manifest(job, v).await?),
+            None => store
+                .latest(job)
+                .await?
+                .ok_or_else(|| anyhow::anyhow!("job `{job}` not found in {}", store.url())),
+        }
+    })
+}
+
+/// The complete policy of a job reference, verified.
+fn load_policy(
+    store: &PolicyStore,
+    rt: &tokio::runtime::Runtime,
+    job_ref: &str,
+) -> Result<(Manifest, PolicyData)> {
+    let m = manifest(store, rt, job_ref)?;
+    let Some(hex) = &m.policy_blob else {
+        bail!(
+            "job `{}` manifest {} is not complete: {} steps committed (resume it with `tandem train --resume --job {}`)",
+            m.job,
+            m.version,
+            m.steps.len(),
+            m.job
+        );
+    };
+    let bytes = rt.block_on(store.get_blob(hex))?;
+    let p =
+        PolicyData::from_bytes(&bytes).with_context(|| format!("policy blob {hex} of job `{}`", m.job))?;
+    let digest = p.digest();
+    if m.policy_digest.as_deref() != Some(digest.as_str()) {
+        bail!(
+            "policy blob {hex} of job `{}`: content digest {digest} does not match the manifest's",
+            m.job
+        );
+    }
+    Ok((m, p))
+}
+
+pub fn list(store_url: &str) -> Result<()> {
+    let store = PolicyStore::open(store_url)?;
+    let rt = super::runtime()?;
+    let jobs = rt.block_on(store.jobs())?;
+    let mut out = String::new();
+    for job in jobs {
+        match rt.block_on(store.latest(&job)) {
+            Ok(Some(m)) => {
+                let state = match &m.policy_digest {
+                    Some(d) => format!("complete digest {d}"),
+                    None => format!("in progress ({} steps committed)", m.steps.len()),
+                };
+                out.push_str(&format!("{job} v{} {state}\n", m.version));
+            }
+            Ok(None) => {}
+            Err(e) => out.push_str(&format!("{job} unreadable: {e}\n")),
+        }
+    }
+    output::emit(None, &out)
+}
+
+pub fn show(job_ref: &str, store_url: &str) -> Result<()> {
+    let store = PolicyStore::open(store_url)?;
+    let rt = super::runtime()?;
+    let (m, p) = load_policy(&store, &rt, job_ref)?;
+    let c = &p.config;
+    let mut s = String::new();
+    s.push_str(&format!("job {} (manifest {})\n", m.job, m.version));
+    s.push_str(&format!("digest {}\n", p.digest()));
+    s.push_str(&format!("config_hash {}\n", p.provenance.config_hash));
+    s.push_str(&format!("roll_library_hash {}\n", p.provenance.roll_library_hash));
+    s.push_str(&format!("seed {}\n", p.provenance.seed));
+    s.push_str(&format!("crate_version {}\n", p.provenance.crate_version));
+    s.push_str(&format!(
+        "horizon {} steps of {} s; symmetry {:?}; lambda {}; cells {:?} x {} points\n",
+        c.timing.horizon,
+        c.timing.ts,
+        c.regression.symmetry,
+        c.regression.lambda,
+        c.partition.cells,
+        c.partition.points_per_cell
+    ));
+    s.push_str("k  fits    mean_R2  min_R2   mean_nnz  mean_resid_sd\n");
+    for f in &p.fit_summary {
+        s.push_str(&format!(
+            "{:<2} {:<7} {:<8.4} {:<8.4} {:<9.2} {:.2}\n",
+            f.k, f.fits, f.mean_r2, f.min_r2, f.mean_nnz, f.mean_resid_sd
+        ));
+    }
+    output::emit(None, &s)
+}
+
+pub fn export(job_ref: &str, store_url: &str, out: &Path) -> Result<()> {
+    output::check_parent_dir(out, "--out")?;
+    let store = PolicyStore::open(store_url)?;
+    let rt = super::runtime()?;
+    let (_, p) = load_policy(&store, &rt, job_ref)?;
+    let d = p.export();
+    output::write_atomic(out, &d.to_bytes()?)?;
+    println!("digest {}", d.policy_digest);
+    Ok(())
+}
+
+pub fn query(args: &QueryArgs) -> Result<()> {
+    let controller = match (&args.policy, &args.job) {
+        (Some(path), _) => {
+            let bytes = std::fs::read(path).with_context(|| format!("--policy {}", path.display()))?;
+            let d =
+                DeployedPolicy::from_bytes(&bytes).with_context(|| format!("--policy {}", path.display()))?;
+            Controller::from_deployed(&d)?
+        }
+        (None, Some(job_ref)) => {
+            let store = PolicyStore::open(&args.store.store)?;
+            let rt = super::runtime()?;
+            let (_, p) = load_policy(&store, &rt, job_ref)?;
+            Controller::from_policy(&p)?
+        }
+        (None, None) => bail!("give --job or --policy"),
+    };
+    let state = state_from_cli(&args.state, controller.rolls())?;
+    let a = controller.decide(&state);
+    let rolls = controller.rolls();
+    output::emit(
+        None,
+        &format!("u1 {}\nu2 {}\n", rolls.deg(a.0[0]), rolls.deg(a.0[1])),
+    )
+}
+
+/// `x1,y1,psi1,r1,x2,y2,psi2,r2,v` with angles in degrees.
+fn state_from_cli(z: &[f64; 9], rolls: &RollSet) -> Result<State> {
+    let roll = |deg: f64, name: &str| {
+        rolls.index_of_deg(deg).ok_or_else(|| {
+            anyhow::anyhow!(
+                "--state {name} = {deg} deg is not in the roll set {:?}",
+                rolls.degrees()
+            )
+        })
+    };
+    let uav = |x: f64, y: f64, psi: f64, r: f64, name: &str| -> Result<UavRel> {
+        Ok(UavRel {
+            x,
+            y,
+            psi: tandem::wrap_angle(psi.to_radians()),
+            roll: roll(r, name)?,
+        })
+    };
+    if z[8] <= 0.0 {
+        bail!("--state v = {} must be a positive target speed (m/s)", z[8]);
+    }
+    Ok(State {
+        uav: [
+            uav(z[0], z[1], z[2], z[3], "r1")?,
+            uav(z[4], z[5], z[6], z[7], "r2")?,
+        ],
+        v: z[8],
+    })
+}

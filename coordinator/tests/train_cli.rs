@@ -1,0 +1,221 @@
+//! `tandem train` and `tandem policy` end to end on a tiny problem.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn tandem(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_tandem"))
+        .args(args)
+        .output()
+        .expect("run tandem")
+}
+
+fn ok(o: &Output) -> String {
+    assert!(
+        o.status.success(),
+        "failed: {}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn err(o: &Output) -> String {
+    assert!(
+        !o.status.success(),
+        "unexpected success: {}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn digest(stdout: &str) -> String {
+    stdout
+        .lines()
+        .find_map(|l| l.strip_prefix("digest "))
+        .expect("a digest line")
+        .to_string()
+}
+
+/// The quick preset shrunk to seconds: 3 steps, 16 cells of 150 points.
+fn tiny_config(dir: &Path, seed: u64) -> String {
+    let out = ok(&tandem(&["config", "show", "--preset", "quick"]));
+    let text = out
+        .replace("horizon = 10", "horizon = 3")
+        .replace("cells = [2, 2, 2, 2, 2, 2, 1]", "cells = [2, 2, 1, 2, 2, 1, 1]")
+        .replace("points_per_cell = 4000", "points_per_cell = 150")
+        .replace("trajectories = 100", "trajectories = 10")
+        .replace("seed = 20240601", &format!("seed = {seed}"));
+    assert!(
+        text.contains("horizon = 3") && text.contains("points_per_cell = 150"),
+        "{text}"
+    );
+    let path = dir.join(format!("tiny{seed}.toml"));
+    std::fs::write(&path, text).unwrap();
+    path.to_string_lossy().into_owned()
+}
+
+#[test]
+fn train_query_export_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(dir.path(), 1);
+    let store = dir.path().join("store");
+    let store = store.to_str().unwrap();
+
+    let a = digest(&ok(&tandem(&[
+        "train",
+        "--config",
+        &cfg,
+        "--job",
+        "t1",
+        "--store",
+        store,
+        "--threads",
+        "1",
+        "--quiet",
+    ])));
+    let b = digest(&ok(&tandem(&[
+        "train",
+        "--config",
+        &cfg,
+        "--job",
+        "t2",
+        "--store",
+        store,
+        "--threads",
+        "2",
+        "--quiet",
+    ])));
+    assert_eq!(a, b, "digest must not depend on the thread count or the job name");
+    assert_eq!(a.len(), 64);
+
+    // An existing job is not silently overwritten.
+    let e = err(&tandem(&[
+        "train", "--config", &cfg, "--job", "t1", "--store", store, "--quiet",
+    ]));
+    assert!(e.contains("already exists") && e.contains("--resume"), "{e}");
+
+    let show = ok(&tandem(&["policy", "show", "t1", "--store", store]));
+    assert!(show.contains(&format!("digest {a}")), "{show}");
+    assert!(
+        show.lines().any(|l| l.starts_with("0 ")),
+        "fit summary of step 0: {show}"
+    );
+    let list = ok(&tandem(&["policy", "list", "--store", store]));
+    assert!(
+        list.contains("t1 ") && list.contains("t2 ") && list.contains(&a),
+        "{list}"
+    );
+
+    let state = "60,10,-90,0,-20,70,45,15,8.5";
+    let q = ok(&tandem(&[
+        "policy", "query", "--job", "t1", "--store", store, "--state", state,
+    ]));
+    let lines: Vec<&str> = q.lines().collect();
+    assert_eq!(lines.len(), 2, "{q}");
+    let u1: f64 = lines[0].strip_prefix("u1 ").unwrap().parse().unwrap();
+    let u2: f64 = lines[1].strip_prefix("u2 ").unwrap().parse().unwrap();
+    assert!([-15.0, 0.0, 15.0].contains(&u1), "u1 {u1} must be in U(0)");
+    assert!([0.0, 15.0, 30.0].contains(&u2), "u2 {u2} must be in U(15)");
+
+    let exported = dir.path().join("q0.tdp");
+    let ex = ok(&tandem(&[
+        "policy",
+        "export",
+        "t1",
+        "--store",
+        store,
+        "--out",
+        exported.to_str().unwrap(),
+    ]));
+    assert_eq!(digest(&ex), a);
+    let q2 = ok(&tandem(&[
+        "policy",
+        "query",
+        "--policy",
+        exported.to_str().unwrap(),
+        "--state",
+        state,
+    ]));
+    assert_eq!(q, q2, "the deployment file decides like the full policy");
+
+    // Bad state input names the field.
+    let e = err(&tandem(&[
+        "policy",
+        "query",
+        "--job",
+        "t1",
+        "--store",
+        store,
+        "--state",
+        "1,2,3,7,5,6,7,0,8",
+    ]));
+    assert!(e.contains("r1"), "{e}");
+
+    // Resuming a complete job is a no-op that reports its digest.
+    let r = ok(&tandem(&[
+        "train", "--config", &cfg, "--job", "t1", "--store", store, "--resume", "--quiet",
+    ]));
+    assert!(r.contains(&a), "{r}");
+
+    // A resume with other inputs is refused, naming what differs.
+    let other = tiny_config(dir.path(), 2);
+    let e = err(&tandem(&[
+        "train", "--config", &other, "--job", "t1", "--store", store, "--resume", "--quiet",
+    ]));
+    assert!(e.contains("config differs") && e.contains("seed"), "{e}");
+}
+
+#[test]
+fn interrupted_job_resumes_to_the_same_policy() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(dir.path(), 3);
+    let store = dir.path().join("store");
+    let s = store.to_str().unwrap();
+    let full = digest(&ok(&tandem(&[
+        "train", "--config", &cfg, "--job", "j", "--store", s, "--quiet",
+    ])));
+    // Roll the job back to "one step committed" by removing the newer
+    // manifests, as a crash after the first commit would leave it.
+    let mdir = store.join("jobs/j/manifest");
+    let mut names: Vec<_> = std::fs::read_dir(&mdir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    names.sort();
+    assert_eq!(names.len(), 4, "3 steps + the final policy");
+    for p in &names[1..] {
+        std::fs::remove_file(p).unwrap();
+    }
+    let resumed = digest(&ok(&tandem(&[
+        "train", "--config", &cfg, "--job", "j", "--store", s, "--resume", "--quiet",
+    ])));
+    assert_eq!(resumed, full);
+}
+
+#[test]
+fn corrupted_policy_blob_is_an_error_naming_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(dir.path(), 4);
+    let store = dir.path().join("store");
+    let s = store.to_str().unwrap();
+    ok(&tandem(&[
+        "train", "--config", &cfg, "--job", "c", "--store", s, "--quiet",
+    ]));
+    let mdir = store.join("jobs/c/manifest");
+    let mut names: Vec<_> = std::fs::read_dir(&mdir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    names.sort();
+    let last = std::fs::read_to_string(names.last().unwrap()).unwrap();
+    let m: serde_json::Value = serde_json::from_str(&last).unwrap();
+    let blob = m["policy_blob"].as_str().unwrap().to_string();
+    let path = store.join("blobs/sha256").join(&blob);
+    let mut bytes = std::fs::read(&path).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 1;
+    std::fs::write(&path, bytes).unwrap();
+    let e = err(&tandem(&["policy", "show", "c", "--store", s]));
+    assert!(e.contains(&blob) && e.contains("corrupt"), "{e}");
+}

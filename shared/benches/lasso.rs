@@ -1,0 +1,110 @@
+//! Cost of one per-cell regression (SPEC.md section 6 "Fit") at the paper
+//! preset's cell size, m = 10,000 points x 36 basis functions.
+//!
+//! Run: `cargo bench -p tandem-shared --bench lasso`. Groups:
+//! - `fit`: whole fit (`fit_cell_with`, reused workspace), lambda = 3 and 0;
+//! - `prepare`: the O(n) part alone (basis, centring, Gram, LS refinement);
+//! - `solve`: the Gram-form part alone (`PreparedCell::fit`), for a
+//!   whole-mesh design and for a narrow cell (strongly correlated columns).
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use std::f64::consts::PI;
+use std::hint::black_box;
+use tandem::basis::{eval_quadratic, N_BASIS, N_CHI};
+use tandem::lasso::{fit_cell_with, prepare_cell, LassoWorkspace};
+use tandem::{Purpose, Stream};
+
+const N: usize = 10_000;
+
+/// Mesh-like chi (positions +-175 m, angles +-pi, v in [4.5, 12.5]) or one
+/// narrow cell; y = random quadratic + noise with the signal's sd.
+fn data(narrow: bool) -> (Vec<[f64; N_CHI]>, Vec<f64>) {
+    let ranges: [(f64, f64); N_CHI] = if narrow {
+        [
+            (0.0, 175.0),
+            (0.0, 175.0),
+            (-PI, -PI / 2.0),
+            (-175.0, 0.0),
+            (0.0, 175.0),
+            (PI / 2.0, PI),
+            (4.5, 8.5),
+        ]
+    } else {
+        [
+            (-175.0, 175.0),
+            (-175.0, 175.0),
+            (-PI, PI),
+            (-175.0, 175.0),
+            (-175.0, 175.0),
+            (-PI, PI),
+            (4.5, 12.5),
+        ]
+    };
+    let mut rng = Stream::new(1, Purpose::Test, &[narrow as u64]);
+    let mag: Vec<f64> = ranges.iter().map(|&(lo, hi)| lo.abs().max(hi.abs())).collect();
+    let mut coef = [0.0; N_BASIS];
+    coef[0] = 50.0;
+    for (a, m) in mag.iter().enumerate() {
+        coef[1 + a] = rng.normal() / m;
+    }
+    let mut k = 1 + N_CHI;
+    for a in 0..N_CHI {
+        for b in a..N_CHI {
+            coef[k] = rng.normal() / (mag[a] * mag[b]);
+            k += 1;
+        }
+    }
+    let chi: Vec<[f64; N_CHI]> = (0..N)
+        .map(|_| {
+            let mut c = [0.0; N_CHI];
+            for (v, &(lo, hi)) in c.iter_mut().zip(&ranges) {
+                *v = rng.uniform_in(lo, hi);
+            }
+            c
+        })
+        .collect();
+    let f: Vec<f64> = chi.iter().map(|c| eval_quadratic(&coef, c)).collect();
+    let mu = f.iter().sum::<f64>() / N as f64;
+    let sd = (f.iter().map(|v| (v - mu) * (v - mu)).sum::<f64>() / N as f64).sqrt();
+    let y = f.iter().map(|v| v + sd * rng.normal()).collect();
+    (chi, y)
+}
+
+fn bench(c: &mut Criterion) {
+    let (chi, y) = data(false);
+    let (chi_n, y_n) = data(true);
+    let mut ws = LassoWorkspace::new();
+
+    let mut g = c.benchmark_group("fit");
+    for lambda in [3.0, 0.0] {
+        g.bench_function(format!("lambda={lambda}"), |b| {
+            b.iter(|| fit_cell_with(&mut ws, black_box(&chi), black_box(&y), lambda).unwrap())
+        });
+    }
+    g.finish();
+
+    let mut g = c.benchmark_group("prepare");
+    g.bench_function("n=10000", |b| {
+        b.iter(|| prepare_cell(&mut ws, black_box(&chi), black_box(&y)).unwrap())
+    });
+    g.finish();
+
+    let mut g = c.benchmark_group("solve");
+    for (name, chi, y) in [("mesh", &chi, &y), ("cell", &chi_n, &y_n)] {
+        let prepared = prepare_cell(&mut ws, chi, y).unwrap();
+        for lambda in [3.0, 0.0] {
+            let fit = prepared.fit(lambda).unwrap();
+            eprintln!(
+                "{name} lambda={lambda}: nnz {} iterations {} r2 {:.4}",
+                fit.diag.nnz, fit.diag.iterations, fit.diag.r2
+            );
+            g.bench_function(format!("{name}/lambda={lambda}"), |b| {
+                b.iter(|| black_box(&prepared).fit(lambda).unwrap())
+            });
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

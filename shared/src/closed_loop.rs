@@ -1,0 +1,172 @@
+//! Closed-loop simulation of a strategy on common random numbers (SPEC 8),
+//! and the simple reference strategies (random, greedy one-step lookahead).
+//!
+//! Run `i` draws everything from stream `(seed, Evaluation, [i])` in the
+//! kernel's fixed order, and every strategy consumes the same number of
+//! draws per step, so two strategies see the same target trajectory and
+//! initial condition for the same run index. A strategy's own randomness
+//! (greedy lookahead, random choice) comes from separate streams.
+
+use crate::config::Config;
+use crate::gec::CostKind;
+use crate::kernel::TransitionKernel;
+use crate::policy::Controller;
+use crate::rng::{Purpose, Stream, StreamKey};
+use crate::roll::RollSet;
+use crate::state::{JointAction, State, UavRel};
+use rayon::prelude::*;
+
+/// Anything that picks roll setpoints for a state.
+pub trait Strategy: Sync {
+    fn name(&self) -> &str;
+    /// The joint action at `step` of run `run` (ids make own draws reproducible).
+    fn decide(&self, s: &State, run: u64, step: usize) -> JointAction;
+}
+
+impl Strategy for Controller {
+    fn name(&self) -> &str {
+        "coordinated"
+    }
+    fn decide(&self, s: &State, _run: u64, _step: usize) -> JointAction {
+        Controller::decide(self, s)
+    }
+}
+
+/// Uniform over `U(r1) x U(r2)`.
+pub struct RandomStrategy {
+    pub rolls: RollSet,
+    pub seed: u64,
+}
+
+impl Strategy for RandomStrategy {
+    fn name(&self) -> &str {
+        "random"
+    }
+    fn decide(&self, s: &State, run: u64, step: usize) -> JointAction {
+        let acts = JointAction::allowed(&self.rolls, s.roll_pair());
+        let mut rng = Stream::new(self.seed, Purpose::Evaluation, &[1, run, step as u64]);
+        acts[rng.below(acts.len())]
+    }
+}
+
+/// One-step lookahead on the fused cost: `argmin_u E[g(z') | z, u]`,
+/// estimated from `samples` draws shared by all actions (common random
+/// numbers make the comparison between actions far less noisy).
+pub struct GreedyStrategy<'a> {
+    pub kernel: &'a TransitionKernel,
+    pub samples: usize,
+    pub seed: u64,
+}
+
+impl Strategy for GreedyStrategy<'_> {
+    fn name(&self) -> &str {
+        "greedy"
+    }
+    fn decide(&self, s: &State, run: u64, step: usize) -> JointAction {
+        let rolls = &self.kernel.uav.rolls;
+        let key = StreamKey::new(self.seed, Purpose::Evaluation, &[2, run, step as u64]);
+        let mut best = (JointAction([s.uav[0].roll, s.uav[1].roll]), f64::INFINITY);
+        for a in JointAction::allowed(rolls, s.roll_pair()) {
+            let mut total = 0.0;
+            for j in 0..self.samples as u64 {
+                let mut rng = key.stream(j);
+                if let Ok((_, c)) = self.kernel.step_one(s, a, &mut rng, CostKind::Plain) {
+                    total += c;
+                }
+            }
+            if total < best.1 {
+                best = (a, total);
+            }
+        }
+        best.0
+    }
+}
+
+/// A steady-state initial condition: each UAV placed like a mesh point
+/// (truncated-normal range, uniform bearing and heading), both rolls 0,
+/// target speed uniform (SPEC 8).
+pub fn initial_condition(cfg: &Config, rolls: &RollSet, rng: &mut Stream) -> State {
+    let m = &cfg.mesh;
+    let rho_max = m.rho_mean + m.truncation * m.rho_std;
+    let mut uav = || {
+        let rho = loop {
+            let r = m.rho_mean + m.rho_std * rng.normal();
+            if r > 0.0 && r <= rho_max {
+                break r;
+            }
+        };
+        let t = rng.uniform_in(-std::f64::consts::PI, std::f64::consts::PI);
+        let (st, ct) = crate::trig::sin_cos(t);
+        UavRel {
+            x: rho * ct,
+            y: rho * st,
+            psi: rng.uniform_in(-std::f64::consts::PI, std::f64::consts::PI),
+            roll: rolls.zero(),
+        }
+    };
+    let a = uav();
+    let b = uav();
+    State {
+        uav: [a, b],
+        v: rng.uniform_in(cfg.target.v_min, cfg.target.v_max),
+    }
+}
+
+/// Per-run results of a closed-loop simulation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunResult {
+    /// Mean plain cost over steps `warmup+1..=steps`.
+    pub mean_cost: f64,
+    /// Plain cost after each step (length `steps`).
+    pub costs: Vec<f64>,
+}
+
+/// Runs `runs` closed-loop simulations of `steps` steps each, in parallel.
+/// `initial(i, rng)` gives run i's start (drawn from the run's stream).
+pub fn simulate_runs(
+    kernel: &TransitionKernel,
+    strategy: &dyn Strategy,
+    seed: u64,
+    runs: usize,
+    steps: usize,
+    warmup: usize,
+    initial: &(dyn Fn(u64, &mut Stream) -> State + Sync),
+) -> Vec<RunResult> {
+    (0..runs as u64)
+        .into_par_iter()
+        .map(|i| {
+            let mut rng = Stream::new(seed, Purpose::Evaluation, &[0, i]);
+            let mut s = initial(i, &mut rng);
+            let mut costs = Vec::with_capacity(steps);
+            for t in 0..steps {
+                let a = strategy.decide(&s, i, t);
+                match kernel.step_one(&s, a, &mut rng, CostKind::Plain) {
+                    Ok((next, c)) => {
+                        s = next;
+                        costs.push(c);
+                    }
+                    // An action outside U(r) is a strategy bug: hold instead.
+                    Err(_) => {
+                        let hold = JointAction([s.uav[0].roll, s.uav[1].roll]);
+                        let (next, c) = kernel
+                            .step_one(&s, hold, &mut rng, CostKind::Plain)
+                            .unwrap_or((s, f64::NAN));
+                        s = next;
+                        costs.push(c);
+                    }
+                }
+            }
+            let tail = &costs[warmup.min(steps)..];
+            let mean_cost = tail.iter().sum::<f64>() / tail.len().max(1) as f64;
+            RunResult { mean_cost, costs }
+        })
+        .collect()
+}
+
+/// Mean and standard error of the per-run means.
+pub fn mean_and_se(results: &[RunResult]) -> (f64, f64) {
+    let n = results.len() as f64;
+    let mean = results.iter().map(|r| r.mean_cost).sum::<f64>() / n;
+    let var = results.iter().map(|r| (r.mean_cost - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+    (mean, (var / n).sqrt())
+}

@@ -1,0 +1,439 @@
+//! Q-functions, the policy format, and the real-time controller.
+//!
+//! `Q_k(z, u)` is stored per (kept roll pair, cell, action slot) as 36 raw
+//! quadratic coefficients. Evaluation (SPEC 6): canonicalise the state,
+//! descend the k-d partition, clamp `chi` into the cell's box (never
+//! extrapolate a quadratic), evaluate, take the argmin over `U(r1) x U(r2)`,
+//! map the action back.
+//!
+//! Files: `PolicyData` (every `Q_k`, needed to resume and to inspect) and
+//! `DeployedPolicy` (`Q_0` alone, what a companion computer loads). Both are
+//! a magic header, a schema number and a postcard body; the content digest
+//! (SHA-256) covers coefficients, config, roll library and seed only.
+
+use crate::basis::{quadratic_basis, N_BASIS};
+use crate::config::Config;
+use crate::kernel::StateBatch;
+use crate::partition::{Partition, PartitionSpec};
+use crate::roll::{RollIndex, RollSet};
+use crate::state::{JointAction, RollPair, State};
+use crate::symmetry::Symmetries;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+/// Version of the policy file schema; bump on any incompatible change.
+pub const POLICY_SCHEMA: u32 = 1;
+/// Joint action slots per roll pair: `(u1 - r1 + 1) * 3 + (u2 - r2 + 1)`.
+pub const ACTION_SLOTS: usize = 9;
+
+const MAGIC_FULL: &[u8; 8] = b"TANDEMQ\x01";
+const MAGIC_DEPLOY: &[u8; 8] = b"TANDEMD\x01";
+
+/// The slot of action `a` from roll pair `rp` (`a` must be allowed).
+#[inline(always)]
+pub fn action_slot(rp: RollPair, a: JointAction) -> usize {
+    (a.0[0] as usize + 1 - rp.0[0] as usize) * 3 + (a.0[1] as usize + 1 - rp.0[1] as usize)
+}
+
+/// The action in `slot` from `rp`, if it is allowed.
+#[inline(always)]
+pub fn slot_action(rolls: &RollSet, rp: RollPair, slot: usize) -> Option<JointAction> {
+    let u1 = rp.0[0] as i32 + (slot / 3) as i32 - 1;
+    let u2 = rp.0[1] as i32 + (slot % 3) as i32 - 1;
+    let n = rolls.len() as i32;
+    (u1 >= 0 && u1 < n && u2 >= 0 && u2 < n).then_some(JointAction([u1 as RollIndex, u2 as RollIndex]))
+}
+
+/// Coefficients of one `Q_k` for every kept roll pair, cell and action slot.
+/// Unallowed slots hold zeros and are never evaluated.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepQ {
+    pub k: usize,
+    pub n_roll_pairs: usize,
+    pub n_cells: usize,
+    /// Index `((roll_pair * n_cells + cell) * N_BASIS + term) * ACTION_SLOTS + slot`:
+    /// the 9 slots of one basis term are adjacent, so an argmin evaluates
+    /// all actions in one pass with independent accumulators (vectorisable,
+    /// and each slot's sum keeps its term order, so the bits do not change).
+    pub coef: Vec<f64>,
+}
+
+impl StepQ {
+    pub fn zeros(k: usize, n_roll_pairs: usize, n_cells: usize) -> Self {
+        StepQ {
+            k,
+            n_roll_pairs,
+            n_cells,
+            coef: vec![0.0; n_roll_pairs * n_cells * ACTION_SLOTS * N_BASIS],
+        }
+    }
+
+    /// The block of one (roll pair, cell): `N_BASIS x ACTION_SLOTS`.
+    #[inline(always)]
+    fn block(&self, rp: usize, cell: usize) -> &[f64] {
+        let o = (rp * self.n_cells + cell) * N_BASIS * ACTION_SLOTS;
+        &self.coef[o..o + N_BASIS * ACTION_SLOTS]
+    }
+
+    pub fn set(&mut self, rp: usize, cell: usize, slot: usize, c: &[f64; N_BASIS]) {
+        let o = (rp * self.n_cells + cell) * N_BASIS * ACTION_SLOTS;
+        for (i, v) in c.iter().enumerate() {
+            self.coef[o + i * ACTION_SLOTS + slot] = *v;
+        }
+    }
+
+    /// The 36 raw coefficients of one (roll pair, cell, slot).
+    pub fn get(&self, rp: usize, cell: usize, slot: usize) -> [f64; N_BASIS] {
+        let b = self.block(rp, cell);
+        std::array::from_fn(|i| b[i * ACTION_SLOTS + slot])
+    }
+
+    fn check(&self, n_roll_pairs: usize, n_cells: usize) -> Result<(), PolicyError> {
+        if self.n_roll_pairs != n_roll_pairs || self.n_cells != n_cells {
+            return Err(PolicyError::Invalid(format!(
+                "Q_{} has {} roll pairs x {} cells, expected {n_roll_pairs} x {n_cells}",
+                self.k, self.n_roll_pairs, self.n_cells
+            )));
+        }
+        if self.coef.len() != n_roll_pairs * n_cells * ACTION_SLOTS * N_BASIS {
+            return Err(PolicyError::Invalid(format!(
+                "Q_{} has {} coefficients, expected {}",
+                self.k,
+                self.coef.len(),
+                n_roll_pairs * n_cells * ACTION_SLOTS * N_BASIS
+            )));
+        }
+        if let Some(i) = self.coef.iter().position(|c| !c.is_finite()) {
+            return Err(PolicyError::Invalid(format!(
+                "Q_{} coefficient {i} is not finite",
+                self.k
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// One committed backward step: `Q_k` and its fit summary.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepBlob {
+    pub q: StepQ,
+    pub summary: StepFitSummary,
+}
+
+const MAGIC_STEP: &[u8; 8] = b"TANDEMS\x01";
+
+impl StepBlob {
+    pub fn to_bytes(&self) -> Result<Vec<u8>, PolicyError> {
+        encode(MAGIC_STEP, self)
+    }
+
+    /// Decodes and checks the shape against the job (`k`, roll pairs, cells).
+    pub fn from_bytes(
+        bytes: &[u8],
+        k: usize,
+        n_roll_pairs: usize,
+        n_cells: usize,
+    ) -> Result<Self, PolicyError> {
+        let b: StepBlob = decode(MAGIC_STEP, bytes)?;
+        if b.q.k != k || b.summary.k != k {
+            return Err(PolicyError::Invalid(format!(
+                "step blob holds Q_{}, expected Q_{k}",
+                b.q.k
+            )));
+        }
+        b.q.check(n_roll_pairs, n_cells)?;
+        Ok(b)
+    }
+}
+
+/// Where a policy came from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Provenance {
+    /// SHA-256 of the resolved config's TOML.
+    pub config_hash: String,
+    pub roll_library_hash: String,
+    pub seed: u64,
+    /// Version of the tandem crate that trained it (not part of the digest).
+    pub crate_version: String,
+}
+
+/// Summary of the fits of one backward step (diagnostics, not content).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepFitSummary {
+    pub k: usize,
+    pub fits: usize,
+    pub mean_r2: f64,
+    pub min_r2: f64,
+    pub mean_nnz: f64,
+    pub mean_resid_sd: f64,
+}
+
+/// A policy problem: format, version, or content.
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyError {
+    #[error("not a tandem policy file (bad magic header)")]
+    Magic,
+    #[error("policy schema {found} is not supported (this build reads schema {POLICY_SCHEMA})")]
+    Schema { found: u32 },
+    #[error("policy file is truncated or corrupt: {0}")]
+    Decode(String),
+    #[error("policy content is invalid: {0}")]
+    Invalid(String),
+}
+
+/// A trained policy: every `Q_k` with its inputs and provenance.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyData {
+    pub provenance: Provenance,
+    pub config: Config,
+    pub partition: PartitionSpec,
+    /// `steps[k]` is `Q_k`, for `k = 0..K`.
+    pub steps: Vec<StepQ>,
+    pub fit_summary: Vec<StepFitSummary>,
+}
+
+/// `Q_0` alone, for deployment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DeployedPolicy {
+    pub provenance: Provenance,
+    /// Digest of the full policy this was exported from.
+    pub policy_digest: String,
+    pub roll_set_deg: Vec<f64>,
+    pub symmetry: crate::config::Symmetry,
+    pub partition: PartitionSpec,
+    pub q0: StepQ,
+}
+
+/// SHA-256 of a config's canonical TOML.
+pub fn config_hash(cfg: &Config) -> String {
+    hex::encode(Sha256::digest(cfg.to_toml().as_bytes()))
+}
+
+fn encode<T: Serialize>(magic: &[u8; 8], v: &T) -> Result<Vec<u8>, PolicyError> {
+    let mut out = magic.to_vec();
+    out.extend_from_slice(&POLICY_SCHEMA.to_le_bytes());
+    let body = postcard::to_allocvec(v).map_err(|e| PolicyError::Decode(e.to_string()))?;
+    out.extend_from_slice(&body);
+    Ok(out)
+}
+
+fn decode<T: for<'de> Deserialize<'de>>(magic: &[u8; 8], bytes: &[u8]) -> Result<T, PolicyError> {
+    if bytes.len() < 12 || &bytes[..8] != magic {
+        return Err(PolicyError::Magic);
+    }
+    let found = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
+    if found != POLICY_SCHEMA {
+        return Err(PolicyError::Schema { found });
+    }
+    let (v, rest) =
+        postcard::take_from_bytes(&bytes[12..]).map_err(|e| PolicyError::Decode(e.to_string()))?;
+    if !rest.is_empty() {
+        return Err(PolicyError::Decode(format!("{} trailing bytes", rest.len())));
+    }
+    Ok(v)
+}
+
+impl PolicyData {
+    /// The content digest: coefficients, config, roll library and seed,
+    /// never job name, store, clock, thread count or crate version.
+    pub fn digest(&self) -> String {
+        let mut h = Sha256::new();
+        h.update(b"tandem-policy-v1\0");
+        h.update(self.config.to_toml().as_bytes());
+        h.update(self.provenance.roll_library_hash.as_bytes());
+        h.update(self.provenance.seed.to_le_bytes());
+        for s in &self.steps {
+            h.update((s.k as u64).to_le_bytes());
+            for c in &s.coef {
+                h.update(c.to_bits().to_le_bytes());
+            }
+        }
+        hex::encode(h.finalize())
+    }
+
+    pub fn to_bytes(&self) -> Result<Vec<u8>, PolicyError> {
+        encode(MAGIC_FULL, self)
+    }
+
+    /// Decodes and validates (dimensions, finiteness, partition spec).
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, PolicyError> {
+        let p: PolicyData = decode(MAGIC_FULL, bytes)?;
+        p.config
+            .validate()
+            .map_err(|e| PolicyError::Invalid(e.to_string()))?;
+        if p.steps.len() != p.config.timing.horizon {
+            return Err(PolicyError::Invalid(format!(
+                "{} steps, config horizon is {}",
+                p.steps.len(),
+                p.config.timing.horizon
+            )));
+        }
+        let ev = QEvaluator::new(&p.config, &p.partition)?;
+        for (k, s) in p.steps.iter().enumerate() {
+            if s.k != k {
+                return Err(PolicyError::Invalid(format!("step {k} is labelled Q_{}", s.k)));
+            }
+            s.check(ev.sym.roll_pairs().len(), ev.partition.n_cells())?;
+        }
+        Ok(p)
+    }
+
+    /// `Q_0` with what it needs to decide.
+    pub fn export(&self) -> DeployedPolicy {
+        DeployedPolicy {
+            provenance: self.provenance.clone(),
+            policy_digest: self.digest(),
+            roll_set_deg: self.config.uav.roll_set_deg.clone(),
+            symmetry: self.config.regression.symmetry,
+            partition: self.partition.clone(),
+            q0: self.steps[0].clone(),
+        }
+    }
+}
+
+impl DeployedPolicy {
+    pub fn to_bytes(&self) -> Result<Vec<u8>, PolicyError> {
+        encode(MAGIC_DEPLOY, self)
+    }
+
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, PolicyError> {
+        let p: DeployedPolicy = decode(MAGIC_DEPLOY, bytes)?;
+        // Validate by building the controller once.
+        Controller::from_deployed(&p)?;
+        Ok(p)
+    }
+}
+
+/// What evaluating any `Q_k` needs: the partition, the symmetries, the rolls.
+#[derive(Debug, Clone)]
+pub struct QEvaluator {
+    pub rolls: RollSet,
+    pub sym: Symmetries,
+    pub partition: Partition,
+}
+
+impl QEvaluator {
+    pub fn new(cfg: &Config, spec: &PartitionSpec) -> Result<Self, PolicyError> {
+        Self::from_parts(&cfg.uav.roll_set_deg, cfg.regression.symmetry, spec)
+    }
+
+    fn from_parts(
+        roll_deg: &[f64],
+        mode: crate::config::Symmetry,
+        spec: &PartitionSpec,
+    ) -> Result<Self, PolicyError> {
+        let rolls = RollSet::new(roll_deg);
+        let partition =
+            Partition::from_spec(spec.clone()).map_err(|e| PolicyError::Invalid(e.to_string()))?;
+        Ok(QEvaluator {
+            sym: Symmetries::new(mode, &rolls),
+            rolls,
+            partition,
+        })
+    }
+
+    pub fn with_partition(cfg: &Config, partition: Partition) -> Self {
+        let rolls = RollSet::from_config(cfg);
+        QEvaluator {
+            sym: Symmetries::new(cfg.regression.symmetry, &rolls),
+            rolls,
+            partition,
+        }
+    }
+
+    /// [`Self::decide`] for every state of a batch (the training hot loop),
+    /// compiled for AVX2 where the CPU has it; same bits either way (Rust
+    /// never fuses multiply-adds on its own).
+    pub fn decide_all(&self, q: &StepQ, batch: &StateBatch, out: &mut [JointAction]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 is present (checked just above), the only
+            // requirement of calling a `target_feature(enable = "avx2")` fn.
+            unsafe { self.decide_all_avx2(q, batch, out) };
+            return;
+        }
+        self.decide_all_portable(q, batch, out);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn decide_all_avx2(&self, q: &StepQ, batch: &StateBatch, out: &mut [JointAction]) {
+        self.decide_all_portable(q, batch, out)
+    }
+
+    #[inline(always)]
+    fn decide_all_portable(&self, q: &StepQ, batch: &StateBatch, out: &mut [JointAction]) {
+        for (i, a) in out.iter_mut().enumerate().take(batch.len()) {
+            *a = self.decide(q, &batch.get(i)).0;
+        }
+    }
+
+    /// `argmin_u Q(z, u)` for a state, with its minimal value. Ties go to
+    /// the lowest slot, so decisions are deterministic.
+    #[inline(always)]
+    pub fn decide(&self, q: &StepQ, s: &State) -> (JointAction, f64) {
+        let (c, g) = self.sym.canonicalize(s);
+        let rp = c.roll_pair();
+        // Canonical states always have a kept roll pair and a kept cell.
+        let (Some(rpi), Some(cell)) = (self.sym.roll_pair_index(rp), self.partition.cell_of(&c.chi())) else {
+            return (JointAction([s.uav[0].roll, s.uav[1].roll]), f64::NAN);
+        };
+        let x = self.partition.clamp(cell, &c.chi());
+        let b = quadratic_basis(&x);
+        let block = q.block(rpi, cell as usize);
+        let mut acc = [0.0f64; ACTION_SLOTS];
+        for (i, bi) in b.iter().enumerate() {
+            let row = &block[i * ACTION_SLOTS..(i + 1) * ACTION_SLOTS];
+            for (a, r) in acc.iter_mut().zip(row) {
+                *a += r * bi;
+            }
+        }
+        let mut best = (usize::MAX, f64::INFINITY);
+        for (slot, &v) in acc.iter().enumerate() {
+            if v < best.1 && slot_action(&self.rolls, rp, slot).is_some() {
+                best = (slot, v);
+            }
+        }
+        match slot_action(&self.rolls, rp, best.0) {
+            Some(a) => (g.apply_action(a, &self.rolls), best.1),
+            // All values NaN: hold the rolls (cannot happen for a validated policy).
+            None => (JointAction([s.uav[0].roll, s.uav[1].roll]), f64::NAN),
+        }
+    }
+}
+
+/// The receding-horizon controller: always `mu_0`.
+#[derive(Debug, Clone)]
+pub struct Controller {
+    ev: QEvaluator,
+    q0: StepQ,
+}
+
+impl Controller {
+    pub fn from_policy(p: &PolicyData) -> Result<Self, PolicyError> {
+        let ev = QEvaluator::new(&p.config, &p.partition)?;
+        let q0 = p
+            .steps
+            .first()
+            .cloned()
+            .ok_or_else(|| PolicyError::Invalid("no Q_0".into()))?;
+        q0.check(ev.sym.roll_pairs().len(), ev.partition.n_cells())?;
+        Ok(Controller { ev, q0 })
+    }
+
+    pub fn from_deployed(p: &DeployedPolicy) -> Result<Self, PolicyError> {
+        let ev = QEvaluator::from_parts(&p.roll_set_deg, p.symmetry, &p.partition)?;
+        p.q0.check(ev.sym.roll_pairs().len(), ev.partition.n_cells())?;
+        Ok(Controller { ev, q0: p.q0.clone() })
+    }
+
+    pub fn rolls(&self) -> &RollSet {
+        &self.ev.rolls
+    }
+
+    /// The roll setpoints `(u1, u2)` for a state.
+    #[inline]
+    pub fn decide(&self, s: &State) -> JointAction {
+        self.ev.decide(&self.q0, s).0
+    }
+}

@@ -1,0 +1,370 @@
+//! The policy store on object storage (object_store crate).
+//!
+//! Layout (the distributed issue extends it, never breaks it):
+//!
+//! ```text
+//! blobs/sha256/<hex>                      immutable, content-addressed
+//! jobs/<job>/manifest/<20-digit n>.json   commit log; written with
+//!                                         PutMode::Create: the name is the
+//!                                         commit point, a lost race re-reads
+//! ```
+//!
+//! A manifest names the job inputs (config TOML and roll library CSV blobs),
+//! the committed backward steps (k -> `StepQ` blob) and, once complete, the
+//! policy blob and its content digest. Every read verifies the SHA-256 of
+//! a blob; a mismatch is an error naming the object. The newest manifest is
+//! the job's state.
+
+use bytes::Bytes;
+use object_store::local::LocalFileSystem;
+use object_store::memory::InMemory;
+use object_store::path::Path;
+use object_store::{ObjectStore, ObjectStoreExt, PutMode, PutOptions, PutPayload};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+/// Manifest schema version.
+pub const MANIFEST_SCHEMA: u32 = 1;
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("store {url}: {msg}")]
+    Open { url: String, msg: String },
+    #[error("object {path}: {source}")]
+    Object {
+        path: String,
+        #[source]
+        source: object_store::Error,
+    },
+    #[error("object {path} is corrupt: content hash {found} does not match its name")]
+    Corrupt { path: String, found: String },
+    #[error("object {path} is not a valid manifest: {msg}")]
+    BadManifest { path: String, msg: String },
+    #[error("job name `{0}` is invalid: use letters, digits, '-', '_' or '.', not starting with '.'")]
+    BadJobName(String),
+    #[error("job `{job}` has no manifest version {version}")]
+    NoVersion { job: String, version: u64 },
+    #[error("job `{0}` not found in the store")]
+    NoJob(String),
+    #[error("manifest {version} of job `{job}` was committed concurrently by another writer")]
+    Conflict { job: String, version: u64 },
+}
+
+/// One committed state of a job.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    pub schema: u32,
+    pub job: String,
+    pub version: u64,
+    /// Blob of the resolved config TOML.
+    pub config_blob: String,
+    /// Blob of the roll library CSV.
+    pub roll_library_blob: String,
+    pub roll_library_hash: String,
+    /// Committed backward steps: k -> blob of the encoded `StepQ`.
+    pub steps: BTreeMap<usize, String>,
+    /// The complete policy (all steps), once the backward pass is done.
+    pub policy_blob: Option<String>,
+    pub policy_digest: Option<String>,
+}
+
+/// A handle on the store.
+#[derive(Debug, Clone)]
+pub struct PolicyStore {
+    inner: Arc<dyn ObjectStore>,
+    url: String,
+}
+
+/// Hex SHA-256 of bytes.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    hex::encode(Sha256::digest(bytes))
+}
+
+fn check_job(job: &str) -> Result<(), StoreError> {
+    let ok = !job.is_empty()
+        && job.len() <= 128
+        && !job.starts_with('.')
+        && job
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'));
+    if ok {
+        Ok(())
+    } else {
+        Err(StoreError::BadJobName(job.to_string()))
+    }
+}
+
+impl PolicyStore {
+    /// Opens `file:///abs/dir`, `memory://`, or a plain directory path
+    /// (created if absent).
+    pub fn open(location: &str) -> Result<Self, StoreError> {
+        let err = |msg: String| StoreError::Open {
+            url: location.to_string(),
+            msg,
+        };
+        let inner: Arc<dyn ObjectStore> = if location == "memory://" {
+            Arc::new(InMemory::new())
+        } else {
+            let dir = if let Some(rest) = location.strip_prefix("file://") {
+                if !rest.starts_with('/') {
+                    return Err(err("file:// URLs need an absolute path (file:///dir)".into()));
+                }
+                std::path::PathBuf::from(rest)
+            } else if location.contains("://") {
+                return Err(err(
+                    "unsupported scheme (this build knows file:// and memory://)".into()
+                ));
+            } else {
+                std::path::PathBuf::from(location)
+            };
+            std::fs::create_dir_all(&dir).map_err(|e| err(format!("cannot create directory: {e}")))?;
+            Arc::new(LocalFileSystem::new_with_prefix(&dir).map_err(|e| err(e.to_string()))?)
+        };
+        Ok(PolicyStore {
+            inner,
+            url: location.to_string(),
+        })
+    }
+
+    pub fn url(&self) -> &str {
+        &self.url
+    }
+
+    fn obj_err(path: &Path) -> impl FnOnce(object_store::Error) -> StoreError + '_ {
+        move |source| StoreError::Object {
+            path: path.to_string(),
+            source,
+        }
+    }
+
+    /// Stores bytes under their hash; storing the same content twice is fine.
+    pub async fn put_blob(&self, bytes: &[u8]) -> Result<String, StoreError> {
+        let hex = sha256_hex(bytes);
+        let path = Path::from(format!("blobs/sha256/{hex}"));
+        let opts = PutOptions {
+            mode: PutMode::Create,
+            ..Default::default()
+        };
+        match self
+            .inner
+            .put_opts(&path, PutPayload::from(Bytes::copy_from_slice(bytes)), opts)
+            .await
+        {
+            Ok(_) | Err(object_store::Error::AlreadyExists { .. }) => Ok(hex),
+            Err(e) => Err(Self::obj_err(&path)(e)),
+        }
+    }
+
+    /// Reads a blob and verifies its hash.
+    pub async fn get_blob(&self, hex: &str) -> Result<Vec<u8>, StoreError> {
+        let path = Path::from(format!("blobs/sha256/{hex}"));
+        let bytes = self
+            .inner
+            .get(&path)
+            .await
+            .map_err(Self::obj_err(&path))?
+            .bytes()
+            .await
+            .map_err(Self::obj_err(&path))?;
+        let found = sha256_hex(&bytes);
+        if found != hex {
+            return Err(StoreError::Corrupt {
+                path: path.to_string(),
+                found,
+            });
+        }
+        Ok(bytes.to_vec())
+    }
+
+    fn manifest_path(job: &str, version: u64) -> Path {
+        Path::from(format!("jobs/{job}/manifest/{version:020}.json"))
+    }
+
+    /// Commits `m` as version `m.version` (must not exist yet).
+    pub async fn commit(&self, m: &Manifest) -> Result<(), StoreError> {
+        check_job(&m.job)?;
+        let path = Self::manifest_path(&m.job, m.version);
+        let body = serde_json::to_vec_pretty(m).map_err(|e| StoreError::BadManifest {
+            path: path.to_string(),
+            msg: e.to_string(),
+        })?;
+        let opts = PutOptions {
+            mode: PutMode::Create,
+            ..Default::default()
+        };
+        match self.inner.put_opts(&path, PutPayload::from(body), opts).await {
+            Ok(_) => Ok(()),
+            Err(object_store::Error::AlreadyExists { .. }) => Err(StoreError::Conflict {
+                job: m.job.clone(),
+                version: m.version,
+            }),
+            Err(e) => Err(Self::obj_err(&path)(e)),
+        }
+    }
+
+    /// Manifest versions of a job, ascending.
+    pub async fn versions(&self, job: &str) -> Result<Vec<u64>, StoreError> {
+        check_job(job)?;
+        let prefix = Path::from(format!("jobs/{job}/manifest"));
+        let listed = self
+            .inner
+            .list_with_delimiter(Some(&prefix))
+            .await
+            .map_err(Self::obj_err(&prefix))?;
+        let mut out: Vec<u64> = listed
+            .objects
+            .iter()
+            .filter_map(|o| o.location.filename()?.strip_suffix(".json")?.parse().ok())
+            .collect();
+        out.sort_unstable();
+        Ok(out)
+    }
+
+    /// A given manifest version, validated.
+    pub async fn manifest(&self, job: &str, version: u64) -> Result<Manifest, StoreError> {
+        check_job(job)?;
+        let path = Self::manifest_path(job, version);
+        let bytes = match self.inner.get(&path).await {
+            Ok(r) => r.bytes().await.map_err(Self::obj_err(&path))?,
+            Err(object_store::Error::NotFound { .. }) => {
+                return Err(StoreError::NoVersion {
+                    job: job.to_string(),
+                    version,
+                })
+            }
+            Err(e) => return Err(Self::obj_err(&path)(e)),
+        };
+        let bad = |msg: String| StoreError::BadManifest {
+            path: path.to_string(),
+            msg,
+        };
+        let m: Manifest = serde_json::from_slice(&bytes).map_err(|e| bad(e.to_string()))?;
+        if m.schema != MANIFEST_SCHEMA {
+            return Err(bad(format!(
+                "schema {} (this build reads {MANIFEST_SCHEMA})",
+                m.schema
+            )));
+        }
+        if m.job != job || m.version != version {
+            return Err(bad(format!("names job `{}` version {}", m.job, m.version)));
+        }
+        let hex_ok = |h: &str| h.len() == 64 && h.chars().all(|c| c.is_ascii_hexdigit());
+        let blobs = [&m.config_blob, &m.roll_library_blob]
+            .into_iter()
+            .chain(m.steps.values())
+            .chain(m.policy_blob.iter());
+        for b in blobs {
+            if !hex_ok(b) {
+                return Err(bad(format!("blob name `{b}` is not a sha256 hex digest")));
+            }
+        }
+        Ok(m)
+    }
+
+    /// The newest manifest of a job, if any.
+    pub async fn latest(&self, job: &str) -> Result<Option<Manifest>, StoreError> {
+        match self.versions(job).await?.last() {
+            Some(&v) => Ok(Some(self.manifest(job, v).await?)),
+            None => Ok(None),
+        }
+    }
+
+    /// Job names with at least one manifest.
+    pub async fn jobs(&self) -> Result<Vec<String>, StoreError> {
+        let prefix = Path::from("jobs");
+        let listed = self
+            .inner
+            .list_with_delimiter(Some(&prefix))
+            .await
+            .map_err(Self::obj_err(&prefix))?;
+        let mut out: Vec<String> = listed
+            .common_prefixes
+            .iter()
+            .filter_map(|p| p.filename().map(String::from))
+            .collect();
+        out.sort();
+        Ok(out)
+    }
+
+    /// Writes raw bytes at a path (tests use this to corrupt objects).
+    #[doc(hidden)]
+    pub async fn overwrite_raw(&self, path: &str, bytes: Vec<u8>) -> Result<(), StoreError> {
+        let p = Path::from(path);
+        self.inner
+            .put(&p, PutPayload::from(bytes))
+            .await
+            .map_err(Self::obj_err(&p))?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rt() -> tokio::runtime::Runtime {
+        tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap()
+    }
+
+    fn manifest(version: u64) -> Manifest {
+        Manifest {
+            schema: MANIFEST_SCHEMA,
+            job: "j1".into(),
+            version,
+            config_blob: sha256_hex(b"c"),
+            roll_library_blob: sha256_hex(b"r"),
+            roll_library_hash: "x".into(),
+            steps: BTreeMap::new(),
+            policy_blob: None,
+            policy_digest: None,
+        }
+    }
+
+    #[test]
+    fn blobs_roundtrip_and_corruption_is_detected() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = PolicyStore::open(dir.path().to_str().unwrap()).unwrap();
+        rt().block_on(async {
+            let h = s.put_blob(b"hello").await.unwrap();
+            assert_eq!(s.put_blob(b"hello").await.unwrap(), h);
+            assert_eq!(s.get_blob(&h).await.unwrap(), b"hello");
+            s.overwrite_raw(&format!("blobs/sha256/{h}"), b"hellO".to_vec())
+                .await
+                .unwrap();
+            let e = s.get_blob(&h).await.unwrap_err().to_string();
+            assert!(e.contains(&h) && e.contains("corrupt"), "{e}");
+        });
+    }
+
+    #[test]
+    fn manifests_commit_once_and_list() {
+        let s = PolicyStore::open("memory://").unwrap();
+        rt().block_on(async {
+            assert!(s.latest("j1").await.unwrap().is_none());
+            s.commit(&manifest(1)).await.unwrap();
+            s.commit(&manifest(2)).await.unwrap();
+            assert!(matches!(
+                s.commit(&manifest(2)).await,
+                Err(StoreError::Conflict { .. })
+            ));
+            assert_eq!(s.versions("j1").await.unwrap(), vec![1, 2]);
+            assert_eq!(s.latest("j1").await.unwrap().unwrap().version, 2);
+            assert_eq!(s.jobs().await.unwrap(), vec!["j1".to_string()]);
+            s.overwrite_raw(
+                "jobs/j1/manifest/00000000000000000003.json",
+                b"{not json".to_vec(),
+            )
+            .await
+            .unwrap();
+            let e = s.latest("j1").await.unwrap_err().to_string();
+            assert!(e.contains("00000000000000000003.json"), "{e}");
+            assert!(matches!(s.versions("../x").await, Err(StoreError::BadJobName(_))));
+        });
+    }
+}

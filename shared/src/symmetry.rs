@@ -1,0 +1,179 @@
+//! Symmetry reductions (SPEC 6) and canonicalisation at evaluation time.
+//!
+//! Two maps act on states: reflection `R` about the target's x-axis (exact)
+//! and relabelling `S` of the UAVs (approximate: `h1 != h2`). They commute
+//! and are involutions, so the group is `{I, R, S, RS}` and each element is
+//! its own inverse. A mode keeps a set of roll pairs and quadrant pairs that
+//! meets every orbit; a state is mapped to a representative in that set, the
+//! action is decided there and mapped back with the same element.
+
+use crate::config::Symmetry;
+use crate::mesh::{kept_quadrant_pairs, quadrant};
+use crate::roll::RollSet;
+use crate::state::{JointAction, RollPair, State};
+
+/// An element of `{I, R, S, RS}`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SymmetryMap {
+    Identity,
+    Reflect,
+    Relabel,
+    ReflectRelabel,
+}
+
+impl SymmetryMap {
+    /// Preference order: exact maps before the approximate relabelling.
+    const ORDER: [SymmetryMap; 4] = [
+        SymmetryMap::Identity,
+        SymmetryMap::Reflect,
+        SymmetryMap::ReflectRelabel,
+        SymmetryMap::Relabel,
+    ];
+
+    pub fn apply(self, s: &State, rolls: &RollSet) -> State {
+        match self {
+            SymmetryMap::Identity => *s,
+            SymmetryMap::Reflect => s.reflect(rolls),
+            SymmetryMap::Relabel => s.relabel(),
+            SymmetryMap::ReflectRelabel => s.reflect(rolls).relabel(),
+        }
+    }
+
+    /// The action map; also its own inverse.
+    pub fn apply_action(self, a: JointAction, rolls: &RollSet) -> JointAction {
+        match self {
+            SymmetryMap::Identity => a,
+            SymmetryMap::Reflect => a.reflect(rolls),
+            SymmetryMap::Relabel => a.relabel(),
+            SymmetryMap::ReflectRelabel => a.reflect(rolls).relabel(),
+        }
+    }
+}
+
+/// The reduction a job uses: which roll pairs and quadrant pairs are kept.
+#[derive(Debug, Clone)]
+pub struct Symmetries {
+    pub mode: Symmetry,
+    rolls: RollSet,
+    /// `kept[4 * (q1 - 1) + (q2 - 1)]`.
+    kept_quadrants: [bool; 16],
+    roll_pairs: Vec<RollPair>,
+    /// Index into `roll_pairs` by `r1 * n + r2`, or `u16::MAX`.
+    roll_pair_slot: Vec<u16>,
+}
+
+impl Symmetries {
+    pub fn new(mode: Symmetry, rolls: &RollSet) -> Self {
+        let mut kept_quadrants = [false; 16];
+        for (q1, q2) in kept_quadrant_pairs(mode) {
+            kept_quadrants[4 * (q1 as usize - 1) + (q2 as usize - 1)] = true;
+        }
+        let n = rolls.len() as u8;
+        let roll_pairs: Vec<RollPair> = (0..n)
+            .flat_map(|r1| (0..n).map(move |r2| RollPair([r1, r2])))
+            .filter(|rp| mode != Symmetry::Paper || rp.0[0] >= rp.0[1])
+            .collect();
+        let mut roll_pair_slot = vec![u16::MAX; (n as usize) * (n as usize)];
+        for (i, rp) in roll_pairs.iter().enumerate() {
+            roll_pair_slot[rp.0[0] as usize * n as usize + rp.0[1] as usize] = i as u16;
+        }
+        Symmetries {
+            mode,
+            rolls: rolls.clone(),
+            kept_quadrants,
+            roll_pairs,
+            roll_pair_slot,
+        }
+    }
+
+    /// The roll pairs trained (paper: `r1 >= r2`; otherwise all).
+    pub fn roll_pairs(&self) -> &[RollPair] {
+        &self.roll_pairs
+    }
+
+    /// Dense index of a kept roll pair.
+    #[inline(always)]
+    pub fn roll_pair_index(&self, rp: RollPair) -> Option<usize> {
+        let i = self.roll_pair_slot[rp.0[0] as usize * self.rolls.len() + rp.0[1] as usize];
+        (i != u16::MAX).then_some(i as usize)
+    }
+
+    #[inline(always)]
+    fn is_canonical(&self, s: &State) -> bool {
+        let q1 = quadrant(s.uav[0].x, s.uav[0].y);
+        let q2 = quadrant(s.uav[1].x, s.uav[1].y);
+        self.kept_quadrants[4 * (q1 as usize - 1) + (q2 as usize - 1)]
+            && self.roll_pair_index(s.roll_pair()).is_some()
+    }
+
+    /// The canonical representative of `s` and the map that produced it.
+    /// `None` mode keeps everything: the identity.
+    #[inline]
+    pub fn canonicalize(&self, s: &State) -> (State, SymmetryMap) {
+        let allowed: &[SymmetryMap] = match self.mode {
+            Symmetry::None => return (*s, SymmetryMap::Identity),
+            Symmetry::Exact => &SymmetryMap::ORDER[..2],
+            Symmetry::Paper => &SymmetryMap::ORDER,
+        };
+        for &g in allowed {
+            let t = g.apply(s, &self.rolls);
+            if self.is_canonical(&t) {
+                return (t, g);
+            }
+        }
+        // Unreachable by construction (every orbit meets the kept set; see
+        // tests), but a total function is safer than a panic in a controller.
+        (*s, SymmetryMap::Identity)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::state::UavRel;
+    use proptest::prelude::*;
+
+    fn rolls() -> RollSet {
+        RollSet::new(&[-30.0, -15.0, 0.0, 15.0, 30.0])
+    }
+
+    fn arb_state() -> impl Strategy<Value = State> {
+        let u = (
+            -300.0f64..300.0,
+            -300.0f64..300.0,
+            -std::f64::consts::PI..std::f64::consts::PI,
+            0u8..5,
+        )
+            .prop_map(|(x, y, psi, roll)| UavRel { x, y, psi, roll });
+        (u.clone(), u, 4.5f64..12.5).prop_map(|(a, b, v)| State { uav: [a, b], v })
+    }
+
+    #[test]
+    fn paper_mode_keeps_fifteen_roll_pairs() {
+        let s = Symmetries::new(Symmetry::Paper, &rolls());
+        assert_eq!(s.roll_pairs().len(), 15);
+        assert_eq!(Symmetries::new(Symmetry::Exact, &rolls()).roll_pairs().len(), 25);
+        assert_eq!(Symmetries::new(Symmetry::None, &rolls()).roll_pairs().len(), 25);
+    }
+
+    proptest! {
+        #[test]
+        fn canonical_form_is_canonical_and_maps_back(s in arb_state()) {
+            let rs = rolls();
+            for mode in [Symmetry::Paper, Symmetry::Exact, Symmetry::None] {
+                let sym = Symmetries::new(mode, &rs);
+                let (c, g) = sym.canonicalize(&s);
+                prop_assert!(sym.is_canonical(&c) || mode == Symmetry::None);
+                // Each map is an involution: applying it again restores s.
+                prop_assert_eq!(g.apply(&c, &rs), s);
+                // Canonicalising a canonical state changes nothing.
+                prop_assert_eq!(sym.canonicalize(&c), (c, SymmetryMap::Identity));
+                if mode == Symmetry::Exact {
+                    prop_assert!(matches!(g, SymmetryMap::Identity | SymmetryMap::Reflect));
+                }
+                let a = JointAction([s.uav[0].roll, s.uav[1].roll]);
+                prop_assert_eq!(g.apply_action(g.apply_action(a, &rs), &rs), a);
+            }
+        }
+    }
+}

@@ -1,0 +1,333 @@
+//! The backward pass of regression Monte Carlo (SPEC 6, Algorithm 3).
+//!
+//! The unit of work is a task `(k, roll pair, action, cell)`: simulate one
+//! pathwise cost from every mesh point of the cell (with the roll pair
+//! appended) under the action at step k and the fitted `mu_{k+1..K-1}`
+//! after, then fit the cell's square-root lasso. [`run_task`] is a pure
+//! function of the job inputs, the task key and the later `Q`s: the same
+//! bits on any machine, thread count or retry. The coordinator of the
+//! distributed job farms exactly this function out.
+
+use crate::config::Config;
+use crate::gec::CostKind;
+use crate::kernel::{StateBatch, TransitionKernel};
+use crate::lasso::{fit_cell, CellFit, FitError};
+use crate::mesh::{combo_index, Mesh};
+use crate::partition::Partition;
+use crate::policy::{
+    config_hash, slot_action, PolicyData, Provenance, QEvaluator, StepFitSummary, StepQ, ACTION_SLOTS,
+};
+use crate::rng::{Purpose, Stream, StreamKey};
+use crate::roll::{RollLibrary, RollLibraryError};
+use crate::state::{JointAction, RollPair, State, UavRel};
+use rayon::prelude::*;
+
+/// Identity of one task; also the key of its random streams.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct TaskKey {
+    pub k: usize,
+    /// Index into the kept roll pairs (`Symmetries::roll_pairs`).
+    pub roll_pair: usize,
+    /// Action slot (see [`crate::policy::action_slot`]).
+    pub slot: usize,
+    pub cell: u32,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainingError {
+    #[error(transparent)]
+    RollLibrary(#[from] RollLibraryError),
+    #[error("mesh: {0}")]
+    Mesh(String),
+    #[error("task {key:?}: {source}")]
+    Fit {
+        key: TaskKey,
+        #[source]
+        source: FitError,
+    },
+    #[error("task {0:?} is not part of this job")]
+    BadTask(TaskKey),
+    #[error("later policy steps are missing or misnumbered for step {0}")]
+    MissingSteps(usize),
+}
+
+/// Everything a task needs, derived deterministically from (config, roll
+/// library): built once per job (or per worker) and shared read-only.
+pub struct TrainingContext {
+    pub config: Config,
+    pub roll_library_hash: String,
+    pub kernel: TransitionKernel,
+    pub mesh: Mesh,
+    /// Built from the mesh, which it reorders so each cell is contiguous.
+    pub layout: Partition,
+    pub eval: QEvaluator,
+}
+
+impl TrainingContext {
+    pub fn new(config: &Config, lib: &RollLibrary) -> Result<Self, TrainingError> {
+        let kernel = TransitionKernel::new(config, lib);
+        let mut mesh = Mesh::generate(config).map_err(|e| TrainingError::Mesh(e.to_string()))?;
+        let layout = Partition::new(config, &mut mesh).map_err(|e| TrainingError::Mesh(e.to_string()))?;
+        let eval = QEvaluator::with_partition(config, layout.clone());
+        Ok(TrainingContext {
+            config: config.clone(),
+            roll_library_hash: lib.content_hash(),
+            kernel,
+            mesh,
+            layout,
+            eval,
+        })
+    }
+
+    pub fn partition(&self) -> &Partition {
+        &self.layout
+    }
+
+    pub fn n_cells(&self) -> usize {
+        self.partition().n_cells()
+    }
+
+    pub fn roll_pairs(&self) -> &[RollPair] {
+        self.eval.sym.roll_pairs()
+    }
+
+    /// Every task of step `k`, in the canonical order (roll pair, slot, cell).
+    pub fn tasks(&self, k: usize) -> Vec<TaskKey> {
+        let mut out = Vec::new();
+        for (rpi, &rp) in self.roll_pairs().iter().enumerate() {
+            for slot in 0..ACTION_SLOTS {
+                if slot_action(&self.eval.rolls, rp, slot).is_none() {
+                    continue;
+                }
+                for cell in 0..self.n_cells() as u32 {
+                    out.push(TaskKey {
+                        k,
+                        roll_pair: rpi,
+                        slot,
+                        cell,
+                    });
+                }
+            }
+        }
+        out
+    }
+
+    /// The task's stream family, keyed by what the task *is* (step, roll
+    /// values, action values, the cell's quadrant combination and place in
+    /// it), not by dense indices: a reduction (symmetry mode) that keeps a
+    /// task keeps its draws, so `exact` trains bit-identically to the part
+    /// of `none` it keeps, and differences between modes come only from
+    /// the states a reduction maps.
+    fn task_stream(&self, key: TaskKey) -> StreamKey {
+        let rp = self.roll_pairs()[key.roll_pair];
+        let a = slot_action(&self.eval.rolls, rp, key.slot).map_or([u8::MAX; 2], |a| a.0);
+        let part = self.partition();
+        let per = part.cells_per_combo() as u64;
+        let (c1, c2) = part.cell_pair(key.cell);
+        let global_cell = combo_index(part.cells(), c1, c2) as u64 * per + key.cell as u64 % per;
+        StreamKey::new(
+            self.config.seed,
+            Purpose::Training,
+            &[
+                key.k as u64,
+                rp.0[0] as u64,
+                rp.0[1] as u64,
+                a[0] as u64,
+                a[1] as u64,
+                global_cell,
+            ],
+        )
+    }
+
+    /// Number of (roll pair, action) combinations.
+    pub fn n_combinations(&self) -> usize {
+        self.roll_pairs()
+            .iter()
+            .map(|&rp| {
+                (0..ACTION_SLOTS)
+                    .filter(|&s| slot_action(&self.eval.rolls, rp, s).is_some())
+                    .count()
+            })
+            .sum()
+    }
+
+    /// Transitions simulated by all tasks of step `k`.
+    pub fn transitions(&self, k: usize) -> u64 {
+        let per_point = (self.config.timing.horizon - k) as u64;
+        per_point * self.mesh.len() as u64 * self.n_combinations() as u64
+    }
+
+    /// The pathwise costs `q_i` of a task, one per mesh point of its cell:
+    /// `g_b(z_k)` plus `g_b` of every state reached through step K.
+    /// `later[t - k - 1]` is `Q_t` for `t = k+1..K-1`.
+    pub fn simulate(&self, key: TaskKey, later: &[StepQ]) -> Result<Vec<f64>, TrainingError> {
+        let horizon = self.config.timing.horizon;
+        if key.k >= horizon || key.roll_pair >= self.roll_pairs().len() || key.cell as usize >= self.n_cells()
+        {
+            return Err(TrainingError::BadTask(key));
+        }
+        if later.len() != horizon - key.k - 1 || later.iter().enumerate().any(|(i, q)| q.k != key.k + 1 + i) {
+            return Err(TrainingError::MissingSteps(key.k));
+        }
+        let rp = self.roll_pairs()[key.roll_pair];
+        let action = slot_action(&self.eval.rolls, rp, key.slot).ok_or(TrainingError::BadTask(key))?;
+        let range = self.layout.cell_range(key.cell);
+        let points = &self.mesh.points()[range];
+        let n = points.len();
+        let mut batch = StateBatch::with_capacity(n);
+        for p in points {
+            batch.push(&state_at(p, rp));
+        }
+        let skey = self.task_stream(key);
+        let mut streams: Vec<Stream> = (0..n as u64).map(|i| skey.stream(i)).collect();
+        let mut q: Vec<f64> = (0..n)
+            .map(|i| self.kernel.cost(CostKind::Barrier, &batch.get(i)))
+            .collect();
+        let mut costs = vec![0.0; n];
+        let mut actions = vec![action; n];
+        self.step_all(&mut batch, &actions, &mut streams, &mut costs, &mut q);
+        for qt in later {
+            self.eval.decide_all(qt, &batch, &mut actions);
+            self.step_all(&mut batch, &actions, &mut streams, &mut costs, &mut q);
+        }
+        Ok(q)
+    }
+
+    fn step_all(
+        &self,
+        batch: &mut StateBatch,
+        actions: &[JointAction],
+        streams: &mut [Stream],
+        costs: &mut [f64],
+        q: &mut [f64],
+    ) {
+        // Actions come from U(r) by construction (the task's action or a
+        // policy decision), so the kernel cannot refuse them.
+        if self
+            .kernel
+            .step(
+                &mut batch.as_mut_slice(),
+                actions,
+                streams,
+                CostKind::Barrier,
+                costs,
+            )
+            .is_ok()
+        {
+            for (qi, c) in q.iter_mut().zip(costs.iter()) {
+                *qi += c;
+            }
+        }
+    }
+
+    /// One task end to end: simulate, then fit.
+    pub fn run_task(&self, key: TaskKey, later: &[StepQ]) -> Result<CellFit, TrainingError> {
+        let y = self.simulate(key, later)?;
+        let range = self.layout.cell_range(key.cell);
+        let chi = &self.mesh.points()[range];
+        fit_cell(chi, &y, self.config.regression.lambda).map_err(|source| TrainingError::Fit { key, source })
+    }
+
+    /// Assembles the fits of step `k` (one per task of `tasks(k)`, any order).
+    pub fn assemble(&self, k: usize, fits: &[(TaskKey, CellFit)]) -> (StepQ, StepFitSummary) {
+        let mut q = StepQ::zeros(k, self.roll_pairs().len(), self.n_cells());
+        let (mut r2, mut min_r2, mut nnz, mut sd) = (0.0, f64::INFINITY, 0.0, 0.0);
+        for (key, f) in fits {
+            q.set(key.roll_pair, key.cell as usize, key.slot, &f.coef);
+            r2 += f.diag.r2;
+            min_r2 = f64::min(min_r2, f.diag.r2);
+            nnz += f.diag.nnz as f64;
+            sd += f.diag.resid_sd;
+        }
+        let n = fits.len().max(1) as f64;
+        let summary = StepFitSummary {
+            k,
+            fits: fits.len(),
+            mean_r2: r2 / n,
+            min_r2,
+            mean_nnz: nnz / n,
+            mean_resid_sd: sd / n,
+        };
+        (q, summary)
+    }
+
+    /// Runs every task of step `k` on the current rayon pool.
+    pub fn run_step(
+        &self,
+        k: usize,
+        later: &[StepQ],
+        progress: &(dyn Fn(u64) + Sync),
+    ) -> Result<(StepQ, StepFitSummary), TrainingError> {
+        let tasks = self.tasks(k);
+        let per_task = (self.config.timing.horizon - k) as u64 * self.config.partition.points_per_cell as u64;
+        let fits: Vec<(TaskKey, CellFit)> = tasks
+            .par_iter()
+            .map(|&key| {
+                let f = self.run_task(key, later)?;
+                progress(per_task);
+                Ok((key, f))
+            })
+            .collect::<Result<_, TrainingError>>()?;
+        Ok(self.assemble(k, &fits))
+    }
+
+    /// The whole backward pass, `k = K-1` down to 0. `on_step` sees each
+    /// finished step (for checkpoints and progress).
+    pub fn backward_pass(
+        &self,
+        progress: &(dyn Fn(u64) + Sync),
+        on_step: &mut dyn FnMut(&StepQ, &StepFitSummary),
+    ) -> Result<PolicyData, TrainingError> {
+        let horizon = self.config.timing.horizon;
+        let mut steps: Vec<StepQ> = Vec::with_capacity(horizon);
+        let mut summaries = Vec::with_capacity(horizon);
+        for k in (0..horizon).rev() {
+            // `steps` holds Q_{k+1..K-1} in descending k; tasks want ascending.
+            let later: Vec<StepQ> = steps.iter().rev().cloned().collect();
+            let (q, s) = self.run_step(k, &later, progress)?;
+            on_step(&q, &s);
+            steps.push(q);
+            summaries.push(s);
+        }
+        steps.reverse();
+        summaries.reverse();
+        Ok(self.policy(steps, summaries))
+    }
+
+    pub fn policy(&self, steps: Vec<StepQ>, fit_summary: Vec<StepFitSummary>) -> PolicyData {
+        PolicyData {
+            provenance: Provenance {
+                config_hash: config_hash(&self.config),
+                roll_library_hash: self.roll_library_hash.clone(),
+                seed: self.config.seed,
+                crate_version: env!("CARGO_PKG_VERSION").to_string(),
+            },
+            config: self.config.clone(),
+            partition: self.partition().spec(),
+            steps,
+            fit_summary,
+        }
+    }
+}
+
+/// The state of a mesh point `chi` with roll pair `rp`.
+#[inline]
+pub fn state_at(chi: &[f64; 7], rp: RollPair) -> State {
+    State {
+        uav: [
+            UavRel {
+                x: chi[0],
+                y: chi[1],
+                psi: chi[2],
+                roll: rp.0[0],
+            },
+            UavRel {
+                x: chi[3],
+                y: chi[4],
+                psi: chi[5],
+                roll: rp.0[1],
+            },
+        ],
+        v: chi[6],
+    }
+}

@@ -1,0 +1,73 @@
+//! Policy sanity on the `quick` preset: the trained receding-horizon policy
+//! must beat a random and a greedy (one-step lookahead) policy on common
+//! random numbers. This trains the preset (a few minutes on two cores).
+
+use tandem::closed_loop::{
+    initial_condition, simulate_runs, GreedyStrategy, RandomStrategy, RunResult, Strategy,
+};
+use tandem::policy::Controller;
+use tandem::training::TrainingContext;
+use tandem::{Config, RollLibrary, RollSet};
+
+/// Mean and standard error of per-run differences `a - b` (paired on the
+/// run index: same initial condition, same target path).
+fn paired(a: &[RunResult], b: &[RunResult]) -> (f64, f64) {
+    let d: Vec<f64> = a.iter().zip(b).map(|(x, y)| x.mean_cost - y.mean_cost).collect();
+    let n = d.len() as f64;
+    let m = d.iter().sum::<f64>() / n;
+    let v = d.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0);
+    (m, (v / n).sqrt())
+}
+
+fn mean(r: &[RunResult]) -> f64 {
+    r.iter().map(|x| x.mean_cost).sum::<f64>() / r.len() as f64
+}
+
+#[test]
+fn quick_policy_beats_random_and_greedy() {
+    let cfg = Config::preset("quick").unwrap();
+    let lib = RollLibrary::synthesize(&cfg).unwrap();
+    let ctx = TrainingContext::new(&cfg, &lib).unwrap();
+    let policy = ctx.backward_pass(&|_| {}, &mut |_, _| {}).unwrap();
+    let controller = Controller::from_policy(&policy).unwrap();
+
+    // 400 runs of 6 minutes, the first minute dropped (steady state, SPEC 8
+    // shortened for a test). Seed fixed; every strategy sees the same
+    // initial conditions and target paths.
+    let (runs, steps, warmup, seed) = (400, 180, 30, 7);
+    let rolls = RollSet::from_config(&cfg);
+    let init = |_: u64, rng: &mut tandem::Stream| initial_condition(&cfg, &rolls, rng);
+    let greedy = GreedyStrategy {
+        kernel: &ctx.kernel,
+        samples: 16,
+        seed,
+    };
+    let random = RandomStrategy {
+        rolls: rolls.clone(),
+        seed,
+    };
+    let strategies: [&dyn Strategy; 3] = [&controller, &greedy, &random];
+    let res: Vec<Vec<RunResult>> = strategies
+        .iter()
+        .map(|s| simulate_runs(&ctx.kernel, *s, seed, runs, steps, warmup, &init))
+        .collect();
+    let (dg, seg) = paired(&res[0], &res[1]);
+    let (dr, ser) = paired(&res[0], &res[2]);
+    eprintln!(
+        "quick preset, {runs} runs: coordinated {:.1} m^2, greedy {:.1}, random {:.1}; \
+         coordinated - greedy = {dg:.1} +- {seg:.1} (se), coordinated - random = {dr:.1} +- {ser:.1}",
+        mean(&res[0]),
+        mean(&res[1]),
+        mean(&res[2])
+    );
+    // "Clearly beats": the paired difference is negative by more than four
+    // standard errors of the paired mean (a one-sided z test at ~3e-5).
+    assert!(
+        dg + 4.0 * seg < 0.0,
+        "not clearly better than greedy: {dg} +- {seg}"
+    );
+    assert!(
+        dr + 4.0 * ser < 0.0,
+        "not clearly better than random: {dr} +- {ser}"
+    );
+}
