@@ -89,9 +89,15 @@ fn train_query_export_resume() {
     assert_eq!(a, b, "digest must not depend on the thread count or the job name");
     assert_eq!(a.len(), 64);
 
-    // An existing job is not silently overwritten.
-    let e = err(&tandem(&[
+    // Re-running a complete job with the same inputs only reports it; with
+    // other inputs it is refused, never overwritten.
+    let again = ok(&tandem(&[
         "train", "--config", &cfg, "--job", "t1", "--store", store, "--quiet",
+    ]));
+    assert!(again.contains(&a), "{again}");
+    let other = tiny_config(dir.path(), 2);
+    let e = err(&tandem(&[
+        "train", "--config", &other, "--job", "t1", "--store", store, "--quiet",
     ]));
     assert!(e.contains("already exists") && e.contains("--resume"), "{e}");
 
@@ -159,7 +165,6 @@ fn train_query_export_resume() {
     assert!(r.contains(&a), "{r}");
 
     // A resume with other inputs is refused, naming what differs.
-    let other = tiny_config(dir.path(), 2);
     let e = err(&tandem(&[
         "train", "--config", &other, "--job", "t1", "--store", store, "--resume", "--quiet",
     ]));

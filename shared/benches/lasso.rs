@@ -2,16 +2,18 @@
 //! preset's cell size, m = 10,000 points x 36 basis functions.
 //!
 //! Run: `cargo bench -p tandem-shared --bench lasso`. Groups:
-//! - `fit`: whole fit (`fit_cell_with`, reused workspace), lambda = 3 and 0;
+//! - `fit`: whole fit (`fit_cell_with`, reused workspace), lambda = 3 and 0,
+//!   and `fit_cell` (fresh workspace each call);
 //! - `prepare`: the O(n) part alone (basis, centring, Gram, LS refinement);
 //! - `solve`: the Gram-form part alone (`PreparedCell::fit`), for a
-//!   whole-mesh design and for a narrow cell (strongly correlated columns).
+//!   whole-mesh design and for a narrow cell (strongly correlated columns);
+//! - `eval_quadratic`: 1000 evaluations of a fitted quadratic.
 
-use criterion::{criterion_group, criterion_main, Criterion};
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use std::f64::consts::PI;
 use std::hint::black_box;
 use tandem::basis::{eval_quadratic, N_BASIS, N_CHI};
-use tandem::lasso::{fit_cell_with, prepare_cell, LassoWorkspace};
+use tandem::lasso::{fit_cell, fit_cell_with, prepare_cell, LassoWorkspace};
 use tandem::{Purpose, Stream};
 
 const N: usize = 10_000;
@@ -81,6 +83,10 @@ fn bench(c: &mut Criterion) {
             b.iter(|| fit_cell_with(&mut ws, black_box(&chi), black_box(&y), lambda).unwrap())
         });
     }
+    // `fit_cell` allocates (and zero-fills) a fresh ~3.5 MB workspace per call.
+    g.bench_function("fresh_workspace/lambda=3", |b| {
+        b.iter(|| fit_cell(black_box(&chi), black_box(&y), 3.0).unwrap())
+    });
     g.finish();
 
     let mut g = c.benchmark_group("prepare");
@@ -103,6 +109,20 @@ fn bench(c: &mut Criterion) {
             });
         }
     }
+    g.finish();
+
+    // The policy hot loop's quadratic evaluation, per call.
+    let fit = fit_cell_with(&mut ws, &chi, &y, 3.0).unwrap();
+    let mut g = c.benchmark_group("eval_quadratic");
+    g.throughput(Throughput::Elements(1000));
+    g.bench_function("1000 points", |b| {
+        b.iter(|| {
+            chi[..1000]
+                .iter()
+                .map(|p| eval_quadratic(black_box(&fit.coef), p))
+                .sum::<f64>()
+        })
+    });
     g.finish();
 }
 

@@ -60,8 +60,8 @@ pub fn eval_quadratic(coef: &[f64; N_BASIS], chi: &[f64; N_CHI]) -> f64 {
     let mut k = 1 + N_CHI;
     for a in 0..N_CHI {
         let mut inner = coef[1 + a];
-        for b in a..N_CHI {
-            inner += coef[k] * chi[b];
+        for &cb in &chi[a..] {
+            inner += coef[k] * cb;
             k += 1;
         }
         acc += chi[a] * inner;

@@ -383,6 +383,46 @@ impl Config {
         Ok(())
     }
 
+    /// The fields whose values differ, as `field: old -> new` with dotted
+    /// TOML paths (what a refused resume reports).
+    pub fn diff(&self, other: &Config) -> Vec<String> {
+        fn flatten(prefix: &str, v: &toml::Value, out: &mut std::collections::BTreeMap<String, String>) {
+            match v {
+                toml::Value::Table(t) => {
+                    for (k, v) in t {
+                        let key = if prefix.is_empty() {
+                            k.clone()
+                        } else {
+                            format!("{prefix}.{k}")
+                        };
+                        flatten(&key, v, out);
+                    }
+                }
+                other => {
+                    out.insert(prefix.to_string(), other.to_string());
+                }
+            }
+        }
+        let table = |c: &Config| {
+            let mut m = std::collections::BTreeMap::new();
+            if let Ok(v) = toml::Value::try_from(c) {
+                flatten("", &v, &mut m);
+            }
+            m
+        };
+        let (a, b) = (table(self), table(other));
+        let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+        keys.into_iter()
+            .filter(|k| a.get(*k) != b.get(*k))
+            .map(|k| {
+                let show = |m: &std::collections::BTreeMap<String, String>| {
+                    m.get(k).cloned().unwrap_or_else(|| "(unset)".into())
+                };
+                format!("{k}: {} -> {}", show(&a), show(&b))
+            })
+            .collect()
+    }
+
     /// `sigma_theta^2` in rad^2.
     pub fn attitude_var_rad2(&self) -> f64 {
         self.sensor.attitude_var_deg2 * (std::f64::consts::PI / 180.0).powi(2)
@@ -586,6 +626,19 @@ mod tests {
         let mut c = paper();
         c.mesh.rho_std = f64::NAN;
         expect_field(&c, "mesh.rho_std");
+    }
+
+    #[test]
+    fn diff_names_dotted_fields() {
+        let a = paper();
+        let mut b = paper();
+        b.seed = 1;
+        b.uav.altitudes[1] = 50.0;
+        let d = a.diff(&b);
+        assert_eq!(d.len(), 2, "{d:?}");
+        assert!(d[0].starts_with("seed: 20240601 -> 1"), "{d:?}");
+        assert!(d[1].starts_with("uav.altitudes:"), "{d:?}");
+        assert!(a.diff(&a).is_empty());
     }
 
     #[test]

@@ -11,7 +11,7 @@
 use crate::config::Config;
 use crate::gec::CostKind;
 use crate::kernel::{StateBatch, TransitionKernel};
-use crate::lasso::{fit_cell, CellFit, FitError};
+use crate::lasso::{fit_cell_with, CellFit, FitError, LassoWorkspace};
 use crate::mesh::{combo_index, Mesh};
 use crate::partition::Partition;
 use crate::policy::{
@@ -222,10 +222,22 @@ impl TrainingContext {
 
     /// One task end to end: simulate, then fit.
     pub fn run_task(&self, key: TaskKey, later: &[StepQ]) -> Result<CellFit, TrainingError> {
+        self.run_task_with(&mut LassoWorkspace::default(), key, later)
+    }
+
+    /// [`Self::run_task`] reusing a fit workspace (one per thread): the
+    /// workspace is scratch only, so results do not depend on its history.
+    pub fn run_task_with(
+        &self,
+        ws: &mut LassoWorkspace,
+        key: TaskKey,
+        later: &[StepQ],
+    ) -> Result<CellFit, TrainingError> {
         let y = self.simulate(key, later)?;
         let range = self.layout.cell_range(key.cell);
         let chi = &self.mesh.points()[range];
-        fit_cell(chi, &y, self.config.regression.lambda).map_err(|source| TrainingError::Fit { key, source })
+        fit_cell_with(ws, chi, &y, self.config.regression.lambda)
+            .map_err(|source| TrainingError::Fit { key, source })
     }
 
     /// Assembles the fits of step `k` (one per task of `tasks(k)`, any order).
@@ -262,8 +274,8 @@ impl TrainingContext {
         let per_task = (self.config.timing.horizon - k) as u64 * self.config.partition.points_per_cell as u64;
         let fits: Vec<(TaskKey, CellFit)> = tasks
             .par_iter()
-            .map(|&key| {
-                let f = self.run_task(key, later)?;
+            .map_init(LassoWorkspace::default, |ws, &key| {
+                let f = self.run_task_with(ws, key, later)?;
                 progress(per_task);
                 Ok((key, f))
             })

@@ -41,10 +41,20 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     })?;
     let latest = rt.block_on(store.latest(&job))?;
     let mut manifest = match (latest, args.resume) {
+        // Same inputs, already complete: nothing to do (re-running the
+        // README's command is harmless). Anything else needs a decision.
+        (Some(m), false)
+            if m.policy_digest.is_some()
+                && m.config_blob == config_blob
+                && m.roll_library_blob == roll_library_blob =>
+        {
+            m
+        }
         (Some(m), false) => bail!(
-            "job `{job}` already exists in {} (manifest version {}); pass --resume to continue it or choose another --job",
+            "job `{job}` already exists in {} (manifest version {}, {}); pass --resume to continue it or choose another --job",
             store.url(),
-            m.version
+            m.version,
+            if m.policy_digest.is_some() { "complete, other inputs" } else { "in progress" }
         ),
         (None, true) => bail!("--resume: job `{job}` not found in {}", store.url()),
         (Some(m), true) => {
@@ -175,7 +185,7 @@ fn check_resume(
     if m.config_blob != config_blob {
         let old = rt.block_on(store.get_blob(&m.config_blob))?;
         let old = Config::from_toml_str(&String::from_utf8_lossy(&old), "stored config")?;
-        let diff = describe_config_diff(&old, cfg);
+        let diff = old.diff(cfg).join("; ");
         bail!(
             "--resume: the config differs from the one job `{}` started with ({diff}); config hash {} vs {}",
             m.job,
@@ -192,21 +202,4 @@ fn check_resume(
         );
     }
     Ok(())
-}
-
-/// Names the first differing TOML lines of two configs.
-fn describe_config_diff(a: &Config, b: &Config) -> String {
-    let (ta, tb) = (a.to_toml(), b.to_toml());
-    let diffs: Vec<String> = ta
-        .lines()
-        .zip(tb.lines())
-        .filter(|(x, y)| x != y)
-        .take(3)
-        .map(|(x, y)| format!("`{}` -> `{}`", x.trim(), y.trim()))
-        .collect();
-    if diffs.is_empty() {
-        "layout differs".into()
-    } else {
-        diffs.join(", ")
-    }
 }
