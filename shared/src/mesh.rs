@@ -417,16 +417,23 @@ impl Mesh {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod test_support {
     use super::*;
 
-    fn cfg(cells: [usize; 7], m: usize, sym: Symmetry) -> Config {
+    /// The paper preset with another partition and symmetry (tests).
+    pub fn cfg(cells: [usize; 7], m: usize, sym: Symmetry) -> Config {
         let mut c = Config::preset("paper").expect("paper preset");
         c.partition.cells = cells;
         c.partition.points_per_cell = m;
         c.regression.symmetry = sym;
         c
     }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::test_support::cfg;
+    use super::*;
 
     /// Mean of N(mu, sigma^2) truncated to (a, b].
     fn truncated_normal_mean(mu: f64, sigma: f64, a: f64, b: f64) -> f64 {

@@ -519,16 +519,9 @@ fn split_level(
 mod tests {
     use super::*;
     use crate::mesh::quadrant;
+    use crate::mesh::test_support::cfg;
     use crate::rng::{Purpose, Stream};
     use std::f64::consts::PI;
-
-    fn cfg(cells: [usize; 7], m: usize, sym: Symmetry) -> Config {
-        let mut c = Config::preset("paper").expect("paper preset");
-        c.partition.cells = cells;
-        c.partition.points_per_cell = m;
-        c.regression.symmetry = sym;
-        c
-    }
 
     const QUICK: [usize; 7] = [2, 2, 3, 2, 2, 3, 1];
     const DEFAULT: [usize; 7] = [2, 2, 4, 2, 2, 4, 2];

@@ -138,18 +138,19 @@ impl JointAction {
     }
 }
 
+/// Generators shared by the property tests of the state-space modules.
 #[cfg(test)]
-mod tests {
+pub(crate) mod test_support {
     use super::*;
-    use crate::config::Config;
-    use crate::gec::Gec;
     use proptest::prelude::*;
 
-    fn rolls() -> RollSet {
+    /// The paper's roll set.
+    pub fn rolls() -> RollSet {
         RollSet::new(&[-30.0, -15.0, 0.0, 15.0, 30.0])
     }
 
-    fn arb_state() -> impl Strategy<Value = State> {
+    /// Any state within 300 m of the target, any headings and rolls.
+    pub fn arb_state() -> impl Strategy<Value = State> {
         let u = (
             -300.0f64..300.0,
             -300.0f64..300.0,
@@ -159,6 +160,15 @@ mod tests {
             .prop_map(|(x, y, psi, roll)| UavRel { x, y, psi, roll });
         (u.clone(), u, 4.5f64..12.5).prop_map(|(a, b, v)| State { uav: [a, b], v })
     }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::test_support::{arb_state, rolls};
+    use super::*;
+    use crate::config::Config;
+    use crate::gec::Gec;
+    use proptest::prelude::*;
 
     #[test]
     fn joint_actions_per_roll_pair() {

@@ -130,23 +130,8 @@ impl Symmetries {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::state::UavRel;
+    use crate::state::test_support::{arb_state, rolls};
     use proptest::prelude::*;
-
-    fn rolls() -> RollSet {
-        RollSet::new(&[-30.0, -15.0, 0.0, 15.0, 30.0])
-    }
-
-    fn arb_state() -> impl Strategy<Value = State> {
-        let u = (
-            -300.0f64..300.0,
-            -300.0f64..300.0,
-            -std::f64::consts::PI..std::f64::consts::PI,
-            0u8..5,
-        )
-            .prop_map(|(x, y, psi, roll)| UavRel { x, y, psi, roll });
-        (u.clone(), u, 4.5f64..12.5).prop_map(|(a, b, v)| State { uav: [a, b], v })
-    }
 
     #[test]
     fn paper_mode_keeps_fifteen_roll_pairs() {
