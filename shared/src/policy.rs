@@ -437,3 +437,101 @@ impl Controller {
         self.ev.decide(&self.q0, s).0
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::closed_loop::initial_condition;
+    use crate::mesh::test_support::cfg;
+    use crate::rng::{Purpose, Stream};
+
+    fn setup(mode: crate::config::Symmetry) -> (Config, QEvaluator, StepQ) {
+        let c = cfg([2, 2, 2, 2, 2, 2, 1], 100, mode);
+        let (_, part) = Partition::build(&c).unwrap();
+        let ev = QEvaluator::with_partition(&c, part);
+        let mut q = StepQ::zeros(0, ev.sym.roll_pairs().len(), ev.partition.n_cells());
+        let mut rng = Stream::new(3, Purpose::Test, &[]);
+        for x in q.coef.iter_mut() {
+            *x = rng.uniform_in(-1.0, 1.0);
+        }
+        (c, ev, q)
+    }
+
+    #[test]
+    fn dispatched_and_portable_decisions_agree() {
+        let (c, ev, q) = setup(crate::config::Symmetry::Paper);
+        let mut rng = Stream::new(4, Purpose::Test, &[]);
+        let mut batch = StateBatch::with_capacity(3000);
+        for _ in 0..3000 {
+            let mut s = initial_condition(&c, &ev.rolls, &mut rng);
+            s.uav[0].roll = rng.below(5) as u8;
+            s.uav[1].roll = rng.below(5) as u8;
+            batch.push(&s);
+        }
+        let mut a = vec![JointAction([0, 0]); 3000];
+        let mut b = a.clone();
+        ev.decide_all(&q, &batch, &mut a);
+        ev.decide_all_portable(&q, &batch, &mut b);
+        assert_eq!(a, b);
+        // And every decision is an allowed action from the state's rolls.
+        for (i, act) in a.iter().enumerate() {
+            let s = batch.get(i);
+            assert!(
+                ev.rolls.is_allowed(s.uav[0].roll, act.0[0]) && ev.rolls.is_allowed(s.uav[1].roll, act.0[1])
+            );
+        }
+    }
+
+    #[test]
+    fn argmin_matches_brute_force_and_slots_roundtrip() {
+        let (c, ev, q) = setup(crate::config::Symmetry::None);
+        let mut rng = Stream::new(5, Purpose::Test, &[]);
+        for _ in 0..500 {
+            let mut s = initial_condition(&c, &ev.rolls, &mut rng);
+            s.uav[0].roll = rng.below(5) as u8;
+            s.uav[1].roll = rng.below(5) as u8;
+            let (a, v) = ev.decide(&q, &s);
+            let rp = s.roll_pair();
+            let rpi = ev.sym.roll_pair_index(rp).unwrap();
+            let cell = ev.partition.cell_of(&s.chi()).unwrap();
+            let x = ev.partition.clamp(cell, &s.chi());
+            let best = JointAction::allowed(&ev.rolls, rp)
+                .into_iter()
+                .map(|u| {
+                    let slot = action_slot(rp, u);
+                    assert_eq!(slot_action(&ev.rolls, rp, slot), Some(u));
+                    (
+                        u,
+                        crate::basis::eval_quadratic(&q.get(rpi, cell as usize, slot), &x),
+                    )
+                })
+                .fold(
+                    (a, f64::INFINITY),
+                    |b, (u, val)| if val < b.1 { (u, val) } else { b },
+                );
+            assert_eq!(a, best.0);
+            assert!((v - best.1).abs() <= 1e-9 * v.abs().max(1.0));
+        }
+    }
+
+    #[test]
+    fn corrupted_policy_bytes_are_rejected() {
+        assert!(matches!(
+            PolicyData::from_bytes(b"nonsense"),
+            Err(PolicyError::Magic)
+        ));
+        let mut bytes = MAGIC_FULL.to_vec();
+        bytes.extend_from_slice(&99u32.to_le_bytes());
+        assert!(matches!(
+            PolicyData::from_bytes(&bytes),
+            Err(PolicyError::Schema { found: 99 })
+        ));
+        bytes.truncate(8);
+        bytes.extend_from_slice(&POLICY_SCHEMA.to_le_bytes());
+        bytes.extend_from_slice(&[1, 2, 3]);
+        assert!(matches!(
+            PolicyData::from_bytes(&bytes),
+            Err(PolicyError::Decode(_))
+        ));
+    }
+}
