@@ -112,8 +112,16 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     }
     bar.set_style(
         ProgressStyle::with_template(
-            "{msg} [{elapsed_precise}] {wide_bar} {percent}% {per_sec} transitions/s ETA {eta}",
+            "{msg} [{elapsed_precise}] {wide_bar} {percent}% {tps} transitions/s, ETA {eta}",
         )
+        .map(|st| {
+            st.with_key(
+                "tps",
+                |s: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
+                    let _ = write!(w, "{:.2e}", s.per_sec());
+                },
+            )
+        })
         .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     bar.set_position(done);
@@ -124,13 +132,16 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             continue;
         }
         let n_tasks = ctx.tasks(k).len();
-        bar.set_message(format!("step {k} ({n_tasks} tasks)"));
+        let tasks_done = AtomicU64::new(0);
+        bar.set_message(format!("step {k}: 0/{n_tasks} tasks"));
         let later: Vec<StepQ> = ((k + 1)..horizon)
             .map(|t| steps.get(&t).map(|b| b.q.clone()))
             .collect::<Option<_>>()
             .context("internal: a later step is missing")?;
         let progress = |n: u64| {
             let c = counter.fetch_add(n, Ordering::Relaxed) + n;
+            let t = tasks_done.fetch_add(1, Ordering::Relaxed) + 1;
+            bar.set_message(format!("step {k}: {t}/{n_tasks} tasks"));
             bar.set_position(c);
         };
         let (q, summary) = pool.install(|| ctx.run_step(k, &later, &progress))?;
