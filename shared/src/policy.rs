@@ -361,26 +361,55 @@ impl QEvaluator {
         self.decide_all_portable(q, batch, out)
     }
 
+    /// Evaluates the states grouped by Q block: a task's states cluster in
+    /// a few (roll pair, cell) blocks, so grouping turns most 2.6 KB block
+    /// fetches into cache hits. Each state's arithmetic is unchanged, so
+    /// the decisions are exactly those of [`Self::decide`].
     #[inline(always)]
     fn decide_all_portable(&self, q: &StepQ, batch: &StateBatch, out: &mut [JointAction]) {
-        for (i, a) in out.iter_mut().enumerate().take(batch.len()) {
-            *a = self.decide(q, &batch.get(i)).0;
+        let n = out.len().min(batch.len());
+        let mut located: Vec<Option<Located>> = Vec::with_capacity(n);
+        let mut order: Vec<(u32, u32)> = Vec::with_capacity(n);
+        for i in 0..n {
+            let l = self.locate(&batch.get(i));
+            order.push((l.as_ref().map_or(u32::MAX, |l| l.block), i as u32));
+            located.push(l);
+        }
+        order.sort_unstable();
+        for &(_, i) in &order {
+            let i = i as usize;
+            out[i] = match &located[i] {
+                Some(l) => self.finish(l, self.evaluate(q, l)).0,
+                None => {
+                    let s = batch.get(i);
+                    JointAction([s.uav[0].roll, s.uav[1].roll])
+                }
+            };
         }
     }
 
-    /// `argmin_u Q(z, u)` for a state, with its minimal value. Ties go to
-    /// the lowest slot, so decisions are deterministic.
+    /// Canonical form, roll pair, Q block and clamped `chi` of a state.
     #[inline(always)]
-    pub fn decide(&self, q: &StepQ, s: &State) -> (JointAction, f64) {
-        let (c, g) = self.sym.canonicalize(s);
+    fn locate(&self, s: &State) -> Option<Located> {
+        let (c, map) = self.sym.canonicalize(s);
         let rp = c.roll_pair();
         // Canonical states always have a kept roll pair and a kept cell.
-        let (Some(rpi), Some(cell)) = (self.sym.roll_pair_index(rp), self.partition.cell_of(&c.chi())) else {
-            return (JointAction([s.uav[0].roll, s.uav[1].roll]), f64::NAN);
-        };
-        let x = self.partition.clamp(cell, &c.chi());
-        let b = quadratic_basis(&x);
-        let block = q.block(rpi, cell as usize);
+        let rpi = self.sym.roll_pair_index(rp)?;
+        let cell = self.partition.cell_of(&c.chi())?;
+        Some(Located {
+            map,
+            rp,
+            block: (rpi * self.partition.n_cells()) as u32 + cell,
+            x: self.partition.clamp(cell, &c.chi()),
+        })
+    }
+
+    /// The minimal slot and value of `Q` at a located state.
+    #[inline(always)]
+    fn evaluate(&self, q: &StepQ, l: &Located) -> (usize, f64) {
+        let b = quadratic_basis(&l.x);
+        let o = l.block as usize * N_BASIS * ACTION_SLOTS;
+        let block = &q.coef[o..o + N_BASIS * ACTION_SLOTS];
         let mut acc = [0.0f64; ACTION_SLOTS];
         for (i, bi) in b.iter().enumerate() {
             let row = &block[i * ACTION_SLOTS..(i + 1) * ACTION_SLOTS];
@@ -390,16 +419,43 @@ impl QEvaluator {
         }
         let mut best = (usize::MAX, f64::INFINITY);
         for (slot, &v) in acc.iter().enumerate() {
-            if v < best.1 && slot_action(&self.rolls, rp, slot).is_some() {
+            if v < best.1 && slot_action(&self.rolls, l.rp, slot).is_some() {
                 best = (slot, v);
             }
         }
-        match slot_action(&self.rolls, rp, best.0) {
-            Some(a) => (g.apply_action(a, &self.rolls), best.1),
-            // All values NaN: hold the rolls (cannot happen for a validated policy).
+        best
+    }
+
+    /// Maps the canonical decision back to the state's own frame.
+    #[inline(always)]
+    fn finish(&self, l: &Located, (slot, v): (usize, f64)) -> (JointAction, f64) {
+        match slot_action(&self.rolls, l.rp, slot) {
+            Some(a) => (l.map.apply_action(a, &self.rolls), v),
+            // All values NaN: hold the rolls (cannot happen for a validated
+            // policy); the canonical rolls map back like any action.
+            None => (l.map.apply_action(JointAction(l.rp.0), &self.rolls), f64::NAN),
+        }
+    }
+
+    /// `argmin_u Q(z, u)` for a state, with its minimal value. Ties go to
+    /// the lowest slot, so decisions are deterministic.
+    #[inline(always)]
+    pub fn decide(&self, q: &StepQ, s: &State) -> (JointAction, f64) {
+        match self.locate(s) {
+            Some(l) => self.finish(&l, self.evaluate(q, &l)),
             None => (JointAction([s.uav[0].roll, s.uav[1].roll]), f64::NAN),
         }
     }
+}
+
+/// A state placed in the policy's tables (see [`QEvaluator::decide`]).
+#[derive(Debug, Clone, Copy)]
+struct Located {
+    map: crate::symmetry::SymmetryMap,
+    rp: RollPair,
+    /// `roll_pair_index * n_cells + cell`.
+    block: u32,
+    x: [f64; 7],
 }
 
 /// The receding-horizon controller: always `mu_0`.
@@ -473,6 +529,9 @@ mod tests {
         ev.decide_all(&q, &batch, &mut a);
         ev.decide_all_portable(&q, &batch, &mut b);
         assert_eq!(a, b);
+        // Grouping by block changes nothing: one state at a time agrees.
+        let one: Vec<JointAction> = (0..3000).map(|i| ev.decide(&q, &batch.get(i)).0).collect();
+        assert_eq!(a, one);
         // And every decision is an allowed action from the state's rolls.
         for (i, act) in a.iter().enumerate() {
             let s = batch.get(i);
