@@ -45,6 +45,8 @@ pub enum TrainingError {
         #[source]
         source: FitError,
     },
+    #[error("transition kernel: {0}")]
+    Kernel(#[from] crate::kernel::KernelError),
     #[error("task {0:?} is not part of this job")]
     BadTask(TaskKey),
     #[error("later policy steps are missing or misnumbered for step {0}")]
@@ -185,10 +187,10 @@ impl TrainingContext {
             .collect();
         let mut costs = vec![0.0; n];
         let mut actions = vec![action; n];
-        self.step_all(&mut batch, &actions, &mut streams, &mut costs, &mut q);
+        self.step_all(&mut batch, &actions, &mut streams, &mut costs, &mut q)?;
         for qt in later {
             self.eval.decide_all(qt, &batch, &mut actions);
-            self.step_all(&mut batch, &actions, &mut streams, &mut costs, &mut q);
+            self.step_all(&mut batch, &actions, &mut streams, &mut costs, &mut q)?;
         }
         Ok(q)
     }
@@ -200,24 +202,20 @@ impl TrainingContext {
         streams: &mut [Stream],
         costs: &mut [f64],
         q: &mut [f64],
-    ) {
+    ) -> Result<(), TrainingError> {
         // Actions come from U(r) by construction (the task's action or a
-        // policy decision), so the kernel cannot refuse them.
-        if self
-            .kernel
-            .step(
-                &mut batch.as_mut_slice(),
-                actions,
-                streams,
-                CostKind::Barrier,
-                costs,
-            )
-            .is_ok()
-        {
-            for (qi, c) in q.iter_mut().zip(costs.iter()) {
-                *qi += c;
-            }
+        // policy decision); a refusal would be a bug, reported, not hidden.
+        self.kernel.step(
+            &mut batch.as_mut_slice(),
+            actions,
+            streams,
+            CostKind::Barrier,
+            costs,
+        )?;
+        for (qi, c) in q.iter_mut().zip(costs.iter()) {
+            *qi += c;
         }
+        Ok(())
     }
 
     /// One task end to end: simulate, then fit.
