@@ -29,6 +29,17 @@ fn err(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
+/// A job's manifest files, oldest first (their names are zero-padded numbers).
+fn manifests(store: &Path, job: &str) -> Vec<std::path::PathBuf> {
+    let dir = store.join("jobs").join(job).join("manifest");
+    let mut names: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    names.sort();
+    names
+}
+
 fn digest(stdout: &str) -> String {
     stdout
         .lines()
@@ -182,12 +193,7 @@ fn interrupted_job_resumes_to_the_same_policy() {
     ])));
     // Roll the job back to "one step committed" by removing the newer
     // manifests, as a crash after the first commit would leave it.
-    let mdir = store.join("jobs/j/manifest");
-    let mut names: Vec<_> = std::fs::read_dir(&mdir)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .collect();
-    names.sort();
+    let names = manifests(&store, "j");
     assert_eq!(names.len(), 4, "3 steps + the final policy");
     for p in &names[1..] {
         std::fs::remove_file(p).unwrap();
@@ -207,12 +213,7 @@ fn corrupted_policy_blob_is_an_error_naming_it() {
     ok(&tandem(&[
         "train", "--config", &cfg, "--job", "c", "--store", s, "--quiet",
     ]));
-    let mdir = store.join("jobs/c/manifest");
-    let mut names: Vec<_> = std::fs::read_dir(&mdir)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .collect();
-    names.sort();
+    let names = manifests(&store, "c");
     let last = std::fs::read_to_string(names.last().unwrap()).unwrap();
     let m: serde_json::Value = serde_json::from_str(&last).unwrap();
     let blob = m["policy_blob"].as_str().unwrap().to_string();
