@@ -209,7 +209,7 @@ pub fn config_hash(cfg: &Config) -> String {
     hex::encode(Sha256::digest(cfg.to_toml().as_bytes()))
 }
 
-fn encode<T: Serialize>(magic: &[u8; 8], v: &T) -> Result<Vec<u8>, PolicyError> {
+pub(crate) fn encode<T: Serialize>(magic: &[u8; 8], v: &T) -> Result<Vec<u8>, PolicyError> {
     let mut out = magic.to_vec();
     out.extend_from_slice(&POLICY_SCHEMA.to_le_bytes());
     let body = postcard::to_allocvec(v).map_err(|e| PolicyError::Decode(e.to_string()))?;
@@ -217,7 +217,7 @@ fn encode<T: Serialize>(magic: &[u8; 8], v: &T) -> Result<Vec<u8>, PolicyError> 
     Ok(out)
 }
 
-fn decode<T: for<'de> Deserialize<'de>>(magic: &[u8; 8], bytes: &[u8]) -> Result<T, PolicyError> {
+pub(crate) fn decode<T: for<'de> Deserialize<'de>>(magic: &[u8; 8], bytes: &[u8]) -> Result<T, PolicyError> {
     if bytes.len() < 12 || &bytes[..8] != magic {
         return Err(PolicyError::Magic);
     }

@@ -10,8 +10,9 @@
 //! ```
 //!
 //! A manifest names the job inputs (config TOML and roll library CSV blobs),
-//! the committed backward steps (k -> `StepQ` blob) and, once complete, the
-//! policy blob and its content digest. Every read verifies the SHA-256 of
+//! the committed backward steps (k -> `StepQ` blob), the checkpointed task
+//! results of the step in progress (a list of checkpoint blobs, each a batch
+//! of cell fits) and, once complete, the policy blob and its content digest. Every read verifies the SHA-256 of
 //! a blob; a mismatch is an error naming the object. The newest manifest is
 //! the job's state.
 
@@ -25,8 +26,10 @@ use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-/// Manifest schema version.
-pub const MANIFEST_SCHEMA: u32 = 1;
+/// Manifest schema version written by this build (2 added `in_progress`).
+pub const MANIFEST_SCHEMA: u32 = 2;
+/// Oldest manifest schema this build still reads.
+pub const MANIFEST_SCHEMA_MIN: u32 = 1;
 
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
@@ -69,6 +72,19 @@ pub struct Manifest {
     /// The complete policy (all steps), once the backward pass is done.
     pub policy_blob: Option<String>,
     pub policy_digest: Option<String>,
+    /// Checkpointed task results of the step being trained, if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub in_progress: Option<StepProgress>,
+}
+
+/// Task results of one unfinished backward step, as checkpoint blobs
+/// (each an encoded `training::FitBatch`); together they never hold the
+/// same task twice with different bits, because a task is a pure function.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StepProgress {
+    pub k: usize,
+    pub checkpoints: Vec<String>,
 }
 
 /// A handle on the store.
@@ -98,8 +114,14 @@ fn check_job(job: &str) -> Result<(), StoreError> {
 }
 
 impl PolicyStore {
-    /// Opens `file:///abs/dir`, `memory://`, or a plain directory path
-    /// (created if absent).
+    /// Opens `file:///abs/dir`, `memory://`, `s3://bucket[/prefix]`, or a
+    /// plain directory path (created if absent).
+    ///
+    /// S3 settings come from the usual AWS environment variables
+    /// (`AWS_ACCESS_KEY_ID`, `AWS_SECRET_ACCESS_KEY`, `AWS_REGION`,
+    /// `AWS_ENDPOINT_URL` for S3-compatible servers, `AWS_ALLOW_HTTP=true`
+    /// for plain http); requests are path-style unless
+    /// `AWS_VIRTUAL_HOSTED_STYLE_REQUEST=true`.
     pub fn open(location: &str) -> Result<Self, StoreError> {
         let err = |msg: String| StoreError::Open {
             url: location.to_string(),
@@ -107,6 +129,23 @@ impl PolicyStore {
         };
         let inner: Arc<dyn ObjectStore> = if location == "memory://" {
             Arc::new(InMemory::new())
+        } else if let Some(rest) = location.strip_prefix("s3://") {
+            let (bucket, prefix) = rest.split_once('/').unwrap_or((rest, ""));
+            if bucket.is_empty() {
+                return Err(err("s3:// URLs need a bucket (s3://bucket/prefix)".into()));
+            }
+            let mut b = object_store::aws::AmazonS3Builder::from_env().with_bucket_name(bucket);
+            // Local S3-compatible servers (MinIO, moto) often lack a region.
+            if std::env::var_os("AWS_REGION").is_none() && std::env::var_os("AWS_DEFAULT_REGION").is_none() {
+                b = b.with_region("us-east-1");
+            }
+            let s3 = b.build().map_err(|e| err(e.to_string()))?;
+            let prefix = prefix.trim_matches('/');
+            if prefix.is_empty() {
+                Arc::new(s3)
+            } else {
+                Arc::new(object_store::prefix::PrefixStore::new(s3, prefix))
+            }
         } else {
             let dir = if let Some(rest) = location.strip_prefix("file://") {
                 if !rest.starts_with('/') {
@@ -115,7 +154,7 @@ impl PolicyStore {
                 std::path::PathBuf::from(rest)
             } else if location.contains("://") {
                 return Err(err(
-                    "unsupported scheme (this build knows file:// and memory://)".into()
+                    "unsupported scheme (this build knows file://, s3:// and memory://)".into(),
                 ));
             } else {
                 std::path::PathBuf::from(location)
@@ -242,9 +281,9 @@ impl PolicyStore {
             msg,
         };
         let m: Manifest = serde_json::from_slice(&bytes).map_err(|e| bad(e.to_string()))?;
-        if m.schema != MANIFEST_SCHEMA {
+        if !(MANIFEST_SCHEMA_MIN..=MANIFEST_SCHEMA).contains(&m.schema) {
             return Err(bad(format!(
-                "schema {} (this build reads {MANIFEST_SCHEMA})",
+                "schema {} (this build reads {MANIFEST_SCHEMA_MIN}..={MANIFEST_SCHEMA})",
                 m.schema
             )));
         }
@@ -255,7 +294,8 @@ impl PolicyStore {
         let blobs = [&m.config_blob, &m.roll_library_blob]
             .into_iter()
             .chain(m.steps.values())
-            .chain(m.policy_blob.iter());
+            .chain(m.policy_blob.iter())
+            .chain(m.in_progress.iter().flat_map(|p| p.checkpoints.iter()));
         for b in blobs {
             if !hex_ok(b) {
                 return Err(bad(format!("blob name `{b}` is not a sha256 hex digest")));
@@ -323,6 +363,7 @@ mod tests {
             steps: BTreeMap::new(),
             policy_blob: None,
             policy_digest: None,
+            in_progress: None,
         }
     }
 

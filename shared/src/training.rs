@@ -8,10 +8,11 @@
 //! bits on any machine, thread count or retry. The coordinator of the
 //! distributed job farms exactly this function out.
 
+use crate::basis::N_BASIS;
 use crate::config::Config;
 use crate::gec::CostKind;
 use crate::kernel::{StateBatch, TransitionKernel};
-use crate::lasso::{fit_cell_with, CellFit, FitError, LassoWorkspace};
+use crate::lasso::{fit_cell_with, CellFit, FitDiagnostics, FitError, LassoWorkspace};
 use crate::mesh::{combo_index, Mesh};
 use crate::partition::Partition;
 use crate::policy::{
@@ -22,8 +23,9 @@ use crate::roll::{RollLibrary, RollLibraryError};
 use crate::state::{JointAction, RollPair, State, UavRel};
 use rayon::prelude::*;
 
-/// Identity of one task; also the key of its random streams.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+/// Identity of one task; also the key of its random streams. The derived
+/// order is the canonical task order of [`TrainingContext::tasks`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
 pub struct TaskKey {
     pub k: usize,
     /// Index into the kept roll pairs (`Symmetries::roll_pairs`).
@@ -238,11 +240,24 @@ impl TrainingContext {
             .map_err(|source| TrainingError::Fit { key, source })
     }
 
-    /// Assembles the fits of step `k` (one per task of `tasks(k)`, any order).
+    /// Whether `key` is a task of step `k` of this job.
+    pub fn is_task(&self, k: usize, key: TaskKey) -> bool {
+        key.k == k
+            && key.k < self.config.timing.horizon
+            && key.roll_pair < self.roll_pairs().len()
+            && (key.cell as usize) < self.n_cells()
+            && slot_action(&self.eval.rolls, self.roll_pairs()[key.roll_pair], key.slot).is_some()
+    }
+
+    /// Assembles the fits of step `k` (one per task of `tasks(k)`, any
+    /// order: they are summed in canonical task order, so the summary's bits
+    /// do not depend on which worker finished first).
     pub fn assemble(&self, k: usize, fits: &[(TaskKey, CellFit)]) -> (StepQ, StepFitSummary) {
         let mut q = StepQ::zeros(k, self.roll_pairs().len(), self.n_cells());
         let (mut r2, mut min_r2, mut nnz, mut sd) = (0.0, f64::INFINITY, 0.0, 0.0);
-        for (key, f) in fits {
+        let mut sorted: Vec<&(TaskKey, CellFit)> = fits.iter().collect();
+        sorted.sort_by_key(|(key, _)| *key);
+        for (key, f) in sorted {
             q.set(key.roll_pair, key.cell as usize, key.slot, &f.coef);
             r2 += f.diag.r2;
             min_r2 = f64::min(min_r2, f.diag.r2);
@@ -339,5 +354,120 @@ pub fn state_at(chi: &[f64; 7], rp: RollPair) -> State {
             },
         ],
         v: chi[6],
+    }
+}
+
+/// A batch of finished tasks: the checkpoint blob of a step in progress.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct FitBatch {
+    pub k: usize,
+    pub fits: Vec<FitRecord>,
+}
+
+/// One task's fit in a serialisable form.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct FitRecord {
+    pub key: TaskKey,
+    pub coef: Vec<f64>,
+    pub r2: f64,
+    pub nnz: u32,
+    pub resid_sd: f64,
+    pub iterations: u32,
+}
+
+/// Why a fit record (from a worker or a checkpoint) is not acceptable.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FitRecordError {
+    #[error("task {0:?} is not a task of this step")]
+    NotATask(TaskKey),
+    #[error("task {key:?}: {got} coefficients (expected {N_BASIS})")]
+    Coefficients { key: TaskKey, got: usize },
+    #[error("task {key:?}: non-finite {what}")]
+    NonFinite { key: TaskKey, what: &'static str },
+    #[error("task {key:?}: {what} = {value} is out of range")]
+    OutOfRange {
+        key: TaskKey,
+        what: &'static str,
+        value: f64,
+    },
+}
+
+const MAGIC_FITS: &[u8; 8] = b"TANDEMF\x01";
+
+impl FitRecord {
+    pub fn new(key: TaskKey, f: &CellFit) -> Self {
+        FitRecord {
+            key,
+            coef: f.coef.to_vec(),
+            r2: f.diag.r2,
+            nnz: f.diag.nnz as u32,
+            resid_sd: f.diag.resid_sd,
+            iterations: f.diag.iterations as u32,
+        }
+    }
+
+    /// Checks dimensions, finiteness and ranges, then converts. A record
+    /// that passes is used as is: a task is a pure function, so a correct
+    /// worker's bits are the only bits it can have.
+    pub fn to_fit(&self, ctx: &TrainingContext, k: usize) -> Result<CellFit, FitRecordError> {
+        let key = self.key;
+        if !ctx.is_task(k, key) {
+            return Err(FitRecordError::NotATask(key));
+        }
+        let coef: [f64; N_BASIS] =
+            self.coef
+                .as_slice()
+                .try_into()
+                .map_err(|_| FitRecordError::Coefficients {
+                    key,
+                    got: self.coef.len(),
+                })?;
+        if coef.iter().any(|c| !c.is_finite()) {
+            return Err(FitRecordError::NonFinite {
+                key,
+                what: "coefficient",
+            });
+        }
+        // R^2 may be negative for a penalised fit but never above 1.
+        if !self.r2.is_finite() || self.r2 > 1.0 + 1e-9 {
+            return Err(FitRecordError::OutOfRange {
+                key,
+                what: "r2",
+                value: self.r2,
+            });
+        }
+        if !self.resid_sd.is_finite() || self.resid_sd < 0.0 {
+            return Err(FitRecordError::OutOfRange {
+                key,
+                what: "resid_sd",
+                value: self.resid_sd,
+            });
+        }
+        if self.nnz as usize >= N_BASIS {
+            return Err(FitRecordError::OutOfRange {
+                key,
+                what: "nnz",
+                value: self.nnz as f64,
+            });
+        }
+        Ok(CellFit {
+            coef,
+            diag: FitDiagnostics {
+                r2: self.r2,
+                nnz: self.nnz as usize,
+                resid_sd: self.resid_sd,
+                iterations: self.iterations as usize,
+            },
+        })
+    }
+}
+
+impl FitBatch {
+    pub fn to_bytes(&self) -> Result<Vec<u8>, crate::policy::PolicyError> {
+        crate::policy::encode(MAGIC_FITS, self)
+    }
+
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, crate::policy::PolicyError> {
+        crate::policy::decode(MAGIC_FITS, bytes)
     }
 }
