@@ -35,6 +35,29 @@ pub enum Command {
     /// Inspect, query and export trained policies.
     #[command(subcommand)]
     Policy(PolicyCommand),
+    /// Progress of a running training job.
+    Status(StatusArgs),
+    /// Benchmarks of the distributed job.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// 1, 2, ... local workers (one thread each) vs the single-process pass.
+    Workers(BenchWorkersArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchWorkersArgs {
+    #[command(flatten)]
+    pub source: ConfigSource,
+    /// Override the horizon K (shorter runs, same kernel and cells).
+    #[arg(long, value_name = "K", value_parser = parse_at_least_one)]
+    pub horizon: Option<u64>,
+    /// Worker counts to run, comma-separated.
+    #[arg(long, value_name = "N,N,...", value_delimiter = ',', default_values_t = [1u32, 2])]
+    pub workers: Vec<u32>,
 }
 
 /// Default policy store: a directory beside the working directory.
@@ -56,15 +79,71 @@ pub struct TrainArgs {
     pub job: Option<String>,
     #[command(flatten)]
     pub store: StoreArg,
-    /// Worker threads [default: all cores].
+    /// Workers started on this machine (talking to the coordinator over
+    /// loopback gRPC); 0 waits for remote `tandem-worker`s.
+    #[arg(long, value_name = "N", default_value_t = 2, value_parser = clap::value_parser!(u32).range(0..=256))]
+    pub workers: u32,
+    /// Threads per local worker [default: the cores divided among the workers].
     #[arg(long, value_name = "N", value_parser = parse_at_least_one)]
     pub threads: Option<u64>,
-    /// Continue the job from its last committed step (inputs must match).
-    #[arg(long)]
+    /// Address the coordinator listens on [default: 127.0.0.1:0 (any free
+    /// port) with local workers, 0.0.0.0:7070 with --workers 0].
+    #[arg(long, value_name = "HOST:PORT")]
+    pub listen: Option<String>,
+    /// Continue the job from its last committed step and checkpointed
+    /// tasks (inputs must match).
+    #[arg(long, conflicts_with = "resume_if_exists")]
     pub resume: bool,
+    /// Resume the job if it exists, else start it (for restarts under an
+    /// orchestrator).
+    #[arg(long)]
+    pub resume_if_exists: bool,
     /// No progress bar (logs one line per step instead).
     #[arg(long)]
     pub quiet: bool,
+    /// JSON log lines on stderr (for clusters).
+    #[arg(long)]
+    pub log_json: bool,
+    /// PEM certificate for TLS on the coordinator (with --tls-key).
+    #[arg(long, value_name = "FILE", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key for TLS on the coordinator (with --tls-cert).
+    #[arg(long, value_name = "FILE", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// Most tasks in one lease.
+    #[arg(long, value_name = "N", default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    pub lease_tasks: u32,
+    /// Heartbeat interval workers are told to keep, in milliseconds.
+    #[arg(long, value_name = "MS", default_value_t = 2000, value_parser = clap::value_parser!(u64).range(50..=60_000))]
+    pub heartbeat_ms: u64,
+    /// A worker silent this long is lost and its leases are re-leased.
+    #[arg(long, value_name = "MS", default_value_t = 15_000, value_parser = clap::value_parser!(u64).range(100..=3_600_000))]
+    pub worker_timeout_ms: u64,
+    /// A lease lives this long past its worker's last heartbeat.
+    #[arg(long, value_name = "MS", default_value_t = 30_000, value_parser = clap::value_parser!(u64).range(100..=3_600_000))]
+    pub lease_ttl_ms: u64,
+    /// No lease lives longer than this, heartbeats or not (a hung worker).
+    #[arg(long, value_name = "SECONDS", default_value_t = 1800, value_parser = clap::value_parser!(u64).range(1..=86_400))]
+    pub lease_max_s: u64,
+    /// Most attempts of one task (worker lost, expiry, retryable error).
+    #[arg(long, value_name = "N", default_value_t = 10, value_parser = clap::value_parser!(u32).range(1..=1000))]
+    pub max_attempts: u32,
+    /// Finished tasks are checkpointed at most this often.
+    #[arg(long, value_name = "MS", default_value_t = 5000, value_parser = clap::value_parser!(u64).range(10..=3_600_000))]
+    pub checkpoint_ms: u64,
+}
+
+#[derive(Debug, Args)]
+pub struct StatusArgs {
+    /// Coordinator URL, e.g. http://localhost:7070.
+    #[arg(long, value_name = "URL")]
+    pub coordinator: String,
+    /// PEM CA certificate for an https:// coordinator.
+    #[arg(long, value_name = "FILE")]
+    pub ca_cert: Option<PathBuf>,
+    /// Print the raw status as JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Subcommand)]
@@ -93,6 +172,16 @@ pub enum PolicyCommand {
         /// Output file (written atomically).
         #[arg(long, value_name = "FILE")]
         out: PathBuf,
+    },
+    /// Compare two policies: inputs that differ, and per step how far
+    /// their coefficients are apart.
+    Diff {
+        #[arg(value_name = "A[@VERSION]")]
+        a: String,
+        #[arg(value_name = "B[@VERSION]")]
+        b: String,
+        #[command(flatten)]
+        store: StoreArg,
     },
 }
 

@@ -1,14 +1,18 @@
 //! One module per command; each takes its parsed arguments and returns an
 //! error for `main` to report.
 
+pub mod bench;
 pub mod config;
 pub mod cost;
 pub mod policy;
 pub mod roll_library;
 pub mod sample;
+pub mod status;
 pub mod train;
 
-use crate::cli::{Command, ConfigCommand, ConfigSource, PolicyCommand, SampleCommand, DEFAULT_PRESET};
+use crate::cli::{
+    BenchCommand, Command, ConfigCommand, ConfigSource, PolicyCommand, SampleCommand, DEFAULT_PRESET,
+};
 use anyhow::Result;
 use tandem::Config;
 
@@ -27,6 +31,9 @@ pub fn run(cmd: Command) -> Result<()> {
         Command::Policy(PolicyCommand::Export { job, store, out }) => {
             policy::export(&job, &store.store, &out)
         }
+        Command::Policy(PolicyCommand::Diff { a, b, store }) => policy::diff(&a, &b, &store.store),
+        Command::Status(args) => status::run(&args),
+        Command::Bench(BenchCommand::Workers(args)) => bench::workers(&args),
     }
 }
 
@@ -45,6 +52,14 @@ pub fn default_job_name(src: &ConfigSource) -> String {
 /// A runtime for the store's async API (the CPU work runs on rayon).
 pub fn runtime() -> Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?)
+}
+
+/// A runtime for serving RPCs (the CPU work still runs on rayon).
+pub fn server_runtime() -> Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
         .enable_all()
         .build()?)
 }

@@ -180,3 +180,59 @@ fn state_from_cli(z: &[f64; 9], rolls: &RollSet) -> Result<State> {
         v: z[8],
     })
 }
+
+/// `tandem policy diff A B`: what differs in the inputs, then per step the
+/// largest coefficient difference (0 everywhere means the same policy).
+pub fn diff(a_ref: &str, b_ref: &str, store_url: &str) -> Result<()> {
+    let store = PolicyStore::open(store_url)?;
+    let rt = super::runtime()?;
+    let (ma, a) = load_policy(&store, &rt, a_ref)?;
+    let (mb, b) = load_policy(&store, &rt, b_ref)?;
+    let mut s = String::new();
+    let (da, db) = (a.digest(), b.digest());
+    s.push_str(&format!("A {} (manifest {}) digest {da}\n", ma.job, ma.version));
+    s.push_str(&format!("B {} (manifest {}) digest {db}\n", mb.job, mb.version));
+    if da == db {
+        s.push_str("identical: same digest\n");
+        return output::emit(None, &s);
+    }
+    let changed = a.config.diff(&b.config);
+    if changed.is_empty() {
+        s.push_str("config: same\n");
+    } else {
+        s.push_str(&format!("config: {}\n", changed.join("; ")));
+    }
+    if a.provenance.roll_library_hash != b.provenance.roll_library_hash {
+        s.push_str(&format!(
+            "roll library: {} vs {}\n",
+            a.provenance.roll_library_hash, b.provenance.roll_library_hash
+        ));
+    }
+    if a.partition != b.partition {
+        s.push_str("partition: differs (coefficients are not comparable cell by cell)\n");
+        return output::emit(None, &s);
+    }
+    s.push_str("k  max|dcoef|     rms(dcoef)/rms(coef)\n");
+    for (qa, qb) in a.steps.iter().zip(&b.steps) {
+        if qa.coef.len() != qb.coef.len() {
+            s.push_str(&format!("{:<2} shapes differ\n", qa.k));
+            continue;
+        }
+        let (mut max, mut d2, mut n2) = (0.0f64, 0.0, 0.0);
+        for (x, y) in qa.coef.iter().zip(&qb.coef) {
+            max = max.max((x - y).abs());
+            d2 += (x - y) * (x - y);
+            n2 += x * x;
+        }
+        let rel = if n2 > 0.0 { (d2 / n2).sqrt() } else { 0.0 };
+        s.push_str(&format!("{:<2} {:<14.6e} {:.3e}\n", qa.k, max, rel));
+    }
+    if a.steps.len() != b.steps.len() {
+        s.push_str(&format!(
+            "horizons differ: {} vs {} steps\n",
+            a.steps.len(),
+            b.steps.len()
+        ));
+    }
+    output::emit(None, &s)
+}

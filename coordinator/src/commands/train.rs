@@ -1,113 +1,134 @@
-//! `tandem train`: the backward pass on this machine (rayon threads), with
-//! every finished step committed to the policy store as a new manifest.
+//! `tandem train`: the distributed backward pass. This process is the
+//! coordinator (gRPC server, lease table, store commits); with
+//! `--workers N > 0` it also starts N workers in-process, which talk to it
+//! over loopback gRPC exactly as remote `tandem-worker`s do.
 
 use crate::cli::TrainArgs;
-use anyhow::{bail, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use std::collections::BTreeMap;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::time::Instant;
-use tandem::policy::{config_hash, StepBlob, StepQ};
-use tandem::store::{Manifest, PolicyStore, MANIFEST_SCHEMA};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tandem::store::PolicyStore;
 use tandem::training::TrainingContext;
-use tandem::{Config, RollLibrary};
+use tandem::RollLibrary;
+use tandem_coordinator::job::{open_job, Job, JobOptions, Phase, StartMode};
+use tandem_coordinator::lease::LeaseConfig;
+use tandem_coordinator::local::{self, ServeOptions};
+use tandem_coordinator::service::TlsFiles;
 
 pub fn run(args: &TrainArgs) -> Result<()> {
     let cfg = super::resolve_config(&args.source)?;
-    let job = args
+    let job_name = args
         .job
         .clone()
         .unwrap_or_else(|| super::default_job_name(&args.source));
     let store = PolicyStore::open(&args.store.store)?;
-    let rt = super::runtime()?;
+    let local = args.workers > 0;
+    let default_level = if local && !args.quiet { "warn" } else { "info" };
+    tandem_worker::init_tracing(args.log_json, default_level);
+    let token = match std::env::var(tandem_proto::TOKEN_ENV) {
+        Ok(t) if !t.is_empty() => t,
+        _ if local => random_token()?,
+        _ => bail!("--workers 0: set TANDEM_TOKEN to the token remote workers will present"),
+    };
+    let tls = match (&args.tls_cert, &args.tls_key) {
+        (Some(c), Some(k)) => Some(TlsFiles {
+            cert: std::fs::read(c).with_context(|| format!("--tls-cert {}", c.display()))?,
+            key: std::fs::read(k).with_context(|| format!("--tls-key {}", k.display()))?,
+        }),
+        _ => None,
+    };
     let lib = RollLibrary::for_config(&cfg)?;
-    let config_toml = cfg.to_toml();
-    let lib_csv = lib.to_csv();
-
-    let pool = {
-        let mut b = rayon::ThreadPoolBuilder::new();
-        if let Some(n) = args.threads {
-            b = b.num_threads(n as usize);
-        }
-        b.build().context("cannot start the worker threads")?
+    let mode = match (args.resume, args.resume_if_exists) {
+        (true, _) => StartMode::Resume,
+        (false, true) => StartMode::ResumeIfExists,
+        (false, false) => StartMode::New,
     };
-
-    // Job inputs first, so a manifest never names a blob that is not there.
-    let (config_blob, roll_library_blob) = rt.block_on(async {
-        Ok::<_, anyhow::Error>((
-            store.put_blob(config_toml.as_bytes()).await?,
-            store.put_blob(lib_csv.as_bytes()).await?,
-        ))
-    })?;
-    let latest = rt.block_on(store.latest(&job))?;
-    let mut manifest = match (latest, args.resume) {
-        // Same inputs, already complete: nothing to do (re-running the
-        // README's command is harmless). Anything else needs a decision.
-        (Some(m), false)
-            if m.policy_digest.is_some()
-                && m.config_blob == config_blob
-                && m.roll_library_blob == roll_library_blob =>
-        {
-            m
-        }
-        (Some(m), false) => bail!(
-            "job `{job}` already exists in {} (manifest version {}, {}); pass --resume to continue it or choose another --job",
-            store.url(),
-            m.version,
-            if m.policy_digest.is_some() { "complete, other inputs" } else { "in progress" }
-        ),
-        (None, true) => bail!("--resume: job `{job}` not found in {}", store.url()),
-        (Some(m), true) => {
-            check_resume(&m, &cfg, &config_blob, &roll_library_blob, &lib, &store, &rt)?;
-            m
-        }
-        (None, false) => Manifest {
-            schema: MANIFEST_SCHEMA,
-            job: job.clone(),
-            version: 0,
-            config_blob,
-            roll_library_blob,
-            roll_library_hash: lib.content_hash(),
-            steps: BTreeMap::new(),
-            policy_blob: None,
-            policy_digest: None,
-        },
-    };
-    if let Some(d) = &manifest.policy_digest {
+    let rt = super::server_runtime()?;
+    let opened = rt.block_on(open_job(&store, &job_name, &cfg, &lib, mode))?;
+    if let Some(d) = &opened.manifest.policy_digest {
         println!(
-            "job {job} is complete (manifest {}), policy digest {d}",
-            manifest.version
+            "job {job_name} is complete (manifest {}), policy digest {d}",
+            opened.manifest.version
         );
         return Ok(());
     }
 
     eprintln!("building the stochastic mesh and partition ...");
     let t0 = Instant::now();
-    let ctx = pool.install(|| TrainingContext::new(&cfg, &lib))?;
-    let horizon = cfg.timing.horizon;
-    let (n_rp, n_cells) = (ctx.roll_pairs().len(), ctx.n_cells());
+    let ctx = {
+        let (cfg, lib) = (cfg.clone(), lib.clone());
+        TrainingContext::new(&cfg, &lib)?
+    };
     eprintln!(
         "mesh: {} points, {} cells, {} roll pairs, {} (roll pair, action) combinations; {:.1} s",
         ctx.mesh.len(),
-        n_cells,
-        n_rp,
+        ctx.n_cells(),
+        ctx.roll_pairs().len(),
         ctx.n_combinations(),
         t0.elapsed().as_secs_f64()
     );
+    let opts = JobOptions {
+        lease: LeaseConfig {
+            max_tasks_per_lease: args.lease_tasks as usize,
+            lease_ttl: Duration::from_millis(args.lease_ttl_ms),
+            lease_max: Duration::from_secs(args.lease_max_s),
+            worker_timeout: Duration::from_millis(args.worker_timeout_ms),
+            max_attempts: args.max_attempts,
+            max_deterministic: 3,
+        },
+        heartbeat_interval: Duration::from_millis(args.heartbeat_ms),
+        checkpoint_interval: Duration::from_millis(args.checkpoint_ms),
+        store_url: store.url().to_string(),
+    };
+    let job = Job::new(store.clone(), &opened, Arc::new(ctx), opts);
+    let listen = args.listen.clone().unwrap_or_else(|| {
+        if local {
+            "127.0.0.1:0".into()
+        } else {
+            "0.0.0.0:7070".into()
+        }
+    });
 
-    // Steps committed earlier (resume).
-    let mut steps: BTreeMap<usize, StepBlob> = BTreeMap::new();
-    for (&k, hex) in &manifest.steps {
-        let bytes = rt.block_on(store.get_blob(hex))?;
-        let b = StepBlob::from_bytes(&bytes, k, n_rp, n_cells)
-            .with_context(|| format!("step {k} of job `{job}` (blob {hex})"))?;
-        steps.insert(k, b);
-    }
-    let done: u64 = steps.keys().map(|&k| ctx.transitions(k)).sum();
-    let total: u64 = (0..horizon).map(|k| ctx.transitions(k)).sum();
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let threads = args
+        .threads
+        .map(|t| t as usize)
+        .unwrap_or_else(|| (cores / (args.workers.max(1) as usize)).max(1));
+    let serve_opts = ServeOptions {
+        listen,
+        token,
+        tls,
+        local_workers: args.workers,
+        threads,
+    };
+    rt.block_on(async {
+        let progress = tokio::spawn(show_progress(Arc::clone(&job), args.quiet));
+        let result = local::run(Arc::clone(&job), opened.manifest, serve_opts, |url| {
+            // Announced on stderr so scripts and tests can find a port-0 server.
+            eprintln!("coordinator listening on {url} (job {job_name})");
+        })
+        .await;
+        progress.abort();
+        let _ = progress.await;
+        let digest = result?;
+        let secs = t0.elapsed().as_secs_f64();
+        let (done, _) = job.transitions();
+        eprintln!(
+            "trained job {job_name} in {secs:.1} s ({:.2e} transitions/s) into {}",
+            done as f64 / secs.max(1e-9),
+            store.url()
+        );
+        println!("digest {digest}");
+        Ok(())
+    })
+}
 
+/// Progress bar (or, with --quiet, one line per committed step).
+async fn show_progress(job: Arc<Job>, quiet: bool) {
+    let (done, total) = job.transitions();
     let bar = ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::stderr());
-    if args.quiet {
+    if quiet {
         bar.set_draw_target(ProgressDrawTarget::hidden());
     }
     bar.set_style(
@@ -125,92 +146,38 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     bar.set_position(done);
-    let counter = AtomicU64::new(done);
-    let started = Instant::now();
-    for k in (0..horizon).rev() {
-        if steps.contains_key(&k) {
-            continue;
+    let mut steps_seen = job.lock().steps_done;
+    loop {
+        tokio::time::sleep(Duration::from_millis(250)).await;
+        let s = job.status();
+        let (done, _) = job.transitions();
+        bar.set_position(done);
+        bar.set_message(format!(
+            "step {}: {}/{} tasks, {} workers",
+            s.step,
+            s.tasks_done,
+            s.step_tasks,
+            s.workers.len()
+        ));
+        if s.steps_done as usize > steps_seen {
+            steps_seen = s.steps_done as usize;
+            let line = format!("committed {} of {} steps", s.steps_done, s.horizon);
+            if quiet {
+                eprintln!("{line}");
+            } else {
+                bar.println(line);
+            }
         }
-        let n_tasks = ctx.tasks(k).len();
-        let tasks_done = AtomicU64::new(0);
-        bar.set_message(format!("step {k}: 0/{n_tasks} tasks"));
-        let later: Vec<StepQ> = ((k + 1)..horizon)
-            .map(|t| steps.get(&t).map(|b| b.q.clone()))
-            .collect::<Option<_>>()
-            .context("internal: a later step is missing")?;
-        let progress = |n: u64| {
-            let c = counter.fetch_add(n, Ordering::Relaxed) + n;
-            let t = tasks_done.fetch_add(1, Ordering::Relaxed) + 1;
-            bar.set_message(format!("step {k}: {t}/{n_tasks} tasks"));
-            bar.set_position(c);
-        };
-        let (q, summary) = pool.install(|| ctx.run_step(k, &later, &progress))?;
-        let blob = StepBlob { q, summary };
-        let hex = rt.block_on(store.put_blob(&blob.to_bytes()?))?;
-        manifest.version += 1;
-        manifest.steps.insert(k, hex);
-        rt.block_on(store.commit(&manifest))?;
-        let s = &blob.summary;
-        let line = format!(
-            "step {k:2}: {} fits, R^2 mean {:.3} min {:.3}, non-zeros {:.1}, residual sd {:.1} (manifest {})",
-            s.fits, s.mean_r2, s.min_r2, s.mean_nnz, s.mean_resid_sd, manifest.version
-        );
-        if args.quiet {
-            eprintln!("{line}");
-        } else {
-            bar.println(line);
+        if matches!(job.lock().phase, Phase::Complete { .. } | Phase::Failed { .. }) {
+            break;
         }
-        steps.insert(k, blob);
     }
     bar.finish_and_clear();
-
-    let (qs, summaries) = steps.into_values().map(|b| (b.q, b.summary)).unzip();
-    let policy = ctx.policy(qs, summaries);
-    let digest = policy.digest();
-    let hex = rt.block_on(store.put_blob(&policy.to_bytes()?))?;
-    manifest.version += 1;
-    manifest.policy_blob = Some(hex);
-    manifest.policy_digest = Some(digest.clone());
-    rt.block_on(store.commit(&manifest))?;
-    let secs = started.elapsed().as_secs_f64();
-    let sim = (counter.load(Ordering::Relaxed) - done) as f64;
-    eprintln!(
-        "trained job {job} in {secs:.1} s ({:.2e} transitions/s) into {}",
-        sim / secs.max(1e-9),
-        store.url()
-    );
-    println!("digest {digest}");
-    Ok(())
 }
 
-/// A resume must use exactly the inputs the job started with.
-fn check_resume(
-    m: &Manifest,
-    cfg: &Config,
-    config_blob: &str,
-    roll_library_blob: &str,
-    lib: &RollLibrary,
-    store: &PolicyStore,
-    rt: &tokio::runtime::Runtime,
-) -> Result<()> {
-    if m.config_blob != config_blob {
-        let old = rt.block_on(store.get_blob(&m.config_blob))?;
-        let old = Config::from_toml_str(&String::from_utf8_lossy(&old), "stored config")?;
-        let diff = old.diff(cfg).join("; ");
-        bail!(
-            "--resume: the config differs from the one job `{}` started with ({diff}); config hash {} vs {}",
-            m.job,
-            config_hash(&old),
-            config_hash(cfg)
-        );
-    }
-    if m.roll_library_blob != roll_library_blob || m.roll_library_hash != lib.content_hash() {
-        bail!(
-            "--resume: the roll library differs from the one job `{}` started with (hash {} vs {})",
-            m.job,
-            m.roll_library_hash,
-            lib.content_hash()
-        );
-    }
-    Ok(())
+/// A fresh token for local mode (workers in this process).
+fn random_token() -> Result<String> {
+    let mut b = [0u8; 16];
+    getrandom::fill(&mut b).map_err(|e| anyhow!("cannot draw a token: {e}"))?;
+    Ok(hex::encode(b))
 }

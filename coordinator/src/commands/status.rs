@@ -1,0 +1,105 @@
+//! `tandem status --coordinator URL`: one look at a running job.
+
+use crate::cli::StatusArgs;
+use anyhow::{anyhow, Context, Result};
+use std::time::Duration;
+use tandem_proto::pb::coordinator_client::CoordinatorClient;
+use tandem_proto::{pb, AddToken};
+use tonic::transport::{Certificate, ClientTlsConfig, Endpoint};
+
+pub fn run(args: &StatusArgs) -> Result<()> {
+    let token = std::env::var(tandem_proto::TOKEN_ENV)
+        .context("TANDEM_TOKEN is not set: status needs the job's token")?;
+    let rt = super::runtime()?;
+    let s = rt.block_on(async {
+        let mut ep = Endpoint::from_shared(args.coordinator.clone())
+            .map_err(|e| anyhow!("--coordinator {}: not a valid URL: {e}", args.coordinator))?
+            .connect_timeout(Duration::from_secs(5));
+        if args.coordinator.starts_with("https://") {
+            let mut tls = ClientTlsConfig::new();
+            if let Some(p) = &args.ca_cert {
+                let pem = std::fs::read(p).with_context(|| format!("--ca-cert {}", p.display()))?;
+                tls = tls.ca_certificate(Certificate::from_pem(pem));
+            }
+            ep = ep.tls_config(tls)?;
+        }
+        let ch = ep
+            .connect()
+            .await
+            .with_context(|| format!("--coordinator {}: cannot connect", args.coordinator))?;
+        let mut c = CoordinatorClient::with_interceptor(ch, AddToken::new(&token)?);
+        let r = c
+            .status(pb::StatusRequest {})
+            .await
+            .map_err(|s| anyhow!("status: {}", s.message()))?;
+        Ok::<_, anyhow::Error>(r.into_inner())
+    })?;
+    if args.json {
+        println!("{}", status_json(&s));
+        return Ok(());
+    }
+    print!("{}", render(&s));
+    Ok(())
+}
+
+/// The human-readable report.
+pub fn render(s: &pb::StatusReply) -> String {
+    let mut o = String::new();
+    o.push_str(&format!("job {}: {}\n", s.job, s.state));
+    if !s.policy_digest.is_empty() {
+        o.push_str(&format!("digest {}\n", s.policy_digest));
+    }
+    if !s.error.is_empty() {
+        o.push_str(&format!("error {}\n", s.error));
+    }
+    o.push_str(&format!(
+        "steps {}/{} committed; step {}: tasks {} done, {} leased, {} pending of {}; retries {}\n",
+        s.steps_done,
+        s.horizon,
+        s.step,
+        s.tasks_done,
+        s.tasks_leased,
+        s.tasks_pending,
+        s.step_tasks,
+        s.retries
+    ));
+    let eta = if s.eta_s >= 0.0 {
+        format!("{:.0} s", s.eta_s)
+    } else {
+        "unknown".into()
+    };
+    o.push_str(&format!(
+        "throughput {:.3e} transitions/s, ETA {eta}\n",
+        s.transitions_per_s
+    ));
+    o.push_str(&format!("workers {}\n", s.workers.len()));
+    for w in &s.workers {
+        o.push_str(&format!(
+            "  #{} {} threads {} leases {} tasks done {} seen {} ms ago\n",
+            w.worker_id, w.name, w.threads, w.leases, w.tasks_done, w.last_seen_ms_ago
+        ));
+    }
+    o
+}
+
+fn status_json(s: &pb::StatusReply) -> String {
+    let workers: Vec<serde_json::Value> = s
+        .workers
+        .iter()
+        .map(|w| {
+            serde_json::json!({
+                "worker_id": w.worker_id, "name": w.name, "threads": w.threads,
+                "leases": w.leases, "tasks_done": w.tasks_done, "last_seen_ms_ago": w.last_seen_ms_ago,
+            })
+        })
+        .collect();
+    serde_json::json!({
+        "job": s.job, "state": s.state, "horizon": s.horizon, "step": s.step,
+        "steps_done": s.steps_done, "step_tasks": s.step_tasks, "tasks_done": s.tasks_done,
+        "tasks_leased": s.tasks_leased, "tasks_pending": s.tasks_pending,
+        "transitions_per_s": s.transitions_per_s, "eta_s": s.eta_s,
+        "policy_digest": s.policy_digest, "error": s.error, "retries": s.retries,
+        "workers": workers,
+    })
+    .to_string()
+}

@@ -1,0 +1,266 @@
+//! The gRPC face of a [`Job`]: every handler validates what the worker
+//! sent, then makes one call on the lease table under the job's lock. No
+//! handler does CPU work or I/O while holding the lock.
+
+use crate::job::{Job, Phase};
+use crate::lease::{FailureKind, LeaseOutcome, TableError};
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Instant;
+use tandem_proto::pb::coordinator_server::{Coordinator, CoordinatorServer};
+use tandem_proto::{pb, CheckToken, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
+use tonic::transport::{Identity, Server, ServerTlsConfig};
+use tonic::{Request, Response, Status};
+
+pub struct CoordinatorService {
+    job: Arc<Job>,
+}
+
+fn table_err(e: TableError) -> Status {
+    match e {
+        TableError::UnknownWorker(_) => Status::not_found(e.to_string()),
+        TableError::NotYourLease { .. } => Status::permission_denied(e.to_string()),
+    }
+}
+
+fn over(phase: &Phase) -> Option<pb::Done> {
+    match phase {
+        Phase::Complete { digest } => Some(pb::Done {
+            policy_digest: digest.clone(),
+            error: String::new(),
+        }),
+        Phase::Failed { error } => Some(pb::Done {
+            policy_digest: String::new(),
+            error: error.clone(),
+        }),
+        Phase::Starting | Phase::Running => None,
+    }
+}
+
+#[tonic::async_trait]
+impl Coordinator for CoordinatorService {
+    async fn register(
+        &self,
+        req: Request<pb::RegisterRequest>,
+    ) -> Result<Response<pb::RegisterReply>, Status> {
+        let r = req.into_inner();
+        if r.protocol_version != PROTOCOL_VERSION {
+            return Err(Status::failed_precondition(format!(
+                "protocol version {} is not this coordinator's {PROTOCOL_VERSION}: run matching tandem releases",
+                r.protocol_version
+            )));
+        }
+        let name: String = r.name.chars().filter(|c| !c.is_control()).take(128).collect();
+        let worker_id = self.job.lock().table.register(&name, r.threads, Instant::now());
+        tracing::info!(worker_id, name, threads = r.threads, "worker registered");
+        Ok(Response::new(pb::RegisterReply {
+            worker_id,
+            inputs: Some(self.job.inputs.clone()),
+            heartbeat_interval_ms: self.job.opts.heartbeat_interval.as_millis() as u32,
+        }))
+    }
+
+    async fn lease(&self, req: Request<pb::LeaseRequest>) -> Result<Response<pb::LeaseReply>, Status> {
+        let r = req.into_inner();
+        let mut st = self.job.lock();
+        if let Some(done) = over(&st.phase) {
+            st.told_over.insert(r.worker_id);
+            return Ok(Response::new(pb::LeaseReply {
+                outcome: Some(pb::lease_reply::Outcome::Done(done)),
+            }));
+        }
+        let outcome = st
+            .table
+            .lease(r.worker_id, r.max_tasks as usize, Instant::now())
+            .map_err(table_err)?;
+        let outcome = match outcome {
+            LeaseOutcome::Granted(g) => {
+                let later = st
+                    .later
+                    .iter()
+                    .map(|(k, blob)| pb::LaterStep {
+                        k: *k as u32,
+                        blob: blob.clone(),
+                    })
+                    .collect();
+                pb::lease_reply::Outcome::Lease(pb::Lease {
+                    lease_id: g.lease_id,
+                    ttl_ms: st.table.config().lease_ttl.as_millis() as u32,
+                    k: g.k as u32,
+                    later,
+                    tasks: g
+                        .tasks
+                        .iter()
+                        .map(|&(key, attempt)| pb::Task {
+                            key: Some(key.into()),
+                            attempt,
+                        })
+                        .collect(),
+                })
+            }
+            LeaseOutcome::Wait => pb::lease_reply::Outcome::Wait(pb::Wait {
+                retry_after_ms: 200,
+                reason: "no task leasable now".into(),
+            }),
+        };
+        Ok(Response::new(pb::LeaseReply {
+            outcome: Some(outcome),
+        }))
+    }
+
+    async fn heartbeat(
+        &self,
+        req: Request<pb::HeartbeatRequest>,
+    ) -> Result<Response<pb::HeartbeatReply>, Status> {
+        let r = req.into_inner();
+        let mut st = self.job.lock();
+        let lost = st
+            .table
+            .heartbeat(r.worker_id, &r.lease_ids, Instant::now())
+            .map_err(table_err)?;
+        let job_over = over(&st.phase).is_some();
+        if job_over {
+            st.told_over.insert(r.worker_id);
+        }
+        Ok(Response::new(pb::HeartbeatReply {
+            lost_lease_ids: lost,
+            job_over,
+        }))
+    }
+
+    async fn submit(&self, req: Request<pb::SubmitRequest>) -> Result<Response<pb::SubmitReply>, Status> {
+        let r = req.into_inner();
+        let now = Instant::now();
+        let k = {
+            let st = self.job.lock();
+            st.table
+                .check_holder(r.worker_id, r.lease_id)
+                .map_err(table_err)?;
+            st.table.step()
+        };
+        // Validate outside the lock; a malformed result voids the lease
+        // (its tasks are leased again) and is reported to the worker.
+        let validated = k.map(|k| validate(&self.job, k, &r));
+        let mut st = self.job.lock();
+        let (fits, failures) = match validated {
+            Some(Ok(v)) => v,
+            Some(Err(status)) => {
+                tracing::warn!(worker = r.worker_id, lease = r.lease_id, error = %status.message(), "malformed result rejected");
+                st.table
+                    .release(r.worker_id, r.lease_id, now)
+                    .map_err(table_err)?;
+                return Err(status);
+            }
+            // Between steps every lease is stale.
+            None => {
+                let ignored = (r.fits.len() + r.failures.len()) as u32;
+                return Ok(Response::new(pb::SubmitReply { accepted: 0, ignored }));
+            }
+        };
+        if st.table.step() != k {
+            let ignored = (r.fits.len() + r.failures.len()) as u32;
+            return Ok(Response::new(pb::SubmitReply { accepted: 0, ignored }));
+        }
+        let n_fits = fits.len();
+        let out = st
+            .table
+            .submit(r.worker_id, r.lease_id, fits, failures, now)
+            .map_err(table_err)?;
+        if r.release {
+            st.table
+                .release(r.worker_id, r.lease_id, now)
+                .map_err(table_err)?;
+        }
+        if let Some(k) = k {
+            // Only accepted fits count toward throughput.
+            let accepted_fits = (out.accepted as usize).min(n_fits) as u64;
+            self.job.record_done(&mut st, k, accepted_fits);
+        }
+        drop(st);
+        self.job.wake.notify_one();
+        Ok(Response::new(pb::SubmitReply {
+            accepted: out.accepted,
+            ignored: out.ignored,
+        }))
+    }
+
+    async fn status(&self, _req: Request<pb::StatusRequest>) -> Result<Response<pb::StatusReply>, Status> {
+        Ok(Response::new(self.job.status()))
+    }
+}
+
+type Validated = (
+    Vec<(tandem::training::TaskKey, u32, tandem::lasso::CellFit)>,
+    Vec<(tandem::training::TaskKey, u32, FailureKind, String)>,
+);
+
+fn validate(job: &Job, k: usize, r: &pb::SubmitRequest) -> Result<Validated, Status> {
+    let mut fits = Vec::with_capacity(r.fits.len());
+    for f in &r.fits {
+        let (rec, attempt) = f.to_record()?;
+        let fit = rec
+            .to_fit(&job.ctx, k)
+            .map_err(|e| Status::invalid_argument(format!("malformed result: {e}")))?;
+        fits.push((rec.key, attempt, fit));
+    }
+    let mut failures = Vec::with_capacity(r.failures.len());
+    for f in &r.failures {
+        let key = tandem_proto::required_key(f.key, "failures.key")?;
+        let kind = match pb::FailureKind::try_from(f.kind) {
+            Ok(pb::FailureKind::Retryable) => FailureKind::Retryable,
+            Ok(pb::FailureKind::Deterministic) => FailureKind::Deterministic,
+            _ => {
+                return Err(Status::invalid_argument(format!(
+                    "failures.kind: unknown kind {}",
+                    f.kind
+                )))
+            }
+        };
+        let msg: String = f.message.chars().take(2000).collect();
+        failures.push((key, f.attempt, kind, msg));
+    }
+    Ok((fits, failures))
+}
+
+/// TLS material for the coordinator (PEM files).
+pub struct TlsFiles {
+    pub cert: Vec<u8>,
+    pub key: Vec<u8>,
+}
+
+/// Serves `job` on an already bound listener until `shutdown` resolves.
+pub async fn serve(
+    job: Arc<Job>,
+    listener: tokio::net::TcpListener,
+    token: &str,
+    tls: Option<TlsFiles>,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    let svc = tonic::service::interceptor::InterceptedService::new(
+        CoordinatorServer::new(CoordinatorService { job })
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES),
+        CheckToken::new(token),
+    );
+    let mut builder = Server::builder();
+    if let Some(t) = tls {
+        builder = builder
+            .tls_config(ServerTlsConfig::new().identity(Identity::from_pem(t.cert, t.key)))
+            .map_err(|e| anyhow::anyhow!("TLS configuration: {e}"))?;
+    }
+    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    builder
+        .add_service(svc)
+        .serve_with_incoming_shutdown(incoming, shutdown)
+        .await?;
+    Ok(())
+}
+
+/// Binds `addr` (port 0 picks a free port) and reports the bound address.
+pub async fn bind(addr: &str) -> anyhow::Result<(tokio::net::TcpListener, SocketAddr)> {
+    let l = tokio::net::TcpListener::bind(addr)
+        .await
+        .map_err(|e| anyhow::anyhow!("--listen {addr}: cannot bind: {e}"))?;
+    let a = l.local_addr()?;
+    Ok((l, a))
+}
