@@ -1,0 +1,421 @@
+//! Harness for the end-to-end tests: real `tandem` and `tandem-worker`
+//! processes on loopback, a tiny training problem, status polling over
+//! the real protocol, and a moto S3 server when a test needs one.
+//!
+//! The binaries are the ones `cargo test --workspace` builds beside the
+//! test executable (the coordinator's and the worker's own integration
+//! tests make cargo build them).
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tandem::Config;
+use tandem_proto::pb;
+
+pub const TOKEN: &str = "e2e-test-token";
+
+/// One scenario at a time: they measure lease expiry in wall time, and two
+/// at once on a 2-core machine would blur every timeout.
+pub fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: Mutex<()> = Mutex::new(());
+    LOCK.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    // target/<profile>/deps/<test> -> target/<profile>/<name>
+    let dir = exe.parent().and_then(Path::parent).expect("target dir");
+    let p = dir.join(name);
+    assert!(
+        p.exists(),
+        "{} is missing: run the tests with `cargo test --workspace` (it builds the binaries)",
+        p.display()
+    );
+    p
+}
+
+pub fn tandem_bin() -> PathBuf {
+    bin("tandem")
+}
+
+pub fn worker_bin() -> PathBuf {
+    bin("tandem-worker")
+}
+
+/// The quick preset shrunk to seconds: 3 steps, a 3-roll set, 16 cells of
+/// 120 points.
+pub fn tiny_config(seed: u64) -> Config {
+    let mut c = Config::preset("quick").expect("quick preset");
+    c.seed = seed;
+    c.timing.horizon = 3;
+    c.uav.roll_set_deg = vec![-15.0, 0.0, 15.0];
+    c.partition.cells = [2, 2, 1, 2, 2, 1, 1];
+    c.partition.points_per_cell = 120;
+    c.roll_library.trajectories = 10;
+    // The transient start's rolls must be in the smaller roll set.
+    c.evaluation.transient_z0[3] = 0.0;
+    c.evaluation.transient_z0[7] = 0.0;
+    c.validate().expect("tiny config is valid");
+    c
+}
+
+pub fn write_config(dir: &Path, cfg: &Config) -> PathBuf {
+    let p = dir.join("tiny.toml");
+    std::fs::write(&p, cfg.to_toml()).expect("write config");
+    p
+}
+
+/// The digest the library's single-process backward pass gives.
+pub fn reference_digest(cfg: &Config) -> String {
+    let lib = tandem::RollLibrary::for_config(cfg).expect("roll library");
+    let ctx = tandem::training::TrainingContext::new(cfg, &lib).expect("context");
+    ctx.backward_pass(&|_| {}, &mut |_, _| {})
+        .expect("backward pass")
+        .digest()
+}
+
+/// Fast timing so faults resolve in a second or two.
+pub const FAST: &[&str] = &[
+    "--heartbeat-ms",
+    "100",
+    "--worker-timeout-ms",
+    "1500",
+    "--lease-ttl-ms",
+    "1500",
+    "--checkpoint-ms",
+    "100",
+    "--lease-tasks",
+    "8",
+];
+
+pub struct Coordinator {
+    child: Child,
+    pub url: String,
+    pub port: u16,
+    log: Arc<Mutex<String>>,
+    stdout: Option<std::process::ChildStdout>,
+}
+
+impl Coordinator {
+    /// `tandem train --workers 0` with `args`, on `listen` (port 0: any).
+    pub fn start(args: &[&str], listen: &str, env: &[(&str, &str)]) -> Coordinator {
+        let mut cmd = Command::new(tandem_bin());
+        cmd.arg("train")
+            .args(["--workers", "0", "--listen", listen, "--quiet"])
+            .args(FAST)
+            .args(args)
+            .env("TANDEM_TOKEN", TOKEN)
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        for (k, v) in env {
+            cmd.env(k, v);
+        }
+        let mut child = cmd.spawn().expect("start tandem train");
+        let stderr = child.stderr.take().expect("stderr");
+        let log = Arc::new(Mutex::new(String::new()));
+        let (tx, rx) = std::sync::mpsc::channel();
+        {
+            let log = Arc::clone(&log);
+            std::thread::spawn(move || {
+                for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                    if let Some(rest) = line.split("coordinator listening on ").nth(1) {
+                        let url = rest.split_whitespace().next().unwrap_or("").to_string();
+                        let _ = tx.send(url);
+                    }
+                    let mut l = log.lock().unwrap();
+                    l.push_str(&line);
+                    l.push('\n');
+                }
+            });
+        }
+        let url = match rx.recv_timeout(Duration::from_secs(120)) {
+            Ok(u) => u,
+            Err(_) => {
+                let _ = child.kill();
+                panic!("coordinator did not start:\n{}", log.lock().unwrap());
+            }
+        };
+        let port = url.rsplit(':').next().and_then(|p| p.parse().ok()).expect("port");
+        let stdout = child.stdout.take();
+        Coordinator {
+            child,
+            url,
+            port,
+            log,
+            stdout,
+        }
+    }
+
+    pub fn log(&self) -> String {
+        self.log.lock().unwrap().clone()
+    }
+
+    pub fn status(&self) -> Option<pb::StatusReply> {
+        status(&self.url)
+    }
+
+    /// Polls until `pred(status)` holds.
+    pub fn wait_for(&self, what: &str, timeout: Duration, pred: impl Fn(&pb::StatusReply) -> bool) {
+        let t0 = Instant::now();
+        while t0.elapsed() < timeout {
+            if let Some(s) = self.status() {
+                if pred(&s) {
+                    return;
+                }
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        panic!(
+            "timed out waiting for {what}; last status {:?}\nlog:\n{}",
+            self.status(),
+            self.log()
+        );
+    }
+
+    pub fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// Waits for the job to end; returns the exit status and the digest.
+    pub fn finish(mut self, timeout: Duration) -> (ExitStatus, Option<String>, String) {
+        let t0 = Instant::now();
+        let status = loop {
+            if let Some(s) = self.child.try_wait().expect("wait") {
+                break s;
+            }
+            if t0.elapsed() > timeout {
+                let _ = self.child.kill();
+                panic!("coordinator did not finish in {timeout:?}; log:\n{}", self.log());
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        let mut out = String::new();
+        if let Some(mut s) = self.stdout.take() {
+            use std::io::Read;
+            let _ = s.read_to_string(&mut out);
+        }
+        // Let the log reader drain.
+        std::thread::sleep(Duration::from_millis(100));
+        let digest = out
+            .lines()
+            .find_map(|l| l.strip_prefix("digest "))
+            .map(String::from);
+        (status, digest, self.log())
+    }
+}
+
+impl Drop for Coordinator {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// A `tandem-worker` process; killed when dropped.
+pub struct WorkerProc {
+    pub child: Child,
+}
+
+impl WorkerProc {
+    pub fn start(url: &str, env: &[(&str, &str)], extra: &[&str]) -> WorkerProc {
+        let mut cmd = Command::new(worker_bin());
+        cmd.args([
+            "--coordinator",
+            url,
+            "--threads",
+            "1",
+            "--max-tasks",
+            "8",
+            "--give-up-after",
+            "60",
+        ])
+        .args(extra)
+        .env("TANDEM_TOKEN", TOKEN)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+        for (k, v) in env {
+            cmd.env(k, v);
+        }
+        WorkerProc {
+            child: cmd.spawn().expect("start tandem-worker"),
+        }
+    }
+
+    pub fn signal(&self, sig: &str) {
+        let ok = Command::new("kill")
+            .args([&format!("-{sig}"), &self.child.id().to_string()])
+            .status()
+            .expect("kill");
+        assert!(ok.success(), "kill -{sig} failed");
+    }
+
+    /// Waits for exit; returns (status, stderr).
+    pub fn wait(mut self, timeout: Duration) -> (ExitStatus, String) {
+        let t0 = Instant::now();
+        loop {
+            if let Some(s) = self.child.try_wait().expect("wait") {
+                let mut err = String::new();
+                if let Some(mut e) = self.child.stderr.take() {
+                    use std::io::Read;
+                    let _ = e.read_to_string(&mut err);
+                }
+                return (s, err);
+            }
+            assert!(t0.elapsed() < timeout, "worker did not exit in {timeout:?}");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+impl Drop for WorkerProc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+pub fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .expect("runtime")
+}
+
+/// A raw protocol client with the given token.
+pub async fn client(
+    url: &str,
+    token: &str,
+) -> pb::coordinator_client::CoordinatorClient<
+    tonic::codegen::InterceptedService<tonic::transport::Channel, tandem_proto::AddToken>,
+> {
+    let ch = tonic::transport::Endpoint::from_shared(url.to_string())
+        .expect("url")
+        .connect()
+        .await
+        .expect("connect");
+    pb::coordinator_client::CoordinatorClient::with_interceptor(
+        ch,
+        tandem_proto::AddToken::new(token).expect("token"),
+    )
+}
+
+pub fn status(url: &str) -> Option<pb::StatusReply> {
+    runtime().block_on(async {
+        let ch = tonic::transport::Endpoint::from_shared(url.to_string())
+            .ok()?
+            .connect_timeout(Duration::from_millis(500))
+            .connect()
+            .await
+            .ok()?;
+        let mut c = pb::coordinator_client::CoordinatorClient::with_interceptor(
+            ch,
+            tandem_proto::AddToken::new(TOKEN).ok()?,
+        );
+        c.status(pb::StatusRequest {}).await.ok().map(|r| r.into_inner())
+    })
+}
+
+/// A moto S3 server on a free loopback port, with a fresh bucket.
+pub struct S3Server {
+    child: Child,
+    pub endpoint: String,
+}
+
+impl S3Server {
+    /// Starts `moto_server` (PyPI `moto[server]`), installing it into
+    /// `target/ci-venv` first if it is on neither PATH nor there.
+    pub fn start() -> S3Server {
+        let moto = moto_server();
+        let port = {
+            let l = std::net::TcpListener::bind("127.0.0.1:0").expect("free port");
+            l.local_addr().expect("addr").port()
+        };
+        let child = Command::new(&moto)
+            .args(["-H", "127.0.0.1", "-p", &port.to_string()])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {} ({e})", moto.display()));
+        let endpoint = format!("http://127.0.0.1:{port}");
+        let t0 = Instant::now();
+        while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+            assert!(
+                t0.elapsed() < Duration::from_secs(30),
+                "moto_server did not start"
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        S3Server { child, endpoint }
+    }
+
+    /// The environment a process needs to use this server.
+    pub fn env(&self) -> Vec<(&'static str, String)> {
+        vec![
+            ("AWS_ENDPOINT_URL", self.endpoint.clone()),
+            ("AWS_ALLOW_HTTP", "true".into()),
+            ("AWS_ACCESS_KEY_ID", "test".into()),
+            ("AWS_SECRET_ACCESS_KEY", "test".into()),
+            ("AWS_REGION", "us-east-1".into()),
+        ]
+    }
+
+    /// Creates a bucket through moto's REST API (a plain HTTP PUT).
+    pub fn create_bucket(&self, name: &str) {
+        use std::io::{Read, Write};
+        let addr = self.endpoint.trim_start_matches("http://");
+        let mut s = std::net::TcpStream::connect(addr).expect("connect moto");
+        write!(
+            s,
+            "PUT /{name} HTTP/1.1\r\nHost: {addr}\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
+        )
+        .expect("write");
+        let mut resp = String::new();
+        let _ = s.read_to_string(&mut resp);
+        assert!(resp.starts_with("HTTP/1.1 200"), "create bucket: {resp}");
+    }
+}
+
+impl Drop for S3Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// The pin `.ci/run` installs too.
+const MOTO: &str = "moto[server]==5.2.5";
+
+fn moto_server() -> PathBuf {
+    if let Some(p) = std::env::var_os("PATH")
+        .iter()
+        .flat_map(std::env::split_paths)
+        .map(|d| d.join("moto_server"))
+        .find(|p| p.exists())
+    {
+        return p;
+    }
+    let target = tandem_bin()
+        .parent()
+        .and_then(Path::parent)
+        .expect("target dir")
+        .to_path_buf();
+    let venv = target.join("ci-venv");
+    let exe = venv.join("bin").join("moto_server");
+    if exe.exists() {
+        return exe;
+    }
+    let run = |cmd: &mut Command| cmd.status().map(|s| s.success()).unwrap_or(false);
+    let made = run(Command::new("python3").args(["-m", "venv"]).arg(&venv))
+        && run(Command::new(venv.join("bin").join("python")).args(["-m", "pip", "install", "-q", MOTO]));
+    assert!(
+        made && exe.exists(),
+        "cannot install {MOTO} into {} (needs python3 with venv and PyPI)",
+        venv.display()
+    );
+    exe
+}

@@ -1,0 +1,271 @@
+//! The distributed job with real processes: the policy digest is the
+//! single-process library's for 1, 2 or 3 workers and after every fault
+//! (worker killed, retryable error, hang, late join, all workers dead,
+//! coordinator killed and resumed), and bad peers are refused.
+
+use std::time::Duration;
+use tandem_e2e::*;
+use tandem_proto::pb;
+
+const LONG: Duration = Duration::from_secs(600);
+
+struct Setup {
+    _dir: tempfile::TempDir,
+    config: String,
+    store: String,
+    reference: String,
+}
+
+fn setup(seed: u64) -> Setup {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(seed);
+    let path = write_config(dir.path(), &cfg);
+    // The coordinator reads the file: so does the reference.
+    let cfg = tandem::Config::from_file(&path).unwrap();
+    let config = path.to_string_lossy().into_owned();
+    let store = dir.path().join("store").to_string_lossy().into_owned();
+    Setup {
+        reference: reference_digest(&cfg),
+        _dir: dir,
+        config,
+        store,
+    }
+}
+
+fn train_args<'a>(s: &'a Setup, job: &'a str) -> Vec<&'a str> {
+    vec!["--config", &s.config, "--store", &s.store, "--job", job]
+}
+
+/// Tasks done so far over the whole job (committed steps count fully).
+fn progressed(st: &pb::StatusReply, tasks: u64) -> bool {
+    st.steps_done > 0 || st.tasks_done >= tasks
+}
+
+#[test]
+fn digest_is_the_same_on_1_2_and_3_workers() {
+    let _g = serial();
+    let s = setup(11);
+    for n in 1..=3 {
+        let job = format!("w{n}");
+        let c = Coordinator::start(&train_args(&s, &job), "127.0.0.1:0", &[]);
+        let workers: Vec<_> = (0..n).map(|_| WorkerProc::start(&c.url, &[], &[])).collect();
+        let (st, digest, log) = c.finish(LONG);
+        assert!(st.success(), "{n} workers: {log}");
+        assert_eq!(
+            digest.as_deref(),
+            Some(s.reference.as_str()),
+            "{n} workers: {log}"
+        );
+        for w in workers {
+            let (ws, err) = w.wait(Duration::from_secs(30));
+            assert!(ws.success(), "worker: {err}");
+        }
+    }
+}
+
+#[test]
+fn worker_killed_mid_step() {
+    let _g = serial();
+    let s = setup(12);
+    let c = Coordinator::start(&train_args(&s, "kill"), "127.0.0.1:0", &[]);
+    let mut a = WorkerProc::start(&c.url, &[], &[]);
+    let _b = WorkerProc::start(&c.url, &[], &[]);
+    c.wait_for("progress", LONG, |st| progressed(st, 40) && st.workers.len() == 2);
+    a.child.kill().unwrap();
+    let (st, digest, log) = c.finish(LONG);
+    assert!(st.success(), "{log}");
+    assert_eq!(digest.as_deref(), Some(s.reference.as_str()), "{log}");
+}
+
+#[test]
+fn retryable_error_once_is_retried() {
+    let _g = serial();
+    let s = setup(13);
+    let c = Coordinator::start(&train_args(&s, "retry"), "127.0.0.1:0", &[]);
+    let _a = WorkerProc::start(&c.url, &[("TANDEM_CHAOS", "fail-once")], &[]);
+    c.wait_for("the retry", LONG, |st| st.retries >= 1);
+    let (st, digest, log) = c.finish(LONG);
+    assert!(st.success(), "{log}");
+    assert_eq!(digest.as_deref(), Some(s.reference.as_str()), "{log}");
+}
+
+#[test]
+fn hung_workers_lose_their_leases() {
+    let _g = serial();
+    let s = setup(14);
+    let c = Coordinator::start(&train_args(&s, "hang"), "127.0.0.1:0", &[]);
+    // One worker hangs with its first lease (no heartbeats, no result) ...
+    let _hung = WorkerProc::start(&c.url, &[("TANDEM_CHAOS", "hang")], &[]);
+    c.wait_for("the hung lease", LONG, |st| st.tasks_leased > 0);
+    // ... another is frozen mid-step (SIGSTOP) and thawed after its leases
+    // were re-leased, so its late results must be ignored.
+    let frozen = WorkerProc::start(&c.url, &[], &[]);
+    let _ok = WorkerProc::start(&c.url, &[], &[]);
+    c.wait_for("progress", LONG, |st| progressed(st, 40));
+    frozen.signal("STOP");
+    c.wait_for("the frozen worker to be lost", LONG, |st| st.workers.len() == 1);
+    frozen.signal("CONT");
+    let (st, digest, log) = c.finish(LONG);
+    assert!(st.success(), "{log}");
+    assert_eq!(digest.as_deref(), Some(s.reference.as_str()), "{log}");
+    assert!(log.contains("leases expired"), "{log}");
+}
+
+#[test]
+fn late_worker_and_all_workers_dying() {
+    let _g = serial();
+    let s = setup(15);
+    let c = Coordinator::start(&train_args(&s, "late"), "127.0.0.1:0", &[]);
+    let mut a = WorkerProc::start(&c.url, &[], &[]);
+    c.wait_for("progress", LONG, |st| progressed(st, 40));
+    // A second worker joins late.
+    let mut b = WorkerProc::start(&c.url, &[], &[]);
+    c.wait_for("two workers", LONG, |st| st.workers.len() == 2);
+    // Then every worker dies: the job waits and keeps its progress.
+    a.child.kill().unwrap();
+    b.child.kill().unwrap();
+    c.wait_for("no workers", LONG, |st| st.workers.is_empty());
+    let before = c.status().unwrap();
+    std::thread::sleep(Duration::from_secs(2));
+    let after = c.status().unwrap();
+    assert_eq!(after.state, "waiting for workers");
+    assert_eq!(
+        (after.steps_done, after.tasks_done),
+        (before.steps_done, before.tasks_done)
+    );
+    // A worker returns and the job finishes.
+    let _c = WorkerProc::start(&c.url, &[], &[]);
+    let (st, digest, log) = c.finish(LONG);
+    assert!(st.success(), "{log}");
+    assert_eq!(digest.as_deref(), Some(s.reference.as_str()), "{log}");
+}
+
+#[test]
+fn coordinator_killed_mid_step_then_resumed() {
+    let _g = serial();
+    let s = setup(16);
+    let mut c = Coordinator::start(&train_args(&s, "crash"), "127.0.0.1:0", &[]);
+    let port = c.port;
+    let _a = WorkerProc::start(&c.url, &[], &[]);
+    let _b = WorkerProc::start(&c.url, &[], &[]);
+    // Mid-step with checkpointed tasks: after the first step, some of the next.
+    c.wait_for("mid-step", LONG, |st| st.steps_done >= 1 && st.tasks_done >= 40);
+    c.kill();
+    // The workers retry until a coordinator is back on the same address.
+    let mut args = train_args(&s, "crash");
+    args.push("--resume");
+    let c2 = Coordinator::start(&args, &format!("127.0.0.1:{port}"), &[]);
+    let (st, digest, log) = c2.finish(LONG);
+    assert!(st.success(), "{log}");
+    assert!(log.contains("resumed step from checkpoints"), "{log}");
+    assert_eq!(digest.as_deref(), Some(s.reference.as_str()), "{log}");
+}
+
+#[test]
+fn bad_peers_are_refused() {
+    let _g = serial();
+    let s = setup(17);
+    let c = Coordinator::start(&train_args(&s, "bad"), "127.0.0.1:0", &[]);
+    // A worker with the wrong token is refused and exits non-zero.
+    let w = WorkerProc::start(&c.url, &[("TANDEM_TOKEN", "not-the-token")], &[]);
+    let (st, err) = w.wait(Duration::from_secs(30));
+    assert!(!st.success());
+    assert!(err.contains("refused") && err.contains("token"), "{err}");
+
+    runtime().block_on(async {
+        let mut wrong = client(&c.url, "nope").await;
+        let e = wrong.status(pb::StatusRequest {}).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::Unauthenticated);
+
+        let mut cl = client(&c.url, TOKEN).await;
+        let reg = |name: &str| pb::RegisterRequest {
+            protocol_version: tandem_proto::PROTOCOL_VERSION,
+            name: name.into(),
+            threads: 1,
+        };
+        let bad_version = cl
+            .register(pb::RegisterRequest {
+                protocol_version: 999,
+                ..reg("old")
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(bad_version.code(), tonic::Code::FailedPrecondition);
+        let a = cl.register(reg("a")).await.unwrap().into_inner().worker_id;
+        let b = cl.register(reg("b")).await.unwrap().into_inner().worker_id;
+        let lease = loop {
+            let r = cl
+                .lease(pb::LeaseRequest {
+                    worker_id: a,
+                    max_tasks: 2,
+                })
+                .await
+                .unwrap()
+                .into_inner();
+            match r.outcome {
+                Some(pb::lease_reply::Outcome::Lease(l)) => break l,
+                _ => tokio::time::sleep(Duration::from_millis(50)).await,
+            }
+        };
+        let task = lease.tasks[0];
+        let fit = |n: usize, x: f64| pb::CellFit {
+            key: task.key,
+            attempt: task.attempt,
+            coefficients: vec![x; n],
+            r2: 0.5,
+            nnz: 3,
+            resid_sd: 1.0,
+            iterations: 1,
+        };
+        let submit = |worker_id, lease_id, fits| pb::SubmitRequest {
+            worker_id,
+            lease_id,
+            fits,
+            failures: vec![],
+            release: false,
+        };
+        // Another worker's lease.
+        let e = cl
+            .submit(submit(b, lease.lease_id, vec![fit(36, 0.0)]))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::PermissionDenied, "{e:?}");
+        // A lease nobody holds: stale, ignored.
+        let r = cl
+            .submit(submit(b, 987_654, vec![fit(36, 0.0)]))
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!((r.accepted, r.ignored), (0, 1));
+        // Malformed: wrong dimension, then a non-finite coefficient.
+        let e = cl
+            .submit(submit(a, lease.lease_id, vec![fit(35, 0.0)]))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().contains("35 coefficients"), "{}", e.message());
+        let e = cl
+            .submit(submit(a, lease.lease_id, vec![fit(36, f64::NAN)]))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().contains("non-finite"), "{}", e.message());
+        // An unknown worker.
+        let e = cl
+            .lease(pb::LeaseRequest {
+                worker_id: 424_242,
+                max_tasks: 1,
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::NotFound);
+    });
+    // The job still finishes right with an honest worker, and one that
+    // sends a malformed result once.
+    let _w1 = WorkerProc::start(&c.url, &[("TANDEM_CHAOS", "malformed")], &[]);
+    let _w2 = WorkerProc::start(&c.url, &[], &[]);
+    let (st, digest, log) = c.finish(LONG);
+    assert!(st.success(), "{log}");
+    assert!(log.contains("malformed result rejected"), "{log}");
+    assert_eq!(digest.as_deref(), Some(s.reference.as_str()), "{log}");
+}
