@@ -50,6 +50,10 @@ pub struct Config {
     pub partition: PartitionConfig,
     pub regression: RegressionConfig,
     pub evaluation: EvaluationConfig,
+    /// The uncoordinated baseline (SPEC 7). Defaults to the paper's grid so
+    /// configs written before the section existed still load.
+    #[serde(default)]
+    pub uncoordinated: UncoordinatedConfig,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -380,6 +384,7 @@ impl Config {
         if e.transient_runs == 0 {
             return Err(invalid("evaluation.transient_runs", "must be at least 1"));
         }
+        self.uncoordinated.validate(g, u.roll_set_deg.len())?;
         Ok(())
     }
 
@@ -431,6 +436,11 @@ impl Config {
     /// Barrier radius `mu_rho + barrier_sigmas * sigma_rho`, m.
     pub fn barrier_radius(&self) -> f64 {
         self.mesh.rho_mean + self.mesh.barrier_sigmas * self.mesh.rho_std
+    }
+
+    /// Horizon of the uncoordinated baseline: its own field, else `timing.horizon`.
+    pub fn uncoordinated_horizon(&self) -> usize {
+        self.uncoordinated.horizon.unwrap_or(self.timing.horizon)
     }
 }
 
@@ -527,6 +537,118 @@ fn validate_roll_set(set: &[f64], delta: f64) -> Result<(), ConfigError> {
         }
     }
     Ok(())
+}
+
+/// The uncoordinated baseline (SPEC 7): single-UAV grid Monte Carlo value
+/// iteration. Speeds span `[target.v_min, target.v_max]`; relative
+/// positions `[-position_max, position_max]` on both axes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UncoordinatedConfig {
+    /// Half-width of the relative-position grid, m; a multiple of `position_step`.
+    pub position_max: f64,
+    /// Position grid step, m.
+    pub position_step: f64,
+    /// Relative-heading grid step, deg; divides 360.
+    pub heading_step_deg: f64,
+    /// Target-speed grid step, m/s; divides `target.v_max - target.v_min`.
+    pub speed_step: f64,
+    /// Sampled successors `N_s` averaged per (grid state, action).
+    pub samples: usize,
+    /// Horizon in steps; absent means `timing.horizon` (SPEC 7: same K).
+    #[serde(default)]
+    pub horizon: Option<usize>,
+    /// Grid states per task of the distributed job.
+    pub chunk_states: usize,
+}
+
+impl Default for UncoordinatedConfig {
+    /// The paper's grid (SPEC 7).
+    fn default() -> Self {
+        UncoordinatedConfig {
+            position_max: 225.0,
+            position_step: 5.0,
+            heading_step_deg: 15.0,
+            speed_step: 0.5,
+            samples: 1000,
+            horizon: None,
+            chunk_states: 65536,
+        }
+    }
+}
+
+/// Largest position grid side: keeps grid-unit rounding exact in `f32`
+/// (the solver's hot loop) with a wide margin.
+pub const UNCOORDINATED_MAX_SIDE: usize = 4097;
+/// Largest grid: state indices are `u32` and a value table is 4 bytes a state.
+pub const UNCOORDINATED_MAX_STATES: u64 = 1 << 30;
+
+impl UncoordinatedConfig {
+    /// Grid points per axis: `(position_side, headings, speeds)`, for a
+    /// section that passed validation.
+    pub fn grid_sizes(&self, target: &TargetConfig) -> (usize, usize, usize) {
+        let side = 2 * (self.position_max / self.position_step).round() as usize + 1;
+        let headings = (360.0 / self.heading_step_deg).round() as usize;
+        let speeds = ((target.v_max - target.v_min) / self.speed_step).round() as usize + 1;
+        (side, headings, speeds)
+    }
+
+    fn validate(&self, target: &TargetConfig, rolls: usize) -> Result<(), ConfigError> {
+        positive("uncoordinated.position_max", self.position_max)?;
+        positive("uncoordinated.position_step", self.position_step)?;
+        if !divides(self.position_step, self.position_max) {
+            return Err(invalid(
+                "uncoordinated.position_step",
+                format!(
+                    "must divide uncoordinated.position_max = {} m into whole steps",
+                    self.position_max
+                ),
+            ));
+        }
+        if 2.0 * (self.position_max / self.position_step).round() + 1.0 > UNCOORDINATED_MAX_SIDE as f64 {
+            return Err(invalid(
+                "uncoordinated.position_step",
+                format!("at most {UNCOORDINATED_MAX_SIDE} grid points per axis"),
+            ));
+        }
+        positive("uncoordinated.heading_step_deg", self.heading_step_deg)?;
+        if self.heading_step_deg > 360.0 || !divides(self.heading_step_deg, 360.0) {
+            return Err(invalid(
+                "uncoordinated.heading_step_deg",
+                "must divide 360 deg into whole steps",
+            ));
+        }
+        positive("uncoordinated.speed_step", self.speed_step)?;
+        if !divides(self.speed_step, target.v_max - target.v_min) {
+            return Err(invalid(
+                "uncoordinated.speed_step",
+                format!(
+                    "must divide target.v_max - target.v_min = {} m/s into whole steps",
+                    target.v_max - target.v_min
+                ),
+            ));
+        }
+        if self.samples == 0 {
+            return Err(invalid("uncoordinated.samples", "must be at least 1"));
+        }
+        if self.horizon == Some(0) {
+            return Err(invalid("uncoordinated.horizon", "must be at least 1 step"));
+        }
+        if self.chunk_states == 0 {
+            return Err(invalid("uncoordinated.chunk_states", "must be at least 1"));
+        }
+        let (side, headings, speeds) = self.grid_sizes(target);
+        let states = (side * side) as u64 * headings as u64 * speeds as u64 * rolls as u64;
+        if states > UNCOORDINATED_MAX_STATES {
+            return Err(invalid(
+                "uncoordinated.position_step",
+                format!(
+                    "the grid would have up to {states} states ({side}^2 positions x {headings} headings x {speeds} speeds x rolls); at most {UNCOORDINATED_MAX_STATES}"
+                ),
+            ));
+        }
+        Ok(())
+    }
 }
 
 #[cfg(test)]

@@ -27,6 +27,9 @@ pub enum Purpose {
     Sampling,
     /// Benchmarks and tests.
     Test,
+    /// Uncoordinated baseline value iteration (ids: altitude, k, heading,
+    /// roll, action, speed grid indices).
+    Uncoordinated,
 }
 
 impl Purpose {
@@ -38,6 +41,7 @@ impl Purpose {
             Purpose::Evaluation => b"evaluation",
             Purpose::Sampling => b"sampling",
             Purpose::Test => b"test",
+            Purpose::Uncoordinated => b"uncoordinated",
         }
     }
 }
