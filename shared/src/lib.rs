@@ -24,6 +24,7 @@ pub mod target;
 pub mod training;
 pub mod trig;
 pub mod uav;
+pub mod uncoordinated;
 
 pub use config::{Config, ConfigError, Symmetry};
 pub use gec::{CostKind, Gec};
