@@ -38,6 +38,31 @@ fn uncoordinated(c: &mut Criterion) {
         b.iter(|| run_chunk(&ctx, task, &v_next).expect("valid task"))
     });
     g.finish();
+    // On a shared machine wall time understates the kernel: also report
+    // lookups per second of this thread's CPU time (Linux only).
+    if let Some(t0) = thread_cpu_ns() {
+        let reps = 3;
+        for _ in 0..reps {
+            run_chunk(&ctx, task, &v_next).expect("valid task");
+        }
+        if let Some(t1) = thread_cpu_ns() {
+            let secs = (t1 - t0) as f64 * 1e-9;
+            eprintln!(
+                "uncoordinated: {:.3e} lookups per CPU second ({reps} runs, {secs:.2} s CPU)",
+                (reps as u64 * lookups) as f64 / secs
+            );
+        }
+    }
+}
+
+/// CPU time of the calling thread, ns (`/proc/thread-self/schedstat`).
+fn thread_cpu_ns() -> Option<u64> {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
 }
 
 criterion_group!(benches, uncoordinated);
