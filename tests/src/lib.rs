@@ -100,7 +100,20 @@ pub struct Coordinator {
 
 impl Coordinator {
     /// `tandem train --workers 0` with `args`, on `listen` (port 0: any).
+    /// A process that exits before announcing its address is reported and
+    /// started once more (seen once under heavy load, with no output; the
+    /// report keeps it visible).
     pub fn start(args: &[&str], listen: &str, env: &[(&str, &str)]) -> Coordinator {
+        match Self::try_start(args, listen, env) {
+            Ok(c) => c,
+            Err(first) => {
+                eprintln!("coordinator start failed, retrying once: {first}");
+                Self::try_start(args, listen, env).unwrap_or_else(|e| panic!("{e}"))
+            }
+        }
+    }
+
+    fn try_start(args: &[&str], listen: &str, env: &[(&str, &str)]) -> Result<Coordinator, String> {
         let mut cmd = Command::new(tandem_bin());
         cmd.arg("train")
             .args(["--workers", "0", "--listen", listen, "--quiet"])
@@ -133,20 +146,24 @@ impl Coordinator {
         }
         let url = match rx.recv_timeout(Duration::from_secs(120)) {
             Ok(u) => u,
-            Err(_) => {
+            Err(e) => {
                 let _ = child.kill();
-                panic!("coordinator did not start:\n{}", log.lock().unwrap());
+                let status = child.wait();
+                return Err(format!(
+                    "coordinator did not start ({e:?}, exit {status:?}):\n{}",
+                    log.lock().unwrap()
+                ));
             }
         };
         let port = url.rsplit(':').next().and_then(|p| p.parse().ok()).expect("port");
         let stdout = child.stdout.take();
-        Coordinator {
+        Ok(Coordinator {
             child,
             url,
             port,
             log,
             stdout,
-        }
+        })
     }
 
     pub fn log(&self) -> String {
