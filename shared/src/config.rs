@@ -50,6 +50,10 @@ pub struct Config {
     pub partition: PartitionConfig,
     pub regression: RegressionConfig,
     pub evaluation: EvaluationConfig,
+    /// Coordinated standoff tracking baseline (SPEC 7). Defaults to the
+    /// paper's values so configs written before the section existed load.
+    #[serde(default)]
+    pub standoff: StandoffConfig,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -180,6 +184,9 @@ pub struct EvaluationConfig {
     pub transient_z0: [f64; 9],
     /// Transient runs.
     pub transient_runs: usize,
+    /// Samples per action of the greedy baseline's one-step lookahead.
+    #[serde(default = "default_greedy_samples")]
+    pub greedy_samples: usize,
 }
 
 const PAPER_TOML: &str = include_str!("../presets/paper.toml");
@@ -380,6 +387,10 @@ impl Config {
         if e.transient_runs == 0 {
             return Err(invalid("evaluation.transient_runs", "must be at least 1"));
         }
+        if e.greedy_samples == 0 {
+            return Err(invalid("evaluation.greedy_samples", "must be at least 1"));
+        }
+        self.standoff.validate()?;
         Ok(())
     }
 
@@ -529,6 +540,51 @@ fn validate_roll_set(set: &[f64], delta: f64) -> Result<(), ConfigError> {
     Ok(())
 }
 
+fn default_greedy_samples() -> usize {
+    16
+}
+
+/// The standoff baseline's guidance parameters (SPEC 7, see
+/// `tandem::standoff` for the law they enter).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StandoffConfig {
+    /// A fixed standoff radius `rho_s`, m. Absent: the minimum feasible
+    /// radius `(v + mu_s)^2 / (g tan(phi_max))` of SPEC 7 at the current
+    /// target speed `v`.
+    #[serde(default)]
+    pub radius: Option<f64>,
+    /// Relative radius change per radian of orbital-phase error.
+    pub phase_gain: f64,
+    /// Bound on the relative radius change of the phase controller.
+    pub max_radius_change: f64,
+    /// Heading-error feedback gain of the guidance law, 1/s.
+    pub heading_gain: f64,
+}
+
+impl Default for StandoffConfig {
+    fn default() -> Self {
+        StandoffConfig {
+            radius: None,
+            phase_gain: 0.3,
+            max_radius_change: 0.3,
+            heading_gain: 0.5,
+        }
+    }
+}
+
+impl StandoffConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        if let Some(r) = self.radius {
+            positive("standoff.radius", r)?;
+        }
+        non_negative("standoff.phase_gain", self.phase_gain)?;
+        non_negative("standoff.max_radius_change", self.max_radius_change)?;
+        positive("standoff.heading_gain", self.heading_gain)?;
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -626,6 +682,18 @@ mod tests {
         let mut c = paper();
         c.mesh.rho_std = f64::NAN;
         expect_field(&c, "mesh.rho_std");
+
+        let mut c = paper();
+        c.evaluation.greedy_samples = 0;
+        expect_field(&c, "evaluation.greedy_samples");
+
+        let mut c = paper();
+        c.standoff.radius = Some(-5.0);
+        expect_field(&c, "standoff.radius");
+
+        let mut c = paper();
+        c.standoff.heading_gain = 0.0;
+        expect_field(&c, "standoff.heading_gain");
     }
 
     #[test]
@@ -639,6 +707,19 @@ mod tests {
         assert!(d[0].starts_with("seed: 20240601 -> 1"), "{d:?}");
         assert!(d[1].starts_with("uav.altitudes:"), "{d:?}");
         assert!(a.diff(&a).is_empty());
+    }
+
+    #[test]
+    fn configs_without_the_baseline_fields_get_their_defaults() {
+        // Files written before `[standoff]` and `greedy_samples` existed.
+        let full = paper().to_toml();
+        let start = full.find("[standoff]").expect("the preset has [standoff]");
+        let old = full[..start].replace("greedy_samples = 16\n", "");
+        assert!(!old.contains("greedy_samples"), "{old}");
+        let c = Config::from_toml_str(&old, "old.toml").unwrap();
+        assert_eq!(c.standoff, StandoffConfig::default());
+        assert_eq!(c.evaluation.greedy_samples, 16);
+        assert_eq!(c, paper(), "the paper preset's values are the defaults");
     }
 
     #[test]

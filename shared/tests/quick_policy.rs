@@ -39,7 +39,7 @@ fn quick_policy_beats_random_and_greedy() {
     let init = |_: u64, rng: &mut tandem::Stream| initial_condition(&cfg, &rolls, rng);
     let greedy = GreedyStrategy {
         kernel: &ctx.kernel,
-        samples: 16,
+        samples: cfg.evaluation.greedy_samples,
         seed,
     };
     let random = RandomStrategy {
