@@ -14,6 +14,7 @@ use crate::policy::Controller;
 use crate::rng::{Purpose, Stream, StreamKey};
 use crate::roll::RollSet;
 use crate::state::{JointAction, State, UavRel};
+use crate::target::TargetState;
 use rayon::prelude::*;
 
 /// Anything that picks roll setpoints for a state.
@@ -121,6 +122,77 @@ pub struct RunResult {
     pub costs: Vec<f64>,
 }
 
+/// What a closed-loop run reports after each step.
+#[derive(Debug, Clone, Copy)]
+pub struct StepView<'a> {
+    /// Index of the step just taken (0 = the first transition).
+    pub step: usize,
+    /// The action applied (after any fallback to holding).
+    pub action: JointAction,
+    /// The target-centric state after the step.
+    pub state: &'a State,
+    /// Plain cost `g` of that state, m^2.
+    pub cost: f64,
+    /// The target in the world frame after the step, when the run tracks it.
+    pub target: Option<TargetState>,
+}
+
+/// The stream run `i` of an experiment draws its transitions (and its
+/// initial condition, if random) from. `experiment` 0 is the steady state
+/// (the stream `simulate_runs` has always used); other experiments get
+/// their own family so they never share draws with it.
+pub fn run_stream(seed: u64, experiment: u64, run: u64) -> Stream {
+    if experiment == 0 {
+        Stream::new(seed, Purpose::Evaluation, &[0, run])
+    } else {
+        Stream::new(seed, Purpose::Evaluation, &[3, experiment, run])
+    }
+}
+
+/// One closed-loop run of `steps` steps from `start`, drawing from `rng`;
+/// `observe` sees every step. `run` is passed to the strategy (its own
+/// draws). With `target0` the world-frame target is tracked from there
+/// (the draws replayed by [`TransitionKernel::target_motion`], so the
+/// trajectory and costs are the same bits as without tracking).
+#[allow(clippy::too_many_arguments)]
+pub fn run_closed_loop(
+    kernel: &TransitionKernel,
+    strategy: &dyn Strategy,
+    rng: &mut Stream,
+    run: u64,
+    start: State,
+    steps: usize,
+    target0: Option<TargetState>,
+    observe: &mut dyn FnMut(&StepView<'_>),
+) {
+    let mut s = start;
+    let mut target = target0;
+    for t in 0..steps {
+        let mut a = strategy.decide(&s, run, t);
+        // An action outside U(r) is a strategy bug: hold instead.
+        if !kernel.uav.rolls.is_allowed(s.uav[0].roll, a.0[0])
+            || !kernel.uav.rolls.is_allowed(s.uav[1].roll, a.0[1])
+        {
+            a = JointAction([s.uav[0].roll, s.uav[1].roll]);
+        }
+        if let Some(tw) = &target {
+            let d = kernel.target_motion(&s, a, rng);
+            target = Some(TransitionKernel::move_target(tw, &d));
+        }
+        let (next, c) = kernel
+            .step_one(&s, a, rng, CostKind::Plain)
+            .unwrap_or((s, f64::NAN));
+        s = next;
+        observe(&StepView {
+            step: t,
+            action: a,
+            state: &s,
+            cost: c,
+            target,
+        });
+    }
+}
+
 /// Runs `runs` closed-loop simulations of `steps` steps each, in parallel.
 /// `initial(i, rng)` gives run i's start (drawn from the run's stream).
 pub fn simulate_runs(
@@ -135,27 +207,12 @@ pub fn simulate_runs(
     (0..runs as u64)
         .into_par_iter()
         .map(|i| {
-            let mut rng = Stream::new(seed, Purpose::Evaluation, &[0, i]);
-            let mut s = initial(i, &mut rng);
+            let mut rng = run_stream(seed, 0, i);
+            let s = initial(i, &mut rng);
             let mut costs = Vec::with_capacity(steps);
-            for t in 0..steps {
-                let a = strategy.decide(&s, i, t);
-                match kernel.step_one(&s, a, &mut rng, CostKind::Plain) {
-                    Ok((next, c)) => {
-                        s = next;
-                        costs.push(c);
-                    }
-                    // An action outside U(r) is a strategy bug: hold instead.
-                    Err(_) => {
-                        let hold = JointAction([s.uav[0].roll, s.uav[1].roll]);
-                        let (next, c) = kernel
-                            .step_one(&s, hold, &mut rng, CostKind::Plain)
-                            .unwrap_or((s, f64::NAN));
-                        s = next;
-                        costs.push(c);
-                    }
-                }
-            }
+            run_closed_loop(kernel, strategy, &mut rng, i, s, steps, None, &mut |v| {
+                costs.push(v.cost)
+            });
             let tail = &costs[warmup.min(steps)..];
             let mean_cost = tail.iter().sum::<f64>() / tail.len().max(1) as f64;
             RunResult { mean_cost, costs }

@@ -18,7 +18,7 @@ use crate::gec::{CostKind, Gec};
 use crate::rng::Stream;
 use crate::roll::{RollIndex, RollLibrary};
 use crate::state::{JointAction, State, UavRel};
-use crate::target::{TargetControl, TargetModel};
+use crate::target::{TargetControl, TargetModel, TargetState, TargetStep};
 use crate::trig::sin_cos;
 use crate::uav::UavModel;
 use crate::wrap_angle;
@@ -435,6 +435,30 @@ impl TransitionKernel {
         }
     }
 
+    /// The target's motion in the transition `step_one(s, a, rng)` would
+    /// make, from a copy of `rng` (the caller's stream is not advanced). It
+    /// replays the kernel's draw order, so the result is the exact target
+    /// displacement behind the new target-centric state.
+    pub fn target_motion(&self, s: &State, a: JointAction, rng: &Stream) -> TargetStep {
+        let mut probe = rng.clone();
+        let _ = self.uav.sample_displacement(s.uav[0].roll, a.0[0], &mut probe);
+        let _ = self.uav.sample_displacement(s.uav[1].roll, a.0[1], &mut probe);
+        let c = self.target.sample_control(s.v, &mut probe);
+        self.target.advance(s.v, c)
+    }
+
+    /// A world-frame target state moved by a [`TargetStep`] (given in the
+    /// target's start frame).
+    pub fn move_target(t: &TargetState, d: &TargetStep) -> TargetState {
+        let (sn, cs) = sin_cos(t.psi);
+        TargetState {
+            x: t.x + cs * d.dx - sn * d.dy,
+            y: t.y + sn * d.dx + cs * d.dy,
+            psi: wrap_angle(t.psi + d.dpsi),
+            v: d.v,
+        }
+    }
+
     /// One transition of a single state (same draws as the batch path).
     pub fn step_one(
         &self,
@@ -538,6 +562,39 @@ mod tests {
             assert_eq!(got.v, want.v);
             assert!((costs[i] - k.cost(CostKind::Plain, &want)).abs() < 1e-9 * costs[i]);
             let _: UavPose = p1;
+        }
+    }
+
+    #[test]
+    fn target_motion_replays_the_kernel_target() {
+        // World target from `target_motion`, UAVs placed from the new
+        // relative state, must equal stepping every vehicle in the world.
+        let (_, k) = kernel();
+        let (b, acts) = states(100);
+        let key = StreamKey::new(8, Purpose::Test, &[]);
+        for (i, &a) in acts.iter().enumerate() {
+            let s = b.get(i);
+            let t0 = TargetState {
+                x: 30.0,
+                y: -20.0,
+                psi: 0.7,
+                v: s.v,
+            };
+            let mut rng = key.stream(i as u64);
+            let d = k.target_motion(&s, a, &rng);
+            let (next, _) = k.step_one(&s, a, &mut rng, CostKind::Plain).unwrap();
+            let t1 = TransitionKernel::move_target(&t0, &d);
+            let mut w = key.stream(i as u64);
+            let p1 = k.uav.step(s.uav[0].to_world(&t0), a.0[0], &mut w);
+            let p2 = k.uav.step(s.uav[1].to_world(&t0), a.0[1], &mut w);
+            let t_ref = k.target.step(t0, &mut w);
+            assert!((t1.x - t_ref.x).abs() < 1e-9 && (t1.y - t_ref.y).abs() < 1e-9);
+            assert!(wrap_angle(t1.psi - t_ref.psi).abs() < 1e-12);
+            assert_eq!(t1.v, next.v);
+            for (p, rel) in [(p1, next.uav[0]), (p2, next.uav[1])] {
+                let q = rel.to_world(&t1);
+                assert!((q.x - p.x).abs() < 1e-9 && (q.y - p.y).abs() < 1e-9);
+            }
         }
     }
 
