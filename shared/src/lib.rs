@@ -17,6 +17,7 @@ pub mod partition;
 pub mod policy;
 pub mod rng;
 pub mod roll;
+pub mod standoff;
 pub mod state;
 pub mod store;
 pub mod symmetry;
