@@ -9,6 +9,7 @@
 pub mod basis;
 pub mod closed_loop;
 pub mod config;
+pub mod eval;
 pub mod gec;
 pub mod kernel;
 pub mod lasso;
