@@ -35,6 +35,11 @@ pub enum Command {
     /// Inspect, query and export trained policies.
     #[command(subcommand)]
     Policy(PolicyCommand),
+    /// Evaluate a trained policy against the baselines (SPEC 8): summary,
+    /// report and figures in --out.
+    Eval(EvalArgs),
+    /// One closed-loop run of a strategy: every vehicle's state per step as CSV.
+    Simulate(SimulateArgs),
 }
 
 /// Default policy store: a directory beside the working directory.
@@ -117,6 +122,76 @@ pub struct QueryArgs {
     /// speed (m/s).
     #[arg(long, value_name = "X1,Y1,PSI1,R1,X2,Y2,PSI2,R2,V", allow_hyphen_values = true, value_parser = parse_state9)]
     pub state: [f64; 9],
+}
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Trained job to evaluate (JOB or JOB@VERSION); its config sets the
+    /// protocol (evaluation, standoff sections).
+    #[arg(long, value_name = "JOB[@VERSION]")]
+    pub job: String,
+    #[command(flatten)]
+    pub store: StoreArg,
+    /// Job of the uncoordinated (single-UAV grid DP) baseline to include.
+    #[arg(long, value_name = "JOB")]
+    pub uncoordinated: Option<String>,
+    /// Steady-state runs [default: evaluation.runs of the job's config].
+    #[arg(long, value_name = "N", value_parser = parse_at_least_one)]
+    pub runs: Option<u64>,
+    /// Seed of the evaluation streams [default: the job's seed].
+    #[arg(long, value_name = "S")]
+    pub seed: Option<u64>,
+    /// Transient runs [default: evaluation.transient_runs].
+    #[arg(long, value_name = "N", value_parser = parse_at_least_one)]
+    pub transient_runs: Option<u64>,
+    /// Worker threads [default: all cores].
+    #[arg(long, value_name = "N", value_parser = parse_at_least_one)]
+    pub threads: Option<u64>,
+    /// Also write every step (steps.csv) and every transient cost
+    /// (transient.csv): runs x steps rows, large at the paper's N.
+    #[arg(long)]
+    pub raw: bool,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+    /// Output directory (created if absent).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+}
+
+/// Strategies `tandem simulate` can fly.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum StrategyName {
+    /// The job's trained policy (mu_0, receding horizon).
+    Coordinated,
+    /// Coordinated standoff tracking (Lyapunov guidance field, phase control).
+    Standoff,
+    /// One-step lookahead on the fused cost.
+    Greedy,
+}
+
+#[derive(Debug, Args)]
+pub struct SimulateArgs {
+    /// Trained job (JOB or JOB@VERSION): its models, and its policy for
+    /// --strategy coordinated.
+    #[arg(long, value_name = "JOB[@VERSION]")]
+    pub job: String,
+    #[command(flatten)]
+    pub store: StoreArg,
+    /// Steps of Ts seconds.
+    #[arg(long, value_name = "T", value_parser = parse_at_least_one)]
+    pub steps: u64,
+    /// Seed: the run is steady-state run 0 of `tandem eval --seed S`.
+    #[arg(long, value_name = "S")]
+    pub seed: u64,
+    /// Output CSV (written atomically).
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+    /// Also draw the trajectory and time series (.png or .svg).
+    #[arg(long, value_name = "FILE")]
+    pub plot: Option<PathBuf>,
+    #[arg(long, value_enum, default_value = "coordinated")]
+    pub strategy: StrategyName,
 }
 
 /// Parses nine comma-separated finite numbers.

@@ -5,6 +5,7 @@
 
 mod cli;
 mod commands;
+mod figures;
 mod output;
 mod plot;
 

@@ -57,12 +57,12 @@ pub struct SamplePlot {
 }
 
 const SIZE: (u32, u32) = (1400, 700);
-const FONT: &str = "sans-serif";
+pub(crate) const FONT: &str = "sans-serif";
 const HIST_BINS: usize = 30;
 
 /// Registers the embedded DejaVu Sans once: the `ab_glyph` text backend
 /// has no system font lookup.
-fn ensure_font() -> Result<()> {
+pub(crate) fn ensure_font() -> Result<()> {
     static OK: OnceLock<bool> = OnceLock::new();
     let ok = *OK.get_or_init(|| register_font(FONT, FontStyle::Normal, dejavu::sans::regular()).is_ok());
     if ok {
@@ -101,7 +101,7 @@ pub fn draw(path: &Path, fmt: PlotFormat, p: &SamplePlot) -> Result<()> {
 }
 
 /// plotters' errors borrow the backend's error type; flatten to text.
-fn pe<E: std::fmt::Display>(e: E) -> anyhow::Error {
+pub(crate) fn pe<E: std::fmt::Display>(e: E) -> anyhow::Error {
     anyhow!("{e}")
 }
 
@@ -164,7 +164,7 @@ pub fn equal_aspect(x: (f64, f64), y: (f64, f64), px: u32, py: u32) -> ((f64, f6
     (grow(x, px), grow(y, py))
 }
 
-fn axis_style<'a, DB: DrawingBackend, X, Y>(
+pub(crate) fn axis_style<'a, DB: DrawingBackend, X, Y>(
     chart: &mut ChartContext<'a, DB, Cartesian2d<X, Y>>,
     x_label: &str,
     y_label: &str,
@@ -189,7 +189,9 @@ where
 }
 
 /// Common chart frame of a panel (same margins for the probe and the chart).
-fn frame<'a, 'b, DB: DrawingBackend>(area: &'a DrawingArea<DB, Shift>) -> ChartBuilder<'a, 'b, DB> {
+pub(crate) fn frame<'a, 'b, DB: DrawingBackend>(
+    area: &'a DrawingArea<DB, Shift>,
+) -> ChartBuilder<'a, 'b, DB> {
     let mut b = ChartBuilder::on(area);
     b.margin(15).x_label_area_size(50).y_label_area_size(70);
     b

@@ -3,9 +3,11 @@
 
 pub mod config;
 pub mod cost;
+pub mod eval;
 pub mod policy;
 pub mod roll_library;
 pub mod sample;
+pub mod simulate;
 pub mod train;
 
 use crate::cli::{Command, ConfigCommand, ConfigSource, PolicyCommand, SampleCommand, DEFAULT_PRESET};
@@ -27,6 +29,8 @@ pub fn run(cmd: Command) -> Result<()> {
         Command::Policy(PolicyCommand::Export { job, store, out }) => {
             policy::export(&job, &store.store, &out)
         }
+        Command::Eval(args) => eval::run(&args),
+        Command::Simulate(args) => simulate::run(&args),
     }
 }
 

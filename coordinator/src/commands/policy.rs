@@ -6,7 +6,7 @@ use anyhow::{bail, Context, Result};
 use std::path::Path;
 use tandem::policy::{Controller, DeployedPolicy, PolicyData};
 use tandem::store::{Manifest, PolicyStore};
-use tandem::{RollSet, State, UavRel};
+use tandem::{RollLibrary, RollSet, State, UavRel};
 
 /// Splits `JOB[@VERSION]`.
 fn parse_job_ref(s: &str) -> Result<(&str, Option<u64>)> {
@@ -61,6 +61,25 @@ fn load_policy(
         );
     }
     Ok((m, p))
+}
+
+/// A trained job's policy and the roll library it was trained with (the
+/// closed-loop simulation of an evaluation needs the same UAV model).
+pub fn load_job(store_url: &str, job_ref: &str) -> Result<(Manifest, PolicyData, RollLibrary)> {
+    let store = PolicyStore::open(store_url)?;
+    let rt = super::runtime()?;
+    let (m, p) = load_policy(&store, &rt, job_ref)?;
+    let bytes = rt.block_on(store.get_blob(&m.roll_library_blob))?;
+    let origin = format!("roll library blob {} of job `{}`", m.roll_library_blob, m.job);
+    let lib = RollLibrary::from_csv(&String::from_utf8_lossy(&bytes), &origin, &p.config)?;
+    if lib.content_hash() != p.provenance.roll_library_hash {
+        bail!(
+            "{origin}: content hash {} does not match the policy's provenance {}",
+            lib.content_hash(),
+            p.provenance.roll_library_hash
+        );
+    }
+    Ok((m, p, lib))
 }
 
 pub fn list(store_url: &str) -> Result<()> {

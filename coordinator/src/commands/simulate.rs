@@ -1,0 +1,93 @@
+//! `tandem simulate`: one closed-loop run, every vehicle's state per step.
+
+use crate::cli::{SimulateArgs, StrategyName};
+use crate::output;
+use anyhow::Result;
+use std::fmt::Write as _;
+use tandem::closed_loop::{GreedyStrategy, Strategy};
+use tandem::eval::{sample_run, SampleRun};
+use tandem::policy::Controller;
+use tandem::standoff::StandoffStrategy;
+use tandem::TransitionKernel;
+
+pub fn run(args: &SimulateArgs) -> Result<()> {
+    output::check_parent_dir(&args.out, "--out")?;
+    if let Some(p) = &args.plot {
+        output::check_parent_dir(p, "--plot")?;
+        crate::plot::PlotFormat::from_path(p)?;
+    }
+    let (_, policy, lib) = super::policy::load_job(&args.store.store, &args.job)?;
+    let cfg = &policy.config;
+    let kernel = TransitionKernel::new(cfg, &lib);
+    let controller;
+    let standoff;
+    let greedy;
+    let strategy: &dyn Strategy = match args.strategy {
+        StrategyName::Coordinated => {
+            controller = Controller::from_policy(&policy)?;
+            &controller
+        }
+        StrategyName::Standoff => {
+            standoff = StandoffStrategy::new(cfg);
+            &standoff
+        }
+        StrategyName::Greedy => {
+            greedy = GreedyStrategy {
+                kernel: &kernel,
+                samples: cfg.evaluation.greedy_samples,
+                seed: args.seed,
+            };
+            &greedy
+        }
+    };
+    let rec = sample_run(cfg, &kernel, strategy, args.seed, 0, args.steps as usize);
+    output::write_atomic(&args.out, csv(&rec).as_bytes())?;
+    if let Some(p) = &args.plot {
+        crate::figures::draw_simulation(p, &rec, cfg.timing.ts)?;
+    }
+    let n = rec.cost.len().saturating_sub(1).max(1) as f64;
+    eprintln!(
+        "{} steps of {}: mean cost {:.2} m^2 (steps 1..={})",
+        args.steps,
+        rec.strategy,
+        rec.cost.iter().skip(1).sum::<f64>() / n,
+        args.steps
+    );
+    Ok(())
+}
+
+/// The CSV of a run: row `step` is the state after `step` transitions
+/// (0: the start). World frame, metres, degrees (headings counter-clockwise
+/// from east, rolls positive right wing down), m/s, m^2.
+pub fn csv(r: &SampleRun) -> String {
+    let mut s = String::from(
+        "step,t_s,target_x,target_y,target_heading_deg,target_speed,\
+         uav1_x,uav1_y,uav1_heading_deg,uav1_roll_deg,\
+         uav2_x,uav2_y,uav2_heading_deg,uav2_roll_deg,rho1,rho2,gamma_deg,cost\n",
+    );
+    for k in 0..r.len() {
+        let (t, a, b) = (r.target[k], r.uav[0][k], r.uav[1][k]);
+        let _ = writeln!(
+            s,
+            "{k},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            r.time[k],
+            t[0],
+            t[1],
+            t[2].to_degrees(),
+            t[3],
+            a[0],
+            a[1],
+            a[2].to_degrees(),
+            a[3],
+            b[0],
+            b[1],
+            b[2].to_degrees(),
+            b[3],
+            r.rho[k][0],
+            r.rho[k][1],
+            r.gamma[k].to_degrees(),
+            r.cost[k]
+        );
+    }
+    s
+}
