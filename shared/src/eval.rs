@@ -148,11 +148,11 @@ impl EvalPlan {
         if !(self.ts > 0.0 && self.ts.is_finite()) {
             return bad("ts", "must be a positive number of seconds");
         }
-        if !(self.cost_threshold.is_finite() && self.range_max > 0.0 && self.range_max.is_finite()) {
-            return bad(
-                "cost_threshold",
-                "cost threshold and range_max must be finite, range_max positive",
-            );
+        if !self.cost_threshold.is_finite() {
+            return bad("cost_threshold", "must be a finite number of m^2");
+        }
+        if !(self.range_max > 0.0 && self.range_max.is_finite()) {
+            return bad("range_max", "must be a positive number of metres");
         }
         if self.sample_run >= self.runs as u64 {
             return bad("sample_run", "must be one of the steady-state runs");
