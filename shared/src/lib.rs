@@ -9,6 +9,7 @@
 pub mod basis;
 pub mod closed_loop;
 pub mod config;
+pub mod eval;
 pub mod gec;
 pub mod kernel;
 pub mod lasso;
@@ -17,6 +18,7 @@ pub mod partition;
 pub mod policy;
 pub mod rng;
 pub mod roll;
+pub mod standoff;
 pub mod state;
 pub mod store;
 pub mod symmetry;

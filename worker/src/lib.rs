@@ -120,6 +120,13 @@ pub struct Worker {
 
 impl Worker {
     pub fn new(opts: WorkerOptions) -> Result<Self> {
+        // A malformed URL is final, not a coordinator that is not up yet.
+        let url = &opts.coordinator;
+        if !(url.starts_with("http://") || url.starts_with("https://")) {
+            bail!("--coordinator {url}: must be an http:// or https:// URL");
+        }
+        Endpoint::from_shared(url.clone())
+            .map_err(|e| anyhow!("--coordinator {url}: not a valid URL: {e}"))?;
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(opts.threads.max(1))
             .thread_name(|i| format!("tandem-worker-{i}"))

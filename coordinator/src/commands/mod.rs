@@ -4,9 +4,11 @@
 pub mod bench;
 pub mod config;
 pub mod cost;
+pub mod eval;
 pub mod policy;
 pub mod roll_library;
 pub mod sample;
+pub mod simulate;
 pub mod status;
 pub mod train;
 
@@ -34,6 +36,8 @@ pub fn run(cmd: Command) -> Result<()> {
         Command::Policy(PolicyCommand::Diff { a, b, store }) => policy::diff(&a, &b, &store.store),
         Command::Status(args) => status::run(&args),
         Command::Bench(BenchCommand::Workers(args)) => bench::workers(&args),
+        Command::Eval(args) => eval::run(&args),
+        Command::Simulate(args) => simulate::run(&args),
     }
 }
 
