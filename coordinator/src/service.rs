@@ -242,6 +242,7 @@ pub async fn serve(
             .max_encoding_message_size(MAX_MESSAGE_BYTES),
         CheckToken::new(token),
     );
+    tandem_proto::install_crypto();
     let mut builder = Server::builder();
     if let Some(t) = tls {
         builder = builder

@@ -19,6 +19,13 @@ pub const PROTOCOL_VERSION: u32 = 1;
 /// task; this bounds what a misbehaving peer can make us allocate).
 pub const MAX_MESSAGE_BYTES: usize = 8 << 20;
 
+/// Selects rustls's crypto provider for the process. Two providers are
+/// compiled in (object_store brings aws-lc-rs, other crates ring), and
+/// rustls refuses to guess; call before any TLS use. Idempotent.
+pub fn install_crypto() {
+    let _ = rustls::crypto::aws_lc_rs::default_provider().install_default();
+}
+
 /// Environment variable holding the job's shared token.
 pub const TOKEN_ENV: &str = "TANDEM_TOKEN";
 

@@ -318,6 +318,8 @@ mod tests {
         cfg.target.turn_rate_max = 1e-12;
         cfg.target.v_min = v;
         cfg.target.v_max = v + 1e-9;
+        // The uncoordinated grid must still tile the (now tiny) speed range.
+        cfg.uncoordinated.speed_step = cfg.target.v_max - cfg.target.v_min;
         cfg.evaluation.transient_z0[8] = v;
         cfg.validate().unwrap();
         let lib = RollLibrary::synthesize(&cfg).unwrap();

@@ -120,6 +120,7 @@ pub struct Worker {
 
 impl Worker {
     pub fn new(opts: WorkerOptions) -> Result<Self> {
+        tandem_proto::install_crypto();
         // A malformed URL is final, not a coordinator that is not up yet.
         let url = &opts.coordinator;
         if !(url.starts_with("http://") || url.starts_with("https://")) {

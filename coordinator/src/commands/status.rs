@@ -8,6 +8,7 @@ use tandem_proto::{pb, AddToken};
 use tonic::transport::{Certificate, ClientTlsConfig, Endpoint};
 
 pub fn run(args: &StatusArgs) -> Result<()> {
+    tandem_proto::install_crypto();
     let token = std::env::var(tandem_proto::TOKEN_ENV)
         .context("TANDEM_TOKEN is not set: status needs the job's token")?;
     let rt = super::runtime()?;
