@@ -342,12 +342,7 @@ impl Worker {
                 let reply = client.lease(pb::LeaseRequest { worker_id, max_tasks }).await;
                 let reply = match reply {
                     Ok(r) => r.into_inner(),
-                    Err(s)
-                        if matches!(
-                            s.code(),
-                            Code::NotFound | Code::Unavailable | Code::Unknown | Code::Cancelled
-                        ) =>
-                    {
+                    Err(s) if coordinator_lost(&s) => {
                         tracing::warn!(error = s.message(), "lost the coordinator; registering again");
                         continue 'session;
                     }
@@ -378,10 +373,7 @@ impl Worker {
                             Ok(()) => {}
                             Err(e) => {
                                 if let Some(s) = e.downcast_ref::<tonic::Status>() {
-                                    if matches!(
-                                        s.code(),
-                                        Code::NotFound | Code::Unavailable | Code::Unknown | Code::Cancelled
-                                    ) {
+                                    if coordinator_lost(s) {
                                         tracing::warn!(
                                             error = s.message(),
                                             "lost the coordinator; registering again"
@@ -567,6 +559,15 @@ impl Worker {
             Err(s) => Err(s.into()),
         }
     }
+}
+
+/// The coordinator restarted or is gone: register again (a resumed
+/// coordinator does not know this worker's id).
+fn coordinator_lost(s: &tonic::Status) -> bool {
+    matches!(
+        s.code(),
+        Code::NotFound | Code::Unavailable | Code::Unknown | Code::Cancelled
+    )
 }
 
 /// Every training error is a property of the task's inputs (a fit that
