@@ -188,14 +188,34 @@ fn interrupted_job_resumes_to_the_same_policy() {
     let cfg = tiny_config(dir.path(), 3);
     let store = dir.path().join("store");
     let s = store.to_str().unwrap();
+    // Checkpoint as often as possible, so the rollback below crosses them.
     let full = digest(&ok(&tandem(&[
-        "train", "--config", &cfg, "--job", "j", "--store", s, "--quiet",
+        "train",
+        "--config",
+        &cfg,
+        "--job",
+        "j",
+        "--store",
+        s,
+        "--quiet",
+        "--checkpoint-ms",
+        "10",
     ])));
-    // Roll the job back to "one step committed" by removing the newer
-    // manifests, as a crash after the first commit would leave it.
+    // Roll the job back to "one step committed" by removing every newer
+    // manifest, as a crash after the first commit would leave it. Task
+    // checkpoints add manifests on a timer (more on a slow machine), so
+    // find the commits by content, not by count.
     let names = manifests(&store, "j");
-    assert_eq!(names.len(), 4, "3 steps + the final policy");
-    for p in &names[1..] {
+    let read = |p: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    let commits: Vec<usize> = (0..names.len())
+        .filter(|&i| read(&names[i]).get("in_progress").is_none())
+        .collect();
+    assert_eq!(commits.len(), 4, "3 steps + the final policy: {names:?}");
+    let first = commits[0];
+    assert_eq!(read(&names[first])["steps"].as_object().unwrap().len(), 1);
+    for p in &names[first + 1..] {
         std::fs::remove_file(p).unwrap();
     }
     let resumed = digest(&ok(&tandem(&[
