@@ -211,6 +211,10 @@ pub struct QueryArgs {
     /// speed (m/s).
     #[arg(long, value_name = "X1,Y1,PSI1,R1,X2,Y2,PSI2,R2,V", allow_hyphen_values = true, value_parser = parse_state9)]
     pub state: [f64; 9],
+    /// Also print `Q_0(z, u)` of every allowed joint action (m^2, the
+    /// expected barrier-augmented cost to go), lowest first.
+    #[arg(long)]
+    pub values: bool,
 }
 
 #[derive(Debug, Args)]

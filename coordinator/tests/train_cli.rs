@@ -135,6 +135,23 @@ fn train_query_export_resume() {
     assert!([-15.0, 0.0, 15.0].contains(&u1), "u1 {u1} must be in U(0)");
     assert!([0.0, 15.0, 30.0].contains(&u2), "u2 {u2} must be in U(15)");
 
+    // --values: all 9 actions of U(0) x U(15), lowest first, and the
+    // first is the decision.
+    let qv = ok(&tandem(&[
+        "policy", "query", "--job", "t1", "--store", store, "--state", state, "--values",
+    ]));
+    let vals: Vec<(f64, f64, f64)> = qv
+        .lines()
+        .filter_map(|l| l.strip_prefix("q "))
+        .map(|l| {
+            let f: Vec<f64> = l.split(' ').map(|x| x.parse().unwrap()).collect();
+            (f[0], f[1], f[2])
+        })
+        .collect();
+    assert_eq!(vals.len(), 9, "{qv}");
+    assert!(vals.windows(2).all(|w| w[0].2 <= w[1].2), "{qv}");
+    assert_eq!((vals[0].0, vals[0].1), (u1, u2), "{qv}");
+
     let exported = dir.path().join("q0.tdp");
     let ex = ok(&tandem(&[
         "policy",

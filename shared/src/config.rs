@@ -171,6 +171,13 @@ pub struct RegressionConfig {
     /// Square-root lasso penalty; 0 means plain least squares.
     pub lambda: f64,
     pub symmetry: Symmetry,
+    /// Pathwise samples of one mesh point share their random draws across
+    /// the joint actions of a (step, roll pair, cell): still one fresh
+    /// sample per (point, roll pair, action), but the target path and
+    /// disturbances are common, so the fitted `Q(., u) - Q(., u')` the
+    /// argmin compares is not swamped by the noise they all share.
+    #[serde(default)]
+    pub common_random_numbers: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -198,6 +205,24 @@ const QUICK_TOML: &str = include_str!("../presets/quick.toml");
 
 /// Names of the embedded presets.
 pub const PRESETS: [&str; 2] = ["paper", "quick"];
+
+/// Serde adapter that stores a [`Config`] as its TOML text inside binary
+/// formats (policy files). Postcard is not self-describing, so a struct
+/// field added to `Config` later (with a serde default) would make every
+/// older file undecodable; TOML text keeps them readable.
+pub mod as_toml {
+    use super::Config;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(c: &Config, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&c.to_toml())
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Config, D::Error> {
+        let text = String::deserialize(d)?;
+        Config::from_toml_str(&text, "embedded config").map_err(serde::de::Error::custom)
+    }
+}
 
 impl Config {
     /// An embedded preset, validated.

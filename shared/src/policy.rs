@@ -21,8 +21,10 @@ use crate::symmetry::Symmetries;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-/// Version of the policy file schema; bump on any incompatible change.
-pub const POLICY_SCHEMA: u32 = 1;
+/// Version of the policy file schema; bump on any incompatible change
+/// (2: the config is embedded as TOML text, so new config fields stay
+/// readable).
+pub const POLICY_SCHEMA: u32 = 2;
 /// Joint action slots per roll pair: `(u1 - r1 + 1) * 3 + (u2 - r2 + 1)`.
 pub const ACTION_SLOTS: usize = 9;
 
@@ -185,6 +187,7 @@ pub enum PolicyError {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PolicyData {
     pub provenance: Provenance,
+    #[serde(with = "crate::config::as_toml")]
     pub config: Config,
     pub partition: PartitionSpec,
     /// `steps[k]` is `Q_k`, for `k = 0..K`.
@@ -437,6 +440,30 @@ impl QEvaluator {
         }
     }
 
+    /// `Q(z, u)` of every allowed joint action, in the state's own frame
+    /// (diagnostics: `tandem policy query --values`); empty for a state
+    /// outside the policy's tables.
+    pub fn action_values(&self, q: &StepQ, s: &State) -> Vec<(JointAction, f64)> {
+        let Some(l) = self.locate(s) else {
+            return Vec::new();
+        };
+        let b = quadratic_basis(&l.x);
+        let o = l.block as usize * N_BASIS * ACTION_SLOTS;
+        let block = &q.coef[o..o + N_BASIS * ACTION_SLOTS];
+        (0..ACTION_SLOTS)
+            .filter_map(|slot| {
+                let a = slot_action(&self.rolls, l.rp, slot)?;
+                // Same summation order as `evaluate`, so the minimum here
+                // is bit-identical to the value `decide` reports.
+                let v = b
+                    .iter()
+                    .enumerate()
+                    .fold(0.0, |acc, (i, bi)| acc + block[i * ACTION_SLOTS + slot] * bi);
+                Some((l.map.apply_action(a, &self.rolls), v))
+            })
+            .collect()
+    }
+
     /// `argmin_u Q(z, u)` for a state, with its minimal value. Ties go to
     /// the lowest slot, so decisions are deterministic.
     #[inline(always)]
@@ -485,6 +512,11 @@ impl Controller {
 
     pub fn rolls(&self) -> &RollSet {
         &self.ev.rolls
+    }
+
+    /// `Q_0(z, u)` of every allowed joint action (diagnostics).
+    pub fn action_values(&self, s: &State) -> Vec<(JointAction, f64)> {
+        self.ev.action_values(&self.q0, s)
     }
 
     /// The roll setpoints `(u1, u2)` for a state.

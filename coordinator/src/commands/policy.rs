@@ -164,10 +164,16 @@ pub fn query(args: &QueryArgs) -> Result<()> {
     let state = state_from_cli(&args.state, controller.rolls())?;
     let a = controller.decide(&state);
     let rolls = controller.rolls();
-    output::emit(
-        None,
-        &format!("u1 {}\nu2 {}\n", rolls.deg(a.0[0]), rolls.deg(a.0[1])),
-    )
+    let mut out = format!("u1 {}\nu2 {}\n", rolls.deg(a.0[0]), rolls.deg(a.0[1]));
+    if args.values {
+        let mut vals = controller.action_values(&state);
+        // Stable: equal values keep slot order, like the controller's ties.
+        vals.sort_by(|x, y| x.1.total_cmp(&y.1));
+        for (u, q) in vals {
+            out.push_str(&format!("q {} {} {q:.3}\n", rolls.deg(u.0[0]), rolls.deg(u.0[1])));
+        }
+    }
+    output::emit(None, &out)
 }
 
 /// `x1,y1,psi1,r1,x2,y2,psi2,r2,v` with angles in degrees.
