@@ -75,6 +75,12 @@ pub struct StoreArg {
     pub store: String,
 }
 
+/// Baselines `tandem train --baseline` can train.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Baseline {
+    Uncoordinated,
+}
+
 #[derive(Debug, Args)]
 pub struct TrainArgs {
     #[command(flatten)]
@@ -84,6 +90,11 @@ pub struct TrainArgs {
     pub job: Option<String>,
     #[command(flatten)]
     pub store: StoreArg,
+    /// Train a baseline instead of the coordinated policy: `uncoordinated`
+    /// is SPEC 7's single-UAV grid value iteration (evaluate it with
+    /// `tandem eval --uncoordinated JOB`).
+    #[arg(long, value_name = "BASELINE", value_enum)]
+    pub baseline: Option<Baseline>,
     /// Workers started on this machine (talking to the coordinator over
     /// loopback gRPC); 0 waits for remote `tandem-worker`s.
     #[arg(long, value_name = "N", default_value_t = 2, value_parser = clap::value_parser!(u32).range(0..=256))]

@@ -2,22 +2,177 @@
 //! resumed), the step driver (lease table -> checkpoints -> step commits ->
 //! the final policy), and the status it reports.
 //!
+//! Two kinds of job share the machinery (lease table, checkpoints,
+//! commits, resume): the coordinated policy (cell tasks, `StepQ` steps)
+//! and the uncoordinated baseline (grid chunk tasks; each step is a small
+//! `StepTables` index blob naming one `ValueTable` blob per altitude).
+//!
 //! The driver is the only writer of the job's manifests. Every commit is a
 //! new manifest written with `PutMode::Create`; losing that race means
 //! another coordinator is writing the same job, and the job stops rather
 //! than interleave.
 
-use crate::lease::{Counts, LeaseConfig, LeaseTable};
+use crate::lease::{Counts, LeaseConfig, LeaseTable, TableError, WorkerEntry};
 use anyhow::{anyhow, bail, Context, Result};
 use std::collections::{BTreeMap, HashSet, VecDeque};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 use tandem::lasso::CellFit;
 use tandem::policy::{config_hash, StepBlob, StepQ};
-use tandem::store::{Manifest, PolicyStore, StepProgress, MANIFEST_SCHEMA};
+use tandem::store::{JobKind, Manifest, PolicyStore, StepProgress, MANIFEST_SCHEMA};
 use tandem::training::{FitBatch, FitRecord, TaskKey, TrainingContext};
+use tandem::uncoordinated::{
+    assemble, AltitudePolicy, ChunkBatch, ChunkResult, StepTables, UncoordinatedContext, UncoordinatedPolicy,
+    UncoordinatedTask, ValueTable,
+};
 use tandem::{Config, RollLibrary};
-use tandem_proto::pb;
+use tandem_proto::{pb, MAX_RESULT_BYTES};
+
+/// What a job trains, with the context its tasks run in.
+pub enum Model {
+    Coordinated(Arc<TrainingContext>),
+    Uncoordinated(Arc<UncoordinatedContext>),
+}
+
+impl Model {
+    /// The uncoordinated model, refused if one chunk's result could not
+    /// travel in one submission.
+    pub fn uncoordinated(ctx: UncoordinatedContext) -> Result<Model> {
+        if ctx.max_chunk_bytes() > MAX_RESULT_BYTES {
+            bail!(
+                "uncoordinated.chunk_states = {}: a chunk's result would be {} bytes, over the {MAX_RESULT_BYTES}-byte submission limit (5 bytes a state): use at most {}",
+                ctx.config.uncoordinated.chunk_states,
+                ctx.max_chunk_bytes(),
+                MAX_RESULT_BYTES / 5
+            );
+        }
+        Ok(Model::Uncoordinated(Arc::new(ctx)))
+    }
+
+    pub fn kind(&self) -> JobKind {
+        match self {
+            Model::Coordinated(_) => JobKind::Coordinated,
+            Model::Uncoordinated(_) => JobKind::Uncoordinated,
+        }
+    }
+
+    pub fn horizon(&self) -> usize {
+        match self {
+            Model::Coordinated(c) => c.config.timing.horizon,
+            Model::Uncoordinated(c) => c.horizon,
+        }
+    }
+
+    /// Work of step `k` (transitions, or grid lookups) and its task count.
+    fn step_work(&self, k: usize) -> (u64, u64) {
+        match self {
+            Model::Coordinated(c) => (c.transitions(k), c.tasks(k).len() as u64),
+            Model::Uncoordinated(c) => (2 * c.lookups_per_step(), 2 * c.n_chunks() as u64),
+        }
+    }
+}
+
+pub type CellTable = LeaseTable<TaskKey, CellFit>;
+pub type ChunkTable = LeaseTable<UncoordinatedTask, Arc<ChunkResult>>;
+
+/// The lease table of the job's kind.
+pub enum Table {
+    Cells(CellTable),
+    Chunks(ChunkTable),
+}
+
+/// Results finished since the last checkpoint.
+pub enum Unsaved {
+    Cells(Vec<(TaskKey, CellFit)>),
+    Chunks(Vec<(UncoordinatedTask, Arc<ChunkResult>)>),
+}
+
+impl Unsaved {
+    fn is_empty(&self) -> bool {
+        match self {
+            Unsaved::Cells(v) => v.is_empty(),
+            Unsaved::Chunks(v) => v.is_empty(),
+        }
+    }
+}
+
+/// The key-independent part of the table, for either kind.
+macro_rules! each {
+    ($table:expr, $t:ident => $e:expr) => {
+        match $table {
+            Table::Cells($t) => $e,
+            Table::Chunks($t) => $e,
+        }
+    };
+}
+
+impl Table {
+    fn new(kind: JobKind, cfg: LeaseConfig) -> Table {
+        match kind {
+            JobKind::Coordinated => Table::Cells(LeaseTable::new(cfg)),
+            JobKind::Uncoordinated => Table::Chunks(LeaseTable::new(cfg)),
+        }
+    }
+
+    pub fn config(&self) -> &LeaseConfig {
+        each!(self, t => t.config())
+    }
+
+    pub fn register(&mut self, name: &str, threads: u32, now: Instant) -> u64 {
+        each!(self, t => t.register(name, threads, now))
+    }
+
+    pub fn heartbeat(&mut self, worker: u64, leases: &[u64], now: Instant) -> Result<Vec<u64>, TableError> {
+        each!(self, t => t.heartbeat(worker, leases, now))
+    }
+
+    pub fn release(&mut self, worker: u64, lease: u64, now: Instant) -> Result<(), TableError> {
+        each!(self, t => t.release(worker, lease, now))
+    }
+
+    pub fn check_holder(&self, worker: u64, lease: u64) -> Result<(), TableError> {
+        each!(self, t => t.check_holder(worker, lease))
+    }
+
+    pub fn expire(&mut self, now: Instant) -> usize {
+        each!(self, t => t.expire(now))
+    }
+
+    pub fn idle(&mut self) {
+        each!(self, t => t.idle())
+    }
+
+    pub fn step(&self) -> Option<usize> {
+        each!(self, t => t.step())
+    }
+
+    pub fn failure(&self) -> Option<&str> {
+        each!(self, t => t.failure())
+    }
+
+    pub fn is_step_complete(&self) -> bool {
+        each!(self, t => t.is_step_complete())
+    }
+
+    pub fn counts(&self) -> Counts {
+        each!(self, t => t.counts())
+    }
+
+    pub fn retries(&self) -> u64 {
+        each!(self, t => t.retries())
+    }
+
+    pub fn workers(&self) -> Vec<(u64, WorkerEntry, usize)> {
+        each!(self, t => t.workers().map(|(id, w, n)| (id, w.clone(), n)).collect())
+    }
+
+    fn take_unsaved(&mut self) -> Unsaved {
+        match self {
+            Table::Cells(t) => Unsaved::Cells(t.take_unsaved()),
+            Table::Chunks(t) => Unsaved::Chunks(t.take_unsaved()),
+        }
+    }
+}
 
 /// How a train command treats an existing job of the same name.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -45,6 +200,7 @@ pub async fn open_job(
     job: &str,
     cfg: &Config,
     lib: &RollLibrary,
+    kind: JobKind,
     mode: StartMode,
 ) -> Result<OpenedJob> {
     // Inputs first, so a manifest never names a blob that is not there.
@@ -52,6 +208,17 @@ pub async fn open_job(
     let roll_library_blob = store.put_blob(lib.to_csv().as_bytes()).await?;
     let latest = store.latest(job).await?;
     let same_inputs = |m: &Manifest| m.config_blob == config_blob && m.roll_library_blob == roll_library_blob;
+    if let Some(m) = latest.as_ref().filter(|m| m.kind != kind) {
+        let flag = match m.kind {
+            JobKind::Coordinated => "without --baseline",
+            JobKind::Uncoordinated => "with --baseline uncoordinated",
+        };
+        bail!(
+            "job `{job}` in {} is a {} job, not a {kind} one: train it {flag}, or choose another --job",
+            store.url(),
+            m.kind
+        );
+    }
     let manifest = match (latest, mode) {
         // Same inputs, already complete: nothing to do (re-running the
         // README's command is harmless).
@@ -71,6 +238,7 @@ pub async fn open_job(
             schema: MANIFEST_SCHEMA,
             job: job.to_string(),
             version: 0,
+            kind,
             config_blob,
             roll_library_blob,
             roll_library_hash: lib.content_hash(),
@@ -151,10 +319,13 @@ pub enum Phase {
 
 /// What the RPC handlers and the driver share.
 pub struct JobState {
-    pub table: LeaseTable,
+    pub table: Table,
     pub phase: Phase,
     /// Committed later steps for the step in progress: (k, blob), ascending.
     pub later: Vec<(usize, String)>,
+    /// Uncoordinated job: the `V_{k+1}` table blob of each altitude,
+    /// (altitude, k + 1, blob); empty for k + 1 = K.
+    pub next_tables: Vec<(usize, usize, String)>,
     pub steps_done: usize,
     transitions_done: u64,
     rate: VecDeque<(Instant, u64)>,
@@ -166,14 +337,18 @@ pub struct JobState {
 pub struct Job {
     pub name: String,
     pub store: PolicyStore,
-    pub ctx: Arc<TrainingContext>,
+    pub model: Model,
     pub inputs: pb::JobInputs,
+    /// Most chunk tasks in one lease, so that their results stay within
+    /// `MAX_RESULT_BYTES` (uncoordinated jobs; at least 1, see `Model::uncoordinated`).
+    pub max_chunks_per_lease: usize,
     pub opts: JobOptions,
     state: Mutex<JobState>,
     /// Wakes the driver when results arrive.
     pub wake: tokio::sync::Notify,
+    /// Work of the whole job: transitions (coordinated) or grid lookups.
     transitions_total: u64,
-    /// Transitions per task of each step.
+    /// Work per task of each step.
     per_task: Vec<u64>,
 }
 
@@ -181,33 +356,40 @@ impl Job {
     pub fn new(
         store: PolicyStore,
         opened: &OpenedJob,
-        ctx: Arc<TrainingContext>,
+        model: Model,
         opts: JobOptions,
     ) -> Arc<Job> {
         let m = &opened.manifest;
-        let horizon = ctx.config.timing.horizon;
-        let per_task: Vec<u64> = (0..horizon)
-            .map(|k| ctx.transitions(k) / ctx.tasks(k).len().max(1) as u64)
-            .collect();
-        let done: u64 = m.steps.keys().map(|&k| ctx.transitions(k)).sum();
+        let horizon = model.horizon();
+        let work: Vec<(u64, u64)> = (0..horizon).map(|k| model.step_work(k)).collect();
+        let per_task: Vec<u64> = work.iter().map(|&(w, n)| w / n.max(1)).collect();
+        let done: u64 = m.steps.keys().filter_map(|&k| work.get(k)).map(|w| w.0).sum();
+        let kind = model.kind();
+        let max_chunks_per_lease = match &model {
+            Model::Uncoordinated(c) => (MAX_RESULT_BYTES / c.max_chunk_bytes().max(1)).max(1),
+            Model::Coordinated(_) => usize::MAX,
+        };
         let inputs = pb::JobInputs {
             job: m.job.clone(),
             store_url: opts.store_url.clone(),
             config_blob: m.config_blob.clone(),
             roll_library_blob: m.roll_library_blob.clone(),
             roll_library_hash: m.roll_library_hash.clone(),
+            kind: pb::JobKind::from(kind) as i32,
         };
         Arc::new(Job {
             name: m.job.clone(),
             store,
-            transitions_total: (0..horizon).map(|k| ctx.transitions(k)).sum(),
+            transitions_total: work.iter().map(|w| w.0).sum(),
             per_task,
-            ctx,
+            model,
             inputs,
+            max_chunks_per_lease,
             state: Mutex::new(JobState {
-                table: LeaseTable::new(opts.lease.clone()),
+                table: Table::new(kind, opts.lease.clone()),
                 phase: Phase::Starting,
                 later: Vec::new(),
+                next_tables: Vec::new(),
                 steps_done: m.steps.len(),
                 transitions_done: done,
                 rate: VecDeque::new(),
@@ -251,6 +433,7 @@ impl Job {
         let workers = st
             .table
             .workers()
+            .into_iter()
             .map(|(id, w, leases)| pb::WorkerInfo {
                 worker_id: id,
                 name: w.name.clone(),
@@ -270,7 +453,7 @@ impl Job {
         pb::StatusReply {
             job: self.name.clone(),
             state: state.into(),
-            horizon: self.ctx.config.timing.horizon as u32,
+            horizon: self.model.horizon() as u32,
             step: st.table.step().unwrap_or(0) as u32,
             steps_done: st.steps_done as u32,
             step_tasks: total,
@@ -283,6 +466,7 @@ impl Job {
             policy_digest: digest,
             error,
             retries: st.table.retries(),
+            kind: self.model.kind().to_string(),
         }
     }
 
@@ -302,15 +486,28 @@ impl Job {
 
     /// Saves fits finished since the last checkpoint as a blob plus a new
     /// manifest naming it.
-    async fn checkpoint(&self, m: &mut Manifest, k: usize, fits: Vec<(TaskKey, CellFit)>) -> Result<()> {
-        if fits.is_empty() {
+    async fn checkpoint(&self, m: &mut Manifest, k: usize, unsaved: Unsaved) -> Result<()> {
+        if unsaved.is_empty() {
             return Ok(());
         }
-        let batch = FitBatch {
-            k,
-            fits: fits.iter().map(|(t, f)| FitRecord::new(*t, f)).collect(),
+        let bytes = match unsaved {
+            Unsaved::Cells(fits) => FitBatch {
+                k,
+                fits: fits.iter().map(|(t, f)| FitRecord::new(*t, f)).collect(),
+            }
+            .to_bytes()?,
+            // Chunk batches can be large: encode off the RPC runtime.
+            Unsaved::Chunks(results) => tokio::task::spawn_blocking(move || {
+                ChunkBatch {
+                    k,
+                    results: results.into_iter().map(|(_, r)| Arc::unwrap_or_clone(r)).collect(),
+                }
+                .to_bytes()
+            })
+            .await
+            .context("encoding a checkpoint")??,
         };
-        let hex = self.store.put_blob(&batch.to_bytes()?).await?;
+        let hex = self.store.put_blob(&bytes).await?;
         let p = m.in_progress.get_or_insert(StepProgress {
             k,
             checkpoints: Vec::new(),
@@ -320,7 +517,7 @@ impl Job {
     }
 
     /// Fits of step `k` saved in the manifest's checkpoints (resume).
-    async fn recover(&self, m: &Manifest, k: usize) -> Result<BTreeMap<TaskKey, CellFit>> {
+    async fn recover(&self, ctx: &TrainingContext, m: &Manifest, k: usize) -> Result<BTreeMap<TaskKey, CellFit>> {
         let mut out = BTreeMap::new();
         let Some(p) = m.in_progress.as_ref().filter(|p| p.k == k) else {
             return Ok(out);
@@ -333,12 +530,81 @@ impl Job {
             }
             for r in &batch.fits {
                 let f = r
-                    .to_fit(&self.ctx, k)
+                    .to_fit(ctx, k)
                     .with_context(|| format!("checkpoint blob {hex}"))?;
                 out.insert(r.key, f);
             }
         }
         Ok(out)
+    }
+
+    /// Chunk results of step `k` saved in the manifest's checkpoints
+    /// (resume), validated exactly like a worker's results.
+    async fn recover_chunks(
+        &self,
+        ctx: &UncoordinatedContext,
+        m: &Manifest,
+        k: usize,
+    ) -> Result<BTreeMap<UncoordinatedTask, Arc<ChunkResult>>> {
+        let mut out = BTreeMap::new();
+        let Some(p) = m.in_progress.as_ref().filter(|p| p.k == k) else {
+            return Ok(out);
+        };
+        for hex in &p.checkpoints {
+            let bytes = self.store.get_blob(hex).await?;
+            let batch = ChunkBatch::from_bytes(&bytes).with_context(|| format!("checkpoint blob {hex}"))?;
+            if batch.k != k {
+                bail!("checkpoint blob {hex} is for step {}, not {k}", batch.k);
+            }
+            for r in batch.results {
+                ctx.check_result(&r, k)
+                    .with_context(|| format!("checkpoint blob {hex}"))?;
+                out.insert(r.task, Arc::new(r));
+            }
+        }
+        Ok(out)
+    }
+
+    /// Leases step `k` out until every task is done: expiry ticks,
+    /// checkpoints, and a stop (after checkpointing) when the table fails.
+    async fn run_step(&self, manifest: &mut Manifest, k: usize) -> Result<()> {
+        let mut last_checkpoint = Instant::now();
+        loop {
+            // Wake on results or on the expiry tick, whichever first.
+            let _ = tokio::time::timeout(Duration::from_millis(200), self.wake.notified()).await;
+            let (complete, unsaved, failure) = {
+                let mut st = self.lock();
+                let expired = st.table.expire(Instant::now());
+                if expired > 0 {
+                    tracing::warn!(k, expired, "leases expired; tasks go back to pending");
+                }
+                let complete = st.table.is_step_complete();
+                let due = complete || last_checkpoint.elapsed() >= self.opts.checkpoint_interval;
+                let failure = st.table.failure().map(String::from);
+                let unsaved = if due || failure.is_some() {
+                    Some(st.table.take_unsaved())
+                } else {
+                    None
+                };
+                (complete, unsaved, failure)
+            };
+            if let Some(f) = failure {
+                // Keep the progress, then stop.
+                if let Some(u) = unsaved {
+                    self.checkpoint(manifest, k, u).await?;
+                }
+                return Err(self.fail(format!(
+                    "step {k}: {f}; finished tasks are checkpointed, fix the cause and --resume"
+                )));
+            }
+            if complete {
+                return Ok(());
+            }
+            if let Some(u) = unsaved.filter(|u| !u.is_empty()) {
+                self.checkpoint(manifest, k, u).await?;
+                last_checkpoint = Instant::now();
+            }
+        }
     }
 
     fn fail(&self, error: String) -> anyhow::Error {
@@ -364,13 +630,23 @@ impl Job {
     }
 
     async fn drive_inner(self: &Arc<Self>, manifest: &mut Manifest) -> Result<String> {
-        let ctx = &self.ctx;
-        let horizon = ctx.config.timing.horizon;
-        let (n_rp, n_cells) = (ctx.roll_pairs().len(), ctx.n_cells());
         if let Some(d) = &manifest.policy_digest {
             self.lock().phase = Phase::Complete { digest: d.clone() };
             return Ok(d.clone());
         }
+        let digest = match &self.model {
+            Model::Coordinated(ctx) => self.drive_cells(Arc::clone(ctx), manifest).await?,
+            Model::Uncoordinated(ctx) => self.drive_chunks(Arc::clone(ctx), manifest).await?,
+        };
+        self.lock().phase = Phase::Complete {
+            digest: digest.clone(),
+        };
+        Ok(digest)
+    }
+
+    async fn drive_cells(self: &Arc<Self>, ctx: Arc<TrainingContext>, manifest: &mut Manifest) -> Result<String> {
+        let horizon = ctx.config.timing.horizon;
+        let (n_rp, n_cells) = (ctx.roll_pairs().len(), ctx.n_cells());
         let mut steps: BTreeMap<usize, StepBlob> = BTreeMap::new();
         for (&k, hex) in &manifest.steps {
             let bytes = self.store.get_blob(hex).await?;
@@ -389,57 +665,29 @@ impl Job {
                     self.name
                 );
             }
-            let done = self.recover(manifest, k).await?;
+            let done = self.recover(&ctx, manifest, k).await?;
             let recovered = done.len() as u64;
             {
                 let mut st = self.lock();
                 st.later = (k + 1..horizon)
                     .map(|t| (t, manifest.steps[&t].clone()))
                     .collect();
-                st.table.start_step(k, &ctx.tasks(k), done);
+                let Table::Cells(t) = &mut st.table else {
+                    bail!("internal: a coordinated job without a cell table");
+                };
+                t.start_step(k, &ctx.tasks(k), done);
                 self.record_done(&mut st, k, recovered);
                 st.phase = Phase::Running;
             }
             if recovered > 0 {
                 tracing::info!(k, recovered, "resumed step from checkpoints");
             }
-            let mut last_checkpoint = Instant::now();
-            loop {
-                // Wake on results or on the expiry tick, whichever first.
-                let _ = tokio::time::timeout(Duration::from_millis(200), self.wake.notified()).await;
-                let (complete, unsaved, failure) = {
-                    let mut st = self.lock();
-                    let expired = st.table.expire(Instant::now());
-                    if expired > 0 {
-                        tracing::warn!(k, expired, "leases expired; tasks go back to pending");
-                    }
-                    let complete = st.table.is_step_complete();
-                    let due = complete || last_checkpoint.elapsed() >= self.opts.checkpoint_interval;
-                    let failure = st.table.failure().map(String::from);
-                    let unsaved = if due || failure.is_some() {
-                        st.table.take_unsaved()
-                    } else {
-                        Vec::new()
-                    };
-                    (complete, unsaved, failure)
-                };
-                if let Some(f) = failure {
-                    // Keep the progress, then stop.
-                    self.checkpoint(manifest, k, unsaved).await?;
-                    return Err(self.fail(format!(
-                        "step {k}: {f}; finished tasks are checkpointed, fix the cause and --resume"
-                    )));
-                }
-                if complete {
-                    break;
-                }
-                if !unsaved.is_empty() {
-                    self.checkpoint(manifest, k, unsaved).await?;
-                    last_checkpoint = Instant::now();
-                }
-            }
-            let fits = self.lock().table.fits();
-            let ctx2 = Arc::clone(ctx);
+            self.run_step(manifest, k).await?;
+            let fits = match &self.lock().table {
+                Table::Cells(t) => t.fits(),
+                Table::Chunks(_) => bail!("internal: a coordinated job without a cell table"),
+            };
+            let ctx2 = Arc::clone(&ctx);
             let (q, summary) = tokio::task::spawn_blocking(move || ctx2.assemble(k, &fits))
                 .await
                 .context("assembling the step")?;
@@ -467,7 +715,7 @@ impl Job {
             steps.insert(k, blob);
         }
         let (qs, summaries): (Vec<StepQ>, Vec<_>) = steps.into_values().map(|b| (b.q, b.summary)).unzip();
-        let ctx2 = Arc::clone(ctx);
+        let ctx2 = Arc::clone(&ctx);
         let policy = tokio::task::spawn_blocking(move || ctx2.policy(qs, summaries))
             .await
             .context("assembling the policy")?;
@@ -476,9 +724,154 @@ impl Job {
         manifest.policy_blob = Some(hex);
         manifest.policy_digest = Some(digest.clone());
         self.commit(manifest).await?;
-        self.lock().phase = Phase::Complete {
-            digest: digest.clone(),
+        Ok(digest)
+    }
+
+    /// The uncoordinated baseline: step k's tasks are both altitudes'
+    /// chunks (one lease phase for both); the committed step is one table
+    /// blob per altitude plus the index naming them; after step 0 the
+    /// policy is built from `V_0` / `pi_0` exactly as `solve` builds it.
+    async fn drive_chunks(
+        self: &Arc<Self>,
+        ctx: Arc<UncoordinatedContext>,
+        manifest: &mut Manifest,
+    ) -> Result<String> {
+        let horizon = ctx.horizon;
+        let mut index: BTreeMap<usize, StepTables> = BTreeMap::new();
+        for (&k, hex) in &manifest.steps {
+            if k >= horizon {
+                bail!("manifest {} of job `{}` names step {k}, beyond the horizon {horizon}", manifest.version, self.name);
+            }
+            let bytes = self.store.get_blob(hex).await?;
+            let s = StepTables::from_bytes(&bytes, k)
+                .with_context(|| format!("step {k} of job `{}` (blob {hex})", self.name))?;
+            index.insert(k, s);
+        }
+        let mut v0: Option<[ValueTable; 2]> = None;
+        for k in (0..horizon).rev() {
+            if index.contains_key(&k) {
+                continue;
+            }
+            if (k + 1..horizon).any(|t| !index.contains_key(&t)) {
+                bail!(
+                    "manifest {} of job `{}` has step {k} missing a later step",
+                    manifest.version,
+                    self.name
+                );
+            }
+            let done = self.recover_chunks(&ctx, manifest, k).await?;
+            let recovered = done.len() as u64;
+            let tasks: Vec<UncoordinatedTask> = ctx.tasks(0, k).into_iter().chain(ctx.tasks(1, k)).collect();
+            {
+                let mut st = self.lock();
+                st.next_tables = index
+                    .get(&(k + 1))
+                    .map(|s| {
+                        s.tables
+                            .iter()
+                            .enumerate()
+                            .map(|(a, h)| (a, k + 1, h.clone()))
+                            .collect()
+                    })
+                    .unwrap_or_default();
+                let Table::Chunks(t) = &mut st.table else {
+                    bail!("internal: an uncoordinated job without a chunk table");
+                };
+                t.start_step(k, &tasks, done);
+                self.record_done(&mut st, k, recovered);
+                st.phase = Phase::Running;
+            }
+            if recovered > 0 {
+                tracing::info!(k, recovered, "resumed step from checkpoints");
+            }
+            self.run_step(manifest, k).await?;
+            let results = match &mut self.lock().table {
+                Table::Chunks(t) => t.take_fits(),
+                Table::Cells(_) => bail!("internal: an uncoordinated job without a chunk table"),
+            };
+            let ctx2 = Arc::clone(&ctx);
+            let (tables, bytes) = tokio::task::spawn_blocking(move || {
+                let mut per: [Vec<ChunkResult>; 2] = [Vec::new(), Vec::new()];
+                for (t, r) in results {
+                    // Validated on arrival: the altitude index is 0 or 1.
+                    per[t.altitude.min(1)].push(Arc::unwrap_or_clone(r));
+                }
+                let [a, b] = per;
+                let tables = [assemble(&ctx2, 0, k, a)?, assemble(&ctx2, 1, k, b)?];
+                let bytes = [tables[0].to_bytes()?, tables[1].to_bytes()?];
+                Ok::<_, tandem::uncoordinated::UncoordinatedError>((tables, bytes))
+            })
+            .await
+            .context("assembling the step")?
+            .with_context(|| format!("assembling step {k}"))?;
+            let mut names = Vec::with_capacity(2);
+            for b in &bytes {
+                names.push(self.store.put_blob(b).await?);
+            }
+            drop(bytes);
+            let [t0, t1]: [String; 2] = names
+                .try_into()
+                .map_err(|_| anyhow!("internal: two table blobs expected"))?;
+            let idx = StepTables { k, tables: [t0, t1] };
+            let hex = self.store.put_blob(&idx.to_bytes()?).await?;
+            manifest.steps.insert(k, hex);
+            manifest.in_progress = None;
+            self.commit(manifest).await?;
+            tracing::info!(
+                k,
+                table0 = idx.tables[0],
+                table1 = idx.tables[1],
+                manifest = manifest.version,
+                "step committed"
+            );
+            {
+                let mut st = self.lock();
+                st.steps_done += 1;
+                st.table.idle();
+            }
+            index.insert(k, idx);
+            if k == 0 {
+                v0 = Some(tables);
+            }
+        }
+        let tables = match v0 {
+            Some(t) => t,
+            // Step 0 was committed by an earlier run that stopped before
+            // the policy: read V_0 back (verified like every blob).
+            None => {
+                let idx = index
+                    .get(&0)
+                    .ok_or_else(|| anyhow!("internal: step 0 of job `{}` is not committed", self.name))?;
+                let mut out = Vec::with_capacity(2);
+                for (a, hex) in idx.tables.iter().enumerate() {
+                    let bytes = self.store.get_blob(hex).await?;
+                    let ctx2 = Arc::clone(&ctx);
+                    let t = tokio::task::spawn_blocking(move || ctx2.decode_table(&bytes, a, 0))
+                        .await
+                        .context("decoding V_0")?
+                        .with_context(|| format!("V_0 table blob {hex} of job `{}`", self.name))?;
+                    out.push(t);
+                }
+                out.try_into()
+                    .map_err(|_| anyhow!("internal: two V_0 tables expected"))?
+            }
         };
+        let ctx2 = Arc::clone(&ctx);
+        let (digest, bytes) = tokio::task::spawn_blocking(move || {
+            let alts = tables.map(|t| AltitudePolicy {
+                altitude_m: ctx2.config.uav.altitudes[t.altitude],
+                actions: t.actions,
+                values: t.values,
+            });
+            let policy = UncoordinatedPolicy::new(&ctx2, alts);
+            Ok::<_, tandem::uncoordinated::UncoordinatedError>((policy.digest(), policy.to_bytes()?))
+        })
+        .await
+        .context("assembling the policy")??;
+        let hex = self.store.put_blob(&bytes).await?;
+        manifest.policy_blob = Some(hex);
+        manifest.policy_digest = Some(digest.clone());
+        self.commit(manifest).await?;
         Ok(digest)
     }
 
@@ -491,7 +884,7 @@ impl Job {
                 let mut st = self.lock();
                 st.table.expire(Instant::now());
                 let told = &st.told_over;
-                if st.table.workers().all(|(id, _, _)| told.contains(&id)) {
+                if st.table.workers().iter().all(|(id, _, _)| told.contains(id)) {
                     return;
                 }
             }

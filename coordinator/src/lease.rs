@@ -17,11 +17,19 @@
 //! - Retries are bounded: `max_attempts` leases per task (worker lost,
 //!   expiry, retryable error), `max_deterministic` deterministic failures.
 //!   Past either bound the job fails; finished tasks are kept.
+//!
+//! The table is generic over the task key and its result, so the
+//! coordinated policy (cells, `CellFit`) and the uncoordinated baseline
+//! (grid chunks, `ChunkResult`) share every rule above.
 
 use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::fmt::Debug;
+use std::hash::Hash;
 use std::time::{Duration, Instant};
-use tandem::lasso::CellFit;
-use tandem::training::TaskKey;
+
+/// What a task key must be: small, ordered (canonical lease order) and printable.
+pub trait Key: Copy + Ord + Hash + Debug {}
+impl<T: Copy + Ord + Hash + Debug> Key for T {}
 
 #[derive(Debug, Clone)]
 pub struct LeaseConfig {
@@ -62,10 +70,10 @@ enum TaskState {
 }
 
 #[derive(Debug, Clone)]
-struct LeaseEntry {
+struct LeaseEntry<K> {
     worker: u64,
     /// Tasks of the lease still outstanding, with their attempts.
-    tasks: BTreeMap<TaskKey, u32>,
+    tasks: BTreeMap<K, u32>,
     expires: Instant,
     hard_deadline: Instant,
 }
@@ -80,15 +88,15 @@ pub struct WorkerEntry {
 
 /// A granted lease.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Grant {
+pub struct Grant<K> {
     pub lease_id: u64,
     pub k: usize,
-    pub tasks: Vec<(TaskKey, u32)>,
+    pub tasks: Vec<(K, u32)>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
-pub enum LeaseOutcome {
-    Granted(Grant),
+pub enum LeaseOutcome<K> {
+    Granted(Grant<K>),
     /// Nothing leasable now (all leased, or between steps).
     Wait,
 }
@@ -117,27 +125,29 @@ pub struct Counts {
     pub pending: u64,
 }
 
-pub struct LeaseTable {
+/// Tasks of type `K` with results of type `R` (cloned only for checkpoints:
+/// make a large result an `Arc`).
+pub struct LeaseTable<K, R> {
     cfg: LeaseConfig,
     k: Option<usize>,
-    tasks: BTreeMap<TaskKey, TaskState>,
+    tasks: BTreeMap<K, TaskState>,
     /// Pending tasks in the order they are handed out (canonical order
     /// first, retries after).
-    queue: VecDeque<TaskKey>,
-    leases: HashMap<u64, LeaseEntry>,
+    queue: VecDeque<K>,
+    leases: HashMap<u64, LeaseEntry<K>>,
     workers: BTreeMap<u64, WorkerEntry>,
     next_lease: u64,
     next_worker: u64,
-    fits: BTreeMap<TaskKey, CellFit>,
+    fits: BTreeMap<K, R>,
     /// Done since the last checkpoint.
-    unsaved: Vec<TaskKey>,
-    attempts: HashMap<TaskKey, u32>,
-    deterministic: HashMap<TaskKey, u32>,
+    unsaved: Vec<K>,
+    attempts: HashMap<K, u32>,
+    deterministic: HashMap<K, u32>,
     retries: u64,
     failure: Option<String>,
 }
 
-impl LeaseTable {
+impl<K: Key, R: Clone> LeaseTable<K, R> {
     pub fn new(cfg: LeaseConfig) -> Self {
         LeaseTable {
             cfg,
@@ -163,7 +173,7 @@ impl LeaseTable {
 
     /// Starts step `k` with its tasks; `done` are fits recovered from a
     /// checkpoint (already saved). Leases of an earlier step are dropped.
-    pub fn start_step(&mut self, k: usize, tasks: &[TaskKey], done: BTreeMap<TaskKey, CellFit>) {
+    pub fn start_step(&mut self, k: usize, tasks: &[K], done: BTreeMap<K, R>) {
         self.k = Some(k);
         self.leases.clear();
         self.tasks = tasks
@@ -228,7 +238,7 @@ impl LeaseTable {
     }
 
     /// Up to `max` pending tasks of the current step for `worker`.
-    pub fn lease(&mut self, worker: u64, max: usize, now: Instant) -> Result<LeaseOutcome, TableError> {
+    pub fn lease(&mut self, worker: u64, max: usize, now: Instant) -> Result<LeaseOutcome<K>, TableError> {
         self.touch(worker, now)?;
         let Some(k) = self.k else {
             return Ok(LeaseOutcome::Wait);
@@ -250,7 +260,7 @@ impl LeaseTable {
             return Ok(LeaseOutcome::Wait);
         }
         self.next_lease += 1;
-        let tasks: Vec<(TaskKey, u32)> = granted.iter().map(|(&t, &a)| (t, a)).collect();
+        let tasks: Vec<(K, u32)> = granted.iter().map(|(&t, &a)| (t, a)).collect();
         self.leases.insert(
             id,
             LeaseEntry {
@@ -282,7 +292,7 @@ impl LeaseTable {
     }
 
     /// Puts a leased task back (new attempt), counting the retry.
-    fn requeue(&mut self, t: TaskKey, why: &str) {
+    fn requeue(&mut self, t: K, why: &str) {
         let a = self.attempts.entry(t).or_insert(1);
         *a += 1;
         let attempt = *a;
@@ -365,11 +375,11 @@ impl LeaseTable {
     }
 
     /// Whether `(t, attempt)` is outstanding under `lease`.
-    fn current(&self, lease: u64, t: TaskKey, attempt: u32) -> bool {
+    fn current(&self, lease: u64, t: K, attempt: u32) -> bool {
         self.tasks.get(&t) == Some(&TaskState::Leased { lease, attempt })
     }
 
-    fn finish_in_lease(&mut self, lease: u64, t: TaskKey) {
+    fn finish_in_lease(&mut self, lease: u64, t: K) {
         if let Some(l) = self.leases.get_mut(&lease) {
             l.tasks.remove(&t);
             if l.tasks.is_empty() {
@@ -383,8 +393,8 @@ impl LeaseTable {
         &mut self,
         worker: u64,
         lease: u64,
-        fits: Vec<(TaskKey, u32, CellFit)>,
-        failures: Vec<(TaskKey, u32, FailureKind, String)>,
+        fits: Vec<(K, u32, R)>,
+        failures: Vec<(K, u32, FailureKind, String)>,
         now: Instant,
     ) -> Result<SubmitOutcome, TableError> {
         self.check_holder(worker, lease)?;
@@ -436,15 +446,21 @@ impl LeaseTable {
     }
 
     /// Fits finished since the last call (for a checkpoint).
-    pub fn take_unsaved(&mut self) -> Vec<(TaskKey, CellFit)> {
+    pub fn take_unsaved(&mut self) -> Vec<(K, R)> {
         let keys = std::mem::take(&mut self.unsaved);
         keys.into_iter()
-            .filter_map(|t| self.fits.get(&t).map(|f| (t, *f)))
+            .filter_map(|t| self.fits.get(&t).map(|f| (t, f.clone())))
             .collect()
     }
 
-    pub fn fits(&self) -> Vec<(TaskKey, CellFit)> {
-        self.fits.iter().map(|(&t, &f)| (t, f)).collect()
+    pub fn fits(&self) -> Vec<(K, R)> {
+        self.fits.iter().map(|(&t, f)| (t, f.clone())).collect()
+    }
+
+    /// Moves the results out (step assembly; the table holds none after).
+    pub fn take_fits(&mut self) -> BTreeMap<K, R> {
+        self.unsaved.clear();
+        std::mem::take(&mut self.fits)
     }
 
     pub fn counts(&self) -> Counts {
@@ -470,7 +486,11 @@ impl LeaseTable {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tandem::lasso::FitDiagnostics;
+    use tandem::lasso::{CellFit, FitDiagnostics};
+    use tandem::training::TaskKey;
+
+    type LeaseTable = super::LeaseTable<TaskKey, CellFit>;
+    type Grant = super::Grant<TaskKey>;
 
     fn key(cell: u32) -> TaskKey {
         TaskKey {
@@ -652,5 +672,50 @@ mod tests {
         assert_eq!((c.done, c.pending), (1, 2));
         let g = grant(&mut t, w, now);
         assert_eq!(g.tasks, vec![(key(0), 1), (key(2), 1)]);
+    }
+
+    #[test]
+    fn chunk_tasks_of_both_altitudes_share_the_rules() {
+        use std::sync::Arc;
+        use tandem::uncoordinated::{ChunkResult, UncoordinatedTask};
+        let mut t: super::LeaseTable<UncoordinatedTask, Arc<ChunkResult>> = super::LeaseTable::new(LeaseConfig {
+            max_tasks_per_lease: 3,
+            ..LeaseConfig::default()
+        });
+        let now = Instant::now();
+        let task = |altitude, chunk| UncoordinatedTask { altitude, k: 4, chunk };
+        let tasks: Vec<_> = (0..2).flat_map(|a| (0..2).map(move |c| task(a, c))).collect();
+        t.start_step(4, &tasks, BTreeMap::new());
+        let w = t.register("a", 1, now);
+        let LeaseOutcome::Granted(g) = t.lease(w, 10, now).unwrap() else {
+            panic!("expected a grant")
+        };
+        // Canonical order: altitude 0's chunks, then altitude 1's.
+        assert_eq!(g.tasks, vec![(task(0, 0), 1), (task(0, 1), 1), (task(1, 0), 1)]);
+        let result = |k: UncoordinatedTask| {
+            Arc::new(ChunkResult {
+                task: k,
+                values: vec![1.0; 3],
+                actions: vec![0; 3],
+            })
+        };
+        let fits = g.tasks.iter().map(|&(k, a)| (k, a, result(k))).collect();
+        t.submit(w, g.lease_id, fits, vec![], now).unwrap();
+        // A lost lease of the last chunk comes back with attempt 2.
+        let LeaseOutcome::Granted(g2) = t.lease(w, 10, now).unwrap() else {
+            panic!("expected a grant")
+        };
+        t.release(w, g2.lease_id, now).unwrap();
+        let LeaseOutcome::Granted(g3) = t.lease(w, 10, now).unwrap() else {
+            panic!("expected a grant")
+        };
+        assert_eq!(g3.tasks, vec![(task(1, 1), 2)]);
+        t.submit(w, g3.lease_id, vec![(task(1, 1), 2, result(task(1, 1)))], vec![], now)
+            .unwrap();
+        assert!(t.is_step_complete());
+        assert_eq!(t.take_unsaved().len(), 4);
+        let all = t.take_fits();
+        assert_eq!(all.keys().copied().collect::<Vec<_>>(), tasks);
+        assert!(t.fits().is_empty());
     }
 }

@@ -2,12 +2,16 @@
 //! sent, then makes one call on the lease table under the job's lock. No
 //! handler does CPU work or I/O while holding the lock.
 
-use crate::job::{Job, Phase};
-use crate::lease::{FailureKind, LeaseOutcome, TableError};
+use crate::job::{Job, JobState, Model, Phase, Table};
+use crate::lease::{FailureKind, Grant, LeaseOutcome, TableError};
+use std::collections::BTreeSet;
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Instant;
 use tandem_proto::pb::coordinator_server::{Coordinator, CoordinatorServer};
+use tandem::lasso::CellFit;
+use tandem::training::TaskKey;
+use tandem::uncoordinated::{ChunkResult, UncoordinatedTask};
 use tandem_proto::{pb, CheckToken, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use tonic::transport::{Identity, Server, ServerTlsConfig};
 use tonic::{Request, Response, Status};
@@ -69,36 +73,61 @@ impl Coordinator for CoordinatorService {
                 outcome: Some(pb::lease_reply::Outcome::Done(done)),
             }));
         }
-        let outcome = st
-            .table
-            .lease(r.worker_id, r.max_tasks as usize, Instant::now())
-            .map_err(table_err)?;
-        let outcome = match outcome {
-            LeaseOutcome::Granted(g) => {
-                let later = st
-                    .later
-                    .iter()
-                    .map(|(k, blob)| pb::LaterStep {
-                        k: *k as u32,
-                        blob: blob.clone(),
-                    })
-                    .collect();
-                pb::lease_reply::Outcome::Lease(pb::Lease {
-                    lease_id: g.lease_id,
-                    ttl_ms: st.table.config().lease_ttl.as_millis() as u32,
-                    k: g.k as u32,
-                    later,
-                    tasks: g
-                        .tasks
+        let ttl_ms = st.table.config().lease_ttl.as_millis() as u32;
+        let (now, max) = (Instant::now(), r.max_tasks as usize);
+        let JobState {
+            table,
+            later,
+            next_tables,
+            ..
+        } = &mut *st;
+        let lease = match table {
+            Table::Cells(t) => match t.lease(r.worker_id, max, now).map_err(table_err)? {
+                LeaseOutcome::Granted(g) => Some(pb::Lease {
+                    later: later
                         .iter()
-                        .map(|&(key, attempt)| pb::Task {
-                            key: Some(key.into()),
-                            attempt,
+                        .map(|(k, blob)| pb::LaterStep {
+                            k: *k as u32,
+                            blob: blob.clone(),
                         })
                         .collect(),
-                })
-            }
-            LeaseOutcome::Wait => pb::lease_reply::Outcome::Wait(pb::Wait {
+                    ..wire_lease(&g, ttl_ms, |key| pb::Task {
+                        key: Some(key.into()),
+                        ..pb::Task::default()
+                    })
+                }),
+                LeaseOutcome::Wait => None,
+            },
+            // Capped so the lease's results fit in one submission.
+            Table::Chunks(t) => match t
+                .lease(r.worker_id, max.min(self.job.max_chunks_per_lease), now)
+                .map_err(table_err)?
+            {
+                LeaseOutcome::Granted(g) => {
+                    // Only the tables of the altitudes this lease touches.
+                    let altitudes: BTreeSet<usize> = g.tasks.iter().map(|(t, _)| t.altitude).collect();
+                    Some(pb::Lease {
+                        next_tables: next_tables
+                            .iter()
+                            .filter(|(a, _, _)| altitudes.contains(a))
+                            .map(|(a, k, blob)| pb::ValueTableRef {
+                                altitude: *a as u32,
+                                k: *k as u32,
+                                blob: blob.clone(),
+                            })
+                            .collect(),
+                        ..wire_lease(&g, ttl_ms, |key| pb::Task {
+                            chunk: Some(key.into()),
+                            ..pb::Task::default()
+                        })
+                    })
+                }
+                LeaseOutcome::Wait => None,
+            },
+        };
+        let outcome = match lease {
+            Some(l) => pb::lease_reply::Outcome::Lease(l),
+            None => pb::lease_reply::Outcome::Wait(pb::Wait {
                 retry_after_ms: 200,
                 reason: "no task leasable now".into(),
             }),
@@ -142,7 +171,7 @@ impl Coordinator for CoordinatorService {
         // (its tasks are leased again) and is reported to the worker.
         let validated = k.map(|k| validate(&self.job, k, &r));
         let mut st = self.job.lock();
-        let (fits, failures) = match validated {
+        let validated = match validated {
             Some(Ok(v)) => v,
             Some(Err(status)) => {
                 tracing::warn!(worker = r.worker_id, lease = r.lease_id, error = %status.message(), "malformed result rejected");
@@ -153,19 +182,25 @@ impl Coordinator for CoordinatorService {
             }
             // Between steps every lease is stale.
             None => {
-                let ignored = (r.fits.len() + r.failures.len()) as u32;
+                let ignored = (r.fits.len() + r.chunks.len() + r.failures.len()) as u32;
                 return Ok(Response::new(pb::SubmitReply { accepted: 0, ignored }));
             }
         };
         if st.table.step() != k {
-            let ignored = (r.fits.len() + r.failures.len()) as u32;
+            let ignored = (r.fits.len() + r.chunks.len() + r.failures.len()) as u32;
             return Ok(Response::new(pb::SubmitReply { accepted: 0, ignored }));
         }
-        let n_fits = fits.len();
-        let out = st
-            .table
-            .submit(r.worker_id, r.lease_id, fits, failures, now)
-            .map_err(table_err)?;
+        let n_fits = r.fits.len() + r.chunks.len();
+        let out = match (&mut st.table, validated) {
+            (Table::Cells(t), Validated::Cells(fits, failures)) => {
+                t.submit(r.worker_id, r.lease_id, fits, failures, now)
+            }
+            (Table::Chunks(t), Validated::Chunks(fits, failures)) => {
+                t.submit(r.worker_id, r.lease_id, fits, failures, now)
+            }
+            _ => return Err(Status::internal("the job's table and its results differ in kind")),
+        }
+        .map_err(table_err)?;
         if r.release {
             st.table
                 .release(r.worker_id, r.lease_id, now)
@@ -189,37 +224,87 @@ impl Coordinator for CoordinatorService {
     }
 }
 
-type Validated = (
-    Vec<(tandem::training::TaskKey, u32, tandem::lasso::CellFit)>,
-    Vec<(tandem::training::TaskKey, u32, FailureKind, String)>,
-);
+/// A granted lease on the wire, without the kind-specific fields.
+fn wire_lease<K: Copy>(g: &Grant<K>, ttl_ms: u32, task: impl Fn(K) -> pb::Task) -> pb::Lease {
+    pb::Lease {
+        lease_id: g.lease_id,
+        ttl_ms,
+        k: g.k as u32,
+        tasks: g
+            .tasks
+            .iter()
+            .map(|&(key, attempt)| pb::Task {
+                attempt,
+                ..task(key)
+            })
+            .collect(),
+        ..pb::Lease::default()
+    }
+}
+
+type Failures<K> = Vec<(K, u32, FailureKind, String)>;
+
+/// A submission checked against the job's kind and step.
+enum Validated {
+    Cells(Vec<(TaskKey, u32, CellFit)>, Failures<TaskKey>),
+    Chunks(Vec<(UncoordinatedTask, u32, Arc<ChunkResult>)>, Failures<UncoordinatedTask>),
+}
+
+fn failure_kind(kind: i32) -> Result<FailureKind, Status> {
+    match pb::FailureKind::try_from(kind) {
+        Ok(pb::FailureKind::Retryable) => Ok(FailureKind::Retryable),
+        Ok(pb::FailureKind::Deterministic) => Ok(FailureKind::Deterministic),
+        _ => Err(Status::invalid_argument(format!(
+            "failures.kind: unknown kind {kind}"
+        ))),
+    }
+}
 
 fn validate(job: &Job, k: usize, r: &pb::SubmitRequest) -> Result<Validated, Status> {
-    let mut fits = Vec::with_capacity(r.fits.len());
-    for f in &r.fits {
-        let (rec, attempt) = f.to_record()?;
-        let fit = rec
-            .to_fit(&job.ctx, k)
-            .map_err(|e| Status::invalid_argument(format!("malformed result: {e}")))?;
-        fits.push((rec.key, attempt, fit));
-    }
-    let mut failures = Vec::with_capacity(r.failures.len());
-    for f in &r.failures {
-        let key = tandem_proto::required_key(f.key, "failures.key")?;
-        let kind = match pb::FailureKind::try_from(f.kind) {
-            Ok(pb::FailureKind::Retryable) => FailureKind::Retryable,
-            Ok(pb::FailureKind::Deterministic) => FailureKind::Deterministic,
-            _ => {
-                return Err(Status::invalid_argument(format!(
-                    "failures.kind: unknown kind {}",
-                    f.kind
-                )))
+    let message = |f: &pb::TaskFailure| -> String { f.message.chars().take(2000).collect() };
+    match &job.model {
+        Model::Coordinated(ctx) => {
+            if !r.chunks.is_empty() {
+                return Err(Status::invalid_argument(
+                    "chunks: this is a coordinated job; its results are cell fits",
+                ));
             }
-        };
-        let msg: String = f.message.chars().take(2000).collect();
-        failures.push((key, f.attempt, kind, msg));
+            let mut fits = Vec::with_capacity(r.fits.len());
+            for f in &r.fits {
+                let (rec, attempt) = f.to_record()?;
+                let fit = rec
+                    .to_fit(ctx, k)
+                    .map_err(|e| Status::invalid_argument(format!("malformed result: {e}")))?;
+                fits.push((rec.key, attempt, fit));
+            }
+            let mut failures = Vec::with_capacity(r.failures.len());
+            for f in &r.failures {
+                let key = tandem_proto::required_key(f.key, "failures.key")?;
+                failures.push((key, f.attempt, failure_kind(f.kind)?, message(f)));
+            }
+            Ok(Validated::Cells(fits, failures))
+        }
+        Model::Uncoordinated(ctx) => {
+            if !r.fits.is_empty() {
+                return Err(Status::invalid_argument(
+                    "fits: this is an uncoordinated job; its results are chunk results",
+                ));
+            }
+            let mut chunks = Vec::with_capacity(r.chunks.len());
+            for c in &r.chunks {
+                let (res, attempt) = c.to_result()?;
+                ctx.check_result(&res, k)
+                    .map_err(|e| Status::invalid_argument(format!("malformed result: {e}")))?;
+                chunks.push((res.task, attempt, Arc::new(res)));
+            }
+            let mut failures = Vec::with_capacity(r.failures.len());
+            for f in &r.failures {
+                let key = tandem_proto::required_chunk(f.chunk, "failures.chunk")?;
+                failures.push((key, f.attempt, failure_kind(f.kind)?, message(f)));
+            }
+            Ok(Validated::Chunks(chunks, failures))
+        }
     }
-    Ok((fits, failures))
 }
 
 /// TLS material for the coordinator (PEM files).

@@ -7,17 +7,25 @@ pub mod pb {
     tonic::include_proto!("tandem.v1");
 }
 
+use tandem::store::JobKind;
 use tandem::training::{FitRecord, TaskKey};
+use tandem::uncoordinated::{ChunkResult, UncoordinatedTask};
 use tonic::metadata::MetadataValue;
 use tonic::{Request, Status};
 
 /// Bumped on every incompatible change of `tandem.proto` or of the task
 /// contract (what a task computes from its key and inputs).
-pub const PROTOCOL_VERSION: u32 = 1;
+/// (2: job kinds, chunk tasks and results of the uncoordinated baseline.)
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// Largest message either side decodes (a lease's results are ~1 KiB per
 /// task; this bounds what a misbehaving peer can make us allocate).
 pub const MAX_MESSAGE_BYTES: usize = 8 << 20;
+
+/// Most chunk-result bytes (values and actions) one lease may produce, and
+/// one submission may carry: half the message limit leaves room for the
+/// framing of many small results.
+pub const MAX_RESULT_BYTES: usize = 4 << 20;
 
 /// Selects rustls's crypto provider for the process. Two providers are
 /// compiled in (object_store brings aws-lc-rs, other crates ring), and
@@ -133,6 +141,94 @@ pub fn required_key(key: Option<pb::TaskKey>, field: &'static str) -> Result<Tas
         .ok_or_else(|| ConvertError::new(field, "missing task key"))
 }
 
+impl From<JobKind> for pb::JobKind {
+    fn from(k: JobKind) -> Self {
+        match k {
+            JobKind::Coordinated => pb::JobKind::Coordinated,
+            JobKind::Uncoordinated => pb::JobKind::Uncoordinated,
+        }
+    }
+}
+
+impl pb::JobInputs {
+    /// The job kind; an unknown value is an error naming the field.
+    pub fn job_kind(&self) -> Result<JobKind, ConvertError> {
+        match pb::JobKind::try_from(self.kind) {
+            Ok(pb::JobKind::Coordinated) => Ok(JobKind::Coordinated),
+            Ok(pb::JobKind::Uncoordinated) => Ok(JobKind::Uncoordinated),
+            Err(_) => Err(ConvertError::new("inputs.kind", format!("unknown job kind {}", self.kind))),
+        }
+    }
+}
+
+impl From<UncoordinatedTask> for pb::ChunkKey {
+    fn from(t: UncoordinatedTask) -> Self {
+        pb::ChunkKey {
+            altitude: t.altitude as u32,
+            k: t.k as u32,
+            chunk: t.chunk,
+        }
+    }
+}
+
+impl From<pb::ChunkKey> for UncoordinatedTask {
+    fn from(t: pb::ChunkKey) -> Self {
+        UncoordinatedTask {
+            altitude: t.altitude as usize,
+            k: t.k as usize,
+            chunk: t.chunk,
+        }
+    }
+}
+
+/// The chunk key of a message field that must be present.
+pub fn required_chunk(key: Option<pb::ChunkKey>, field: &'static str) -> Result<UncoordinatedTask, ConvertError> {
+    key.map(UncoordinatedTask::from)
+        .ok_or_else(|| ConvertError::new(field, "missing chunk key"))
+}
+
+impl pb::ChunkResult {
+    pub fn from_result(r: &ChunkResult, attempt: u32) -> Self {
+        pb::ChunkResult {
+            key: Some(r.task.into()),
+            attempt,
+            values: r.values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            actions: r.actions.clone(),
+        }
+    }
+
+    /// Bytes of the payload (what `MAX_RESULT_BYTES` bounds).
+    pub fn payload_bytes(&self) -> usize {
+        self.values.len() + self.actions.len()
+    }
+
+    /// The result and attempt; the result still needs
+    /// `UncoordinatedContext::check_result` (task of the step, lengths,
+    /// finite values, allowed actions).
+    pub fn to_result(&self) -> Result<(ChunkResult, u32), ConvertError> {
+        let task = required_chunk(self.key, "chunks.key")?;
+        if self.values.len() % 4 != 0 {
+            return Err(ConvertError::new(
+                "chunks.values",
+                format!("{} bytes is not a whole number of f32", self.values.len()),
+            ));
+        }
+        let values = self
+            .values
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        Ok((
+            ChunkResult {
+                task,
+                values,
+                actions: self.actions.clone(),
+            },
+            self.attempt,
+        ))
+    }
+}
+
 impl pb::CellFit {
     pub fn from_record(r: &FitRecord, attempt: u32) -> Self {
         pb::CellFit {
@@ -203,5 +299,33 @@ mod tests {
         assert_eq!((back, attempt), (r, 3));
         let missing = pb::CellFit::default().to_record().unwrap_err();
         assert_eq!(missing.field, "fits.key");
+    }
+
+    #[test]
+    fn chunk_result_roundtrip() {
+        let r = ChunkResult {
+            task: UncoordinatedTask {
+                altitude: 1,
+                k: 2,
+                chunk: 3,
+            },
+            values: vec![1.5, -0.0, 3e5],
+            actions: vec![0, 2, 1],
+        };
+        let wire = pb::ChunkResult::from_result(&r, 4);
+        assert_eq!(wire.payload_bytes(), 15);
+        let (back, attempt) = wire.to_result().unwrap();
+        assert_eq!((back, attempt), (r, 4));
+        let mut odd = wire.clone();
+        odd.values.pop();
+        assert_eq!(odd.to_result().unwrap_err().field, "chunks.values");
+        let missing = pb::ChunkResult::default().to_result().unwrap_err();
+        assert_eq!(missing.field, "chunks.key");
+        let mut inputs = pb::JobInputs::default();
+        assert_eq!(inputs.job_kind().unwrap(), JobKind::Coordinated);
+        inputs.kind = pb::JobKind::from(JobKind::Uncoordinated) as i32;
+        assert_eq!(inputs.job_kind().unwrap(), JobKind::Uncoordinated);
+        inputs.kind = 7;
+        assert_eq!(inputs.job_kind().unwrap_err().field, "inputs.kind");
     }
 }

@@ -26,8 +26,9 @@ use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-/// Manifest schema version written by this build (2 added `in_progress`).
-pub const MANIFEST_SCHEMA: u32 = 2;
+/// Manifest schema version written by this build (2 added `in_progress`,
+/// 3 added `kind`; older manifests are coordinated jobs).
+pub const MANIFEST_SCHEMA: u32 = 3;
 /// Oldest manifest schema this build still reads.
 pub const MANIFEST_SCHEMA_MIN: u32 = 1;
 
@@ -55,6 +56,28 @@ pub enum StoreError {
     Conflict { job: String, version: u64 },
 }
 
+/// What a job trains. A coordinated job's steps are `StepQ` blobs and its
+/// policy a `PolicyData`; an uncoordinated job's (SPEC 7 baseline) steps are
+/// `uncoordinated::StepTables` index blobs naming one `ValueTable` blob per
+/// altitude, and its policy an `UncoordinatedPolicy`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum JobKind {
+    /// Schemas 1 and 2 have no `kind`: every such job is coordinated.
+    #[default]
+    Coordinated,
+    Uncoordinated,
+}
+
+impl std::fmt::Display for JobKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            JobKind::Coordinated => "coordinated",
+            JobKind::Uncoordinated => "uncoordinated",
+        })
+    }
+}
+
 /// One committed state of a job.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -62,12 +85,16 @@ pub struct Manifest {
     pub schema: u32,
     pub job: String,
     pub version: u64,
+    /// What the job trains (absent before schema 3: coordinated).
+    #[serde(default)]
+    pub kind: JobKind,
     /// Blob of the resolved config TOML.
     pub config_blob: String,
     /// Blob of the roll library CSV.
     pub roll_library_blob: String,
     pub roll_library_hash: String,
-    /// Committed backward steps: k -> blob of the encoded `StepQ`.
+    /// Committed backward steps: k -> blob of the encoded `StepQ`
+    /// (coordinated) or of the step's `StepTables` index (uncoordinated).
     pub steps: BTreeMap<usize, String>,
     /// The complete policy (all steps), once the backward pass is done.
     pub policy_blob: Option<String>,
@@ -78,7 +105,8 @@ pub struct Manifest {
 }
 
 /// Task results of one unfinished backward step, as checkpoint blobs
-/// (each an encoded `training::FitBatch`); together they never hold the
+/// (each an encoded `training::FitBatch`, or `uncoordinated::ChunkBatch`
+/// for an uncoordinated job); together they never hold the
 /// same task twice with different bits, because a task is a pure function.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -357,6 +385,7 @@ mod tests {
             schema: MANIFEST_SCHEMA,
             job: "j1".into(),
             version,
+            kind: JobKind::Coordinated,
             config_blob: sha256_hex(b"c"),
             roll_library_blob: sha256_hex(b"r"),
             roll_library_hash: "x".into(),
@@ -406,6 +435,39 @@ mod tests {
             let e = s.latest("j1").await.unwrap_err().to_string();
             assert!(e.contains("00000000000000000003.json"), "{e}");
             assert!(matches!(s.versions("../x").await, Err(StoreError::BadJobName(_))));
+        });
+    }
+
+    #[test]
+    fn old_schemas_read_as_coordinated_and_kind_roundtrips() {
+        let s = PolicyStore::open("memory://").unwrap();
+        let hex = sha256_hex(b"c");
+        rt().block_on(async {
+            for schema in [1, 2] {
+                // Written by an older build: no `kind` field.
+                let old = format!(
+                    r#"{{"schema": {schema}, "job": "old", "version": {schema}, "config_blob": "{hex}",
+                        "roll_library_blob": "{hex}", "roll_library_hash": "x", "steps": {{}},
+                        "policy_blob": null, "policy_digest": null}}"#
+                );
+                s.overwrite_raw(&format!("jobs/old/manifest/{schema:020}.json"), old.into_bytes())
+                    .await
+                    .unwrap();
+                let m = s.manifest("old", schema).await.unwrap();
+                assert_eq!(m.kind, JobKind::Coordinated, "schema {schema}");
+            }
+            let mut m = manifest(1);
+            m.kind = JobKind::Uncoordinated;
+            s.commit(&m).await.unwrap();
+            assert_eq!(s.latest("j1").await.unwrap().unwrap().kind, JobKind::Uncoordinated);
+            let text = serde_json::to_string(&m).unwrap();
+            assert!(text.contains(r#""kind":"uncoordinated""#), "{text}");
+            let bad = text.replace("uncoordinated", "sideways").replace(r#""version":1"#, r#""version":2"#);
+            s.overwrite_raw("jobs/j1/manifest/00000000000000000002.json", bad.into_bytes())
+                .await
+                .unwrap();
+            let e = s.manifest("j1", 2).await.unwrap_err().to_string();
+            assert!(e.contains("00000000000000000002.json") && e.contains("sideways"), "{e}");
         });
     }
 }

@@ -1309,6 +1309,180 @@ impl crate::closed_loop::Strategy for UncoordinatedStrategy {
     }
 }
 
+// --- The distributed job's blobs (coordinator checkpoints, committed steps).
+
+const MAGIC_TABLE: &[u8; 8] = b"TANDEMV\x01";
+const MAGIC_CHUNKS: &[u8; 8] = b"TANDEMC\x01";
+const MAGIC_STEP_TABLES: &[u8; 8] = b"TANDEMI\x01";
+
+fn encode_blob<T: Serialize>(magic: &[u8; 8], v: &T) -> Result<Vec<u8>, UncoordinatedError> {
+    let mut out = magic.to_vec();
+    out.extend_from_slice(&UNCOORDINATED_SCHEMA.to_le_bytes());
+    let body = postcard::to_allocvec(v).map_err(|e| UncoordinatedError::Decode(e.to_string()))?;
+    out.extend_from_slice(&body);
+    Ok(out)
+}
+
+fn decode_blob<T: for<'de> Deserialize<'de>>(magic: &[u8; 8], bytes: &[u8]) -> Result<T, UncoordinatedError> {
+    if bytes.len() < 12 || &bytes[..8] != magic {
+        return Err(UncoordinatedError::Magic);
+    }
+    let found = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
+    if found != UNCOORDINATED_SCHEMA {
+        return Err(UncoordinatedError::Schema { found });
+    }
+    let (v, rest) =
+        postcard::take_from_bytes(&bytes[12..]).map_err(|e| UncoordinatedError::Decode(e.to_string()))?;
+    if !rest.is_empty() {
+        return Err(UncoordinatedError::Decode(format!("{} trailing bytes", rest.len())));
+    }
+    Ok(v)
+}
+
+/// Finished tasks of one step, as checkpointed by the coordinator.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ChunkBatch {
+    pub k: usize,
+    pub results: Vec<ChunkResult>,
+}
+
+impl ChunkBatch {
+    pub fn to_bytes(&self) -> Result<Vec<u8>, UncoordinatedError> {
+        encode_blob(MAGIC_CHUNKS, self)
+    }
+
+    /// Decodes only; every result still needs `check_result`.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, UncoordinatedError> {
+        decode_blob(MAGIC_CHUNKS, bytes)
+    }
+}
+
+/// A committed step `k` of an uncoordinated job: the content hashes of the
+/// `V_k` / `pi_k` table blob of each altitude. Small, so the manifest names
+/// it and a worker fetches only the (large) table it needs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepTables {
+    pub k: usize,
+    /// Indexed like `config.uav.altitudes`.
+    pub tables: [String; 2],
+}
+
+impl StepTables {
+    pub fn to_bytes(&self) -> Result<Vec<u8>, UncoordinatedError> {
+        encode_blob(MAGIC_STEP_TABLES, self)
+    }
+
+    /// Decodes and checks it is step `k`'s index naming two sha256 blobs.
+    pub fn from_bytes(bytes: &[u8], k: usize) -> Result<Self, UncoordinatedError> {
+        let s: StepTables = decode_blob(MAGIC_STEP_TABLES, bytes)?;
+        if s.k != k {
+            return Err(UncoordinatedError::Table(format!(
+                "step index holds step {}, expected step {k}",
+                s.k
+            )));
+        }
+        for t in &s.tables {
+            if t.len() != 64 || !t.chars().all(|c| c.is_ascii_hexdigit()) {
+                return Err(UncoordinatedError::Table(format!(
+                    "step {k} index: `{t}` is not a sha256 blob name"
+                )));
+            }
+        }
+        Ok(s)
+    }
+}
+
+impl ValueTable {
+    pub fn to_bytes(&self) -> Result<Vec<u8>, UncoordinatedError> {
+        encode_blob(MAGIC_TABLE, self)
+    }
+}
+
+impl UncoordinatedContext {
+    /// Decodes a committed `V_k` table of `altitude` and checks it against
+    /// the grid (sizes, finite values, allowed actions): workers and the
+    /// coordinator read these from the store.
+    pub fn decode_table(&self, bytes: &[u8], altitude: usize, k: usize) -> Result<ValueTable, UncoordinatedError> {
+        let t: ValueTable = decode_blob(MAGIC_TABLE, bytes)?;
+        let bad = |m: String| Err(UncoordinatedError::Table(m));
+        if t.altitude != altitude || t.k != k {
+            return bad(format!(
+                "holds V_{} at altitude index {}, expected V_{k} at altitude index {altitude}",
+                t.k, t.altitude
+            ));
+        }
+        let n = self.grid.n_states();
+        if t.values.len() != n || t.actions.len() != n {
+            return bad(format!(
+                "V_{k}: {} values and {} actions for {n} grid states",
+                t.values.len(),
+                t.actions.len()
+            ));
+        }
+        if let Some(i) = t.values.iter().position(|v| !v.is_finite()) {
+            return bad(format!("V_{k}: value of state {i} is not finite"));
+        }
+        let plane = self.grid.plane();
+        for (i, &u) in t.actions.iter().enumerate() {
+            let ir = self.grid.block_coords(i / plane).2 as RollIndex;
+            if !self.rolls.is_allowed(ir, u) {
+                return bad(format!("pi_{k}: action {u} of state {i} is not allowed from roll {ir}"));
+            }
+        }
+        Ok(t)
+    }
+
+    /// States of a chunk (its result holds this many values and actions).
+    pub fn chunk_len(&self, chunk: u32) -> usize {
+        let (lo, hi) = self.chunk_range(chunk);
+        hi.saturating_sub(lo) as usize
+    }
+
+    /// Largest chunk result in bytes (values f32 + actions u8 per state):
+    /// what bounds the size of a submission.
+    pub fn max_chunk_bytes(&self) -> usize {
+        self.chunk_states.min(self.computed) as usize * 5
+    }
+
+    /// Whether a result (from a worker or a checkpoint) is acceptable for
+    /// step `k`: a task of the step, one value and one action per state of
+    /// the chunk, finite values, every action allowed from its state's roll.
+    pub fn check_result(&self, r: &ChunkResult, k: usize) -> Result<(), UncoordinatedError> {
+        let task = r.task;
+        let bad = |msg: String| Err(UncoordinatedError::Task { task, msg });
+        if task.k != k {
+            return bad(format!("is not a task of step {k}"));
+        }
+        self.check_task(task)?;
+        let n = self.chunk_len(task.chunk);
+        if r.values.len() != n || r.actions.len() != n {
+            return bad(format!(
+                "{} values and {} actions for {n} states",
+                r.values.len(),
+                r.actions.len()
+            ));
+        }
+        if let Some(i) = r.values.iter().position(|v| !v.is_finite()) {
+            return bad(format!("value {i} is not finite"));
+        }
+        let (lo, hi) = self.chunk_range(task.chunk);
+        let mut off = 0;
+        for (b, p0, p1) in self.pieces(lo, hi) {
+            let ir = self.grid.block_coords(b).2 as RollIndex;
+            for (i, &u) in r.actions[off..off + p1 - p0].iter().enumerate() {
+                if !self.rolls.is_allowed(ir, u) {
+                    return bad(format!(
+                        "action {u} of state {} is not allowed from roll {ir}",
+                        off + i
+                    ));
+                }
+            }
+            off += p1 - p0;
+        }
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -2051,5 +2225,72 @@ mod tests {
             "quick uncoordinated closed loop: {m:.2} m^2 (se {se:.2}) over {} runs",
             e.runs
         );
+    }
+
+    #[test]
+    fn job_blobs_roundtrip_and_results_are_validated() {
+        let cfg = small_cfg();
+        let ctx = context(&cfg, MirrorMode::Reduce);
+        let k = ctx.horizon - 1;
+        let v = ctx.terminal(1).unwrap();
+        let tasks = ctx.tasks(1, k);
+        assert!(tasks.len() > 2, "several chunks per step");
+        let results: Vec<ChunkResult> = tasks.iter().map(|&t| run_chunk(&ctx, t, &v).unwrap()).collect();
+        for r in &results {
+            ctx.check_result(r, k).unwrap();
+            assert_eq!(r.values.len(), ctx.chunk_len(r.task.chunk));
+            assert!(r.values.len() * 5 <= ctx.max_chunk_bytes());
+        }
+        // Checkpoint batch round trip.
+        let batch = ChunkBatch {
+            k,
+            results: results.clone(),
+        };
+        assert_eq!(ChunkBatch::from_bytes(&batch.to_bytes().unwrap()).unwrap(), batch);
+        assert!(matches!(
+            ChunkBatch::from_bytes(b"TANDEMF\x01\x01\0\0\0"),
+            Err(UncoordinatedError::Magic)
+        ));
+        let mut cut = batch.to_bytes().unwrap();
+        cut.truncate(cut.len() - 3);
+        assert!(matches!(ChunkBatch::from_bytes(&cut), Err(UncoordinatedError::Decode(_))));
+        // Each kind of malformed result is refused, naming the task.
+        let expect = |f: &dyn Fn(&mut ChunkResult), step: usize, what: &str| {
+            let mut r = results[1].clone();
+            f(&mut r);
+            let e = ctx.check_result(&r, step).unwrap_err().to_string();
+            assert!(e.contains(what) && e.contains("chunk: 1"), "{what}: {e}");
+        };
+        expect(&|r| drop(r.values.pop()), k, "values and");
+        expect(&|r| drop(r.actions.push(0)), k, "values and");
+        expect(&|r| r.values[3] = f32::NAN, k, "not finite");
+        expect(&|r| r.actions[0] = 200, k, "not allowed");
+        expect(&|_| {}, k - 1, "not a task of step");
+        expect(&|r| r.task.altitude = 2, k, "altitude index");
+        let mut r = results[0].clone();
+        r.task.chunk = ctx.n_chunks();
+        assert!(ctx.check_result(&r, k).is_err());
+        // The assembled table and the step index round trip; a table is
+        // checked against the altitude and step it is read for.
+        let table = assemble(&ctx, 1, k, results).unwrap();
+        let bytes = table.to_bytes().unwrap();
+        assert_eq!(ctx.decode_table(&bytes, 1, k).unwrap(), table);
+        assert!(ctx.decode_table(&bytes, 0, k).is_err());
+        assert!(ctx.decode_table(&bytes, 1, k - 1).is_err());
+        let mut bad = table.clone();
+        bad.values[7] = f32::INFINITY;
+        let e = ctx.decode_table(&bad.to_bytes().unwrap(), 1, k).unwrap_err().to_string();
+        assert!(e.contains("state 7"), "{e}");
+        let idx = StepTables {
+            k,
+            tables: [crate::store::sha256_hex(b"a"), crate::store::sha256_hex(b"b")],
+        };
+        assert_eq!(StepTables::from_bytes(&idx.to_bytes().unwrap(), k).unwrap(), idx);
+        assert!(StepTables::from_bytes(&idx.to_bytes().unwrap(), k + 1).is_err());
+        let junk = StepTables {
+            k,
+            tables: ["../x".into(), idx.tables[1].clone()],
+        };
+        assert!(StepTables::from_bytes(&junk.to_bytes().unwrap(), k).is_err());
     }
 }

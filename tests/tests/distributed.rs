@@ -223,6 +223,7 @@ fn bad_peers_are_refused() {
             fits,
             failures: vec![],
             release: false,
+            chunks: vec![],
         };
         // Another worker's lease.
         let e = cl

@@ -31,6 +31,7 @@ fn manifest(job: &str, version: u64, blob: &str) -> Manifest {
         schema: MANIFEST_SCHEMA,
         job: job.into(),
         version,
+        kind: Default::default(),
         config_blob: blob.into(),
         roll_library_blob: blob.into(),
         roll_library_hash: "x".into(),

@@ -2,8 +2,13 @@
 //! tasks, runs them on its own rayon pool, heartbeats while it works and
 //! submits one result (or classified failure) per task.
 //!
+//! A worker serves either kind of job (the coordinator's `JobInputs` say
+//! which): the coordinated policy's cell tasks, or the uncoordinated
+//! baseline's grid chunks (SPEC 7), which need the `V_{k+1}` table of
+//! their altitude.
+//!
 //! Everything a task needs comes from the policy store by content hash
-//! (job inputs, later policy steps) and is cached, so a worker holds no
+//! (job inputs, later policy steps, value tables) and is cached, so a worker holds no
 //! state the coordinator depends on: killing one at any moment loses at
 //! most its current leases, which the coordinator leases again.
 //!
@@ -18,11 +23,12 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tandem::lasso::LassoWorkspace;
 use tandem::policy::{StepBlob, StepQ};
-use tandem::store::PolicyStore;
+use tandem::store::{JobKind, PolicyStore};
 use tandem::training::{FitRecord, TaskKey, TrainingContext, TrainingError};
+use tandem::uncoordinated::{run_chunk, ChunkResult, UncoordinatedContext, UncoordinatedTask, ValueTable};
 use tandem::{Config, RollLibrary};
 use tandem_proto::pb::coordinator_client::CoordinatorClient;
-use tandem_proto::{pb, AddToken, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
+use tandem_proto::{pb, AddToken, MAX_MESSAGE_BYTES, MAX_RESULT_BYTES, PROTOCOL_VERSION};
 use tokio::sync::watch;
 use tonic::codegen::InterceptedService;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
@@ -31,7 +37,7 @@ use tonic::Code;
 type Client = CoordinatorClient<InterceptedService<Channel, AddToken>>;
 
 /// One task's result or classified failure, with its attempt.
-type TaskOutcome = (TaskKey, u32, Result<FitRecord, (pb::FailureKind, String)>);
+type Outcome<K, R> = (K, u32, Result<R, (pb::FailureKind, String)>);
 
 /// Test-only fault injection (the end-to-end fault tests drive real
 /// processes with these; nothing else should set them).
@@ -44,7 +50,8 @@ pub enum Chaos {
     /// After the first lease is granted, stop heartbeating and never
     /// submit (a hung process that still holds its connection).
     Hang,
-    /// Submit a result with a wrong number of coefficients once.
+    /// Submit a result with a wrong number of coefficients (or, for a
+    /// chunk, values) once.
     Malformed,
 }
 
@@ -100,14 +107,25 @@ pub enum Exit {
     Shutdown,
 }
 
-/// A job's context, built once per (config, roll library) and reused.
+/// What a job's tasks run in.
+#[derive(Clone)]
+enum JobModel {
+    Cells(Arc<TrainingContext>),
+    Chunks(Arc<UncoordinatedContext>),
+}
+
+/// A job's context, built once per (kind, config, roll library) and reused.
 struct JobCache {
-    key: (String, String),
-    ctx: Arc<TrainingContext>,
+    key: (JobKind, String, String),
+    model: JobModel,
     /// Decoded later steps by blob hash.
     steps: HashMap<String, Arc<StepQ>>,
     /// The `Q_{k+1..}` slice of the step being worked on.
     later: Option<(usize, Vec<String>, Arc<Vec<StepQ>>)>,
+    /// Uncoordinated: decoded `V_{k+1}` tables by blob hash (`terminal/<a>`
+    /// for the computed `V_K`); only the current step's are kept (a paper
+    /// table is ~85 MB).
+    tables: HashMap<String, Arc<ValueTable>>,
 }
 
 pub struct Worker {
@@ -236,11 +254,12 @@ impl Worker {
     }
 
     /// The job context for these inputs, built once.
-    async fn context(&mut self, store: &PolicyStore, inputs: &pb::JobInputs) -> Result<Arc<TrainingContext>> {
-        let key = (inputs.config_blob.clone(), inputs.roll_library_blob.clone());
+    async fn context(&mut self, store: &PolicyStore, inputs: &pb::JobInputs) -> Result<JobModel> {
+        let kind = inputs.job_kind()?;
+        let key = (kind, inputs.config_blob.clone(), inputs.roll_library_blob.clone());
         if let Some(c) = &self.cache {
             if c.key == key {
-                return Ok(Arc::clone(&c.ctx));
+                return Ok(c.model.clone());
             }
         }
         let cfg_bytes = store.get_blob(&inputs.config_blob).await?;
@@ -264,22 +283,30 @@ impl Worker {
         }
         let pool = Arc::clone(&self.pool);
         let t0 = Instant::now();
-        let ctx = tokio::task::spawn_blocking(move || pool.install(|| TrainingContext::new(&cfg, &lib)))
-            .await
-            .context("building the job context")??;
+        let model = tokio::task::spawn_blocking(move || {
+            pool.install(|| match kind {
+                JobKind::Coordinated => TrainingContext::new(&cfg, &lib).map(|c| JobModel::Cells(Arc::new(c))).map_err(anyhow::Error::from),
+                JobKind::Uncoordinated => UncoordinatedContext::new(&cfg, &lib)
+                    .map(|c| JobModel::Chunks(Arc::new(c)))
+                    .map_err(anyhow::Error::from),
+            })
+        })
+        .await
+        .context("building the job context")??;
         tracing::info!(
             secs = t0.elapsed().as_secs_f64(),
             job = inputs.job,
+            %kind,
             "job context built"
         );
-        let ctx = Arc::new(ctx);
         self.cache = Some(JobCache {
             key,
-            ctx: Arc::clone(&ctx),
+            model: model.clone(),
             steps: HashMap::new(),
             later: None,
+            tables: HashMap::new(),
         });
-        Ok(ctx)
+        Ok(model)
     }
 
     /// `Q_{k+1..K-1}` for a lease, from cache or store.
@@ -294,7 +321,10 @@ impl Worker {
                 return Ok(Arc::clone(v));
             }
         }
-        let (n_rp, n_cells) = (cache.ctx.roll_pairs().len(), cache.ctx.n_cells());
+        let JobModel::Cells(ctx) = &cache.model else {
+            bail!("internal: cell tasks for an uncoordinated job");
+        };
+        let (n_rp, n_cells) = (ctx.roll_pairs().len(), ctx.n_cells());
         let mut out = Vec::with_capacity(lease.later.len());
         for (i, l) in lease.later.iter().enumerate() {
             if l.k as usize != k + 1 + i {
@@ -320,6 +350,69 @@ impl Worker {
         Ok(v)
     }
 
+    /// The `V_{k+1}` tables a chunk lease needs, by altitude index: from
+    /// cache, the store (verified, checked against the grid) or, for
+    /// `k + 1 = K`, computed.
+    async fn tables(
+        &mut self,
+        store: &PolicyStore,
+        ctx: &Arc<UncoordinatedContext>,
+        lease: &pb::Lease,
+        altitudes: &[usize],
+    ) -> Result<HashMap<usize, Arc<ValueTable>>> {
+        let k = lease.k as usize;
+        if k >= ctx.horizon {
+            bail!("lease for step {k}, beyond the horizon {}", ctx.horizon);
+        }
+        let Some(cache) = self.cache.as_mut() else {
+            bail!("internal: no job context");
+        };
+        let mut out = HashMap::new();
+        if k + 1 == ctx.horizon {
+            for &a in altitudes {
+                let name = format!("terminal/{a}");
+                let t = match cache.tables.get(&name) {
+                    Some(t) => Arc::clone(t),
+                    None => {
+                        let t = Arc::new(ctx.terminal(a)?);
+                        cache.tables.insert(name, Arc::clone(&t));
+                        t
+                    }
+                };
+                out.insert(a, t);
+            }
+        } else {
+            for r in &lease.next_tables {
+                let a = r.altitude as usize;
+                if r.k as usize != k + 1 || a >= 2 {
+                    bail!(
+                        "lease for step {k} names table V_{} of altitude index {a}; it needs V_{} of altitude 0 or 1",
+                        r.k,
+                        k + 1
+                    );
+                }
+                let t = match cache.tables.get(&r.blob) {
+                    Some(t) => Arc::clone(t),
+                    None => {
+                        let bytes = store.get_blob(&r.blob).await?;
+                        let ctx2 = Arc::clone(ctx);
+                        let t = tokio::task::spawn_blocking(move || ctx2.decode_table(&bytes, a, k + 1))
+                            .await
+                            .context("decoding a value table")?
+                            .with_context(|| format!("V_{} table blob {}", k + 1, r.blob))?;
+                        let t = Arc::new(t);
+                        cache.tables.insert(r.blob.clone(), Arc::clone(&t));
+                        t
+                    }
+                };
+                out.insert(a, t);
+            }
+        }
+        // The pass moves down: tables of later steps are not needed again.
+        cache.tables.retain(|_, t| t.k == k + 1);
+        Ok(out)
+    }
+
     /// Runs until the job ends or `stop` turns true.
     pub async fn run(&mut self, mut stop: watch::Receiver<bool>) -> Result<Exit> {
         'session: loop {
@@ -333,7 +426,7 @@ impl Worker {
             let hb = Duration::from_millis(reg.heartbeat_interval_ms.clamp(50, 60_000) as u64);
             tracing::info!(worker_id, job = inputs.job, "registered");
             let store = self.store(&inputs).await?;
-            let ctx = self.context(&store, &inputs).await?;
+            let model = self.context(&store, &inputs).await?;
             let max_tasks = self.opts.max_tasks.unwrap_or(4 * self.opts.threads.max(1) as u32);
             loop {
                 if *stop.borrow() {
@@ -369,7 +462,7 @@ impl Worker {
                             self.hung = true;
                             std::future::pending::<()>().await;
                         }
-                        match self.work(&mut client, worker_id, &store, &ctx, lease, hb).await {
+                        match self.work(&mut client, worker_id, &store, &model, lease, hb).await {
                             Ok(()) => {}
                             Err(e) => {
                                 if let Some(s) = e.downcast_ref::<tonic::Status>() {
@@ -397,23 +490,13 @@ impl Worker {
         client: &mut Client,
         worker_id: u64,
         store: &PolicyStore,
-        ctx: &Arc<TrainingContext>,
+        model: &JobModel,
         lease: pb::Lease,
         hb: Duration,
     ) -> Result<()> {
-        let k = lease.k as usize;
-        let tasks: Vec<(TaskKey, u32)> = lease
-            .tasks
-            .iter()
-            .map(|t| Ok((tandem_proto::required_key(t.key, "tasks.key")?, t.attempt)))
-            .collect::<Result<_, tandem_proto::ConvertError>>()?;
-        let later = match self.later(store, &lease).await {
-            Ok(l) => Ok(l),
-            // The store being unreachable is transient: hand the tasks back.
-            Err(e) => Err(format!("{e:#}")),
-        };
         let lost = Arc::new(AtomicBool::new(false));
-        // Heartbeats on their own task, so a long lease stays alive.
+        // Heartbeats on their own task, so a long lease (and the fetch of
+        // what it needs) stays alive.
         let hb_task = {
             let mut c = client.clone();
             let lost = Arc::clone(&lost);
@@ -441,15 +524,76 @@ impl Worker {
                 }
             })
         };
-        let results: Vec<TaskOutcome> = match later {
-            Err(msg) => tasks
-                .iter()
-                .map(|&(t, a)| (t, a, Err((pb::FailureKind::Retryable, msg.clone()))))
-                .collect(),
+        let requests = match model {
+            JobModel::Cells(ctx) => self.cells(store, ctx, &lease, &lost).await,
+            JobModel::Chunks(ctx) => self.chunks(store, ctx, &lease, &lost).await,
+        };
+        hb_task.abort();
+        let requests = requests?;
+        if lost.load(Ordering::Relaxed) {
+            tracing::warn!(
+                lease = lease.lease_id,
+                "lease lost while working; results dropped"
+            );
+            return Ok(());
+        }
+        for mut req in requests {
+            req.worker_id = worker_id;
+            req.lease_id = lease.lease_id;
+            match client.submit(req).await {
+                Ok(r) => {
+                    let r = r.into_inner();
+                    tracing::debug!(
+                        k = lease.k,
+                        lease = lease.lease_id,
+                        accepted = r.accepted,
+                        ignored = r.ignored,
+                        "submitted"
+                    );
+                }
+                Err(s) if s.code() == Code::InvalidArgument => {
+                    // Our own result was refused; the lease is void and the
+                    // coordinator leases the tasks again.
+                    tracing::error!(error = s.message(), "coordinator rejected a result");
+                    return Ok(());
+                }
+                Err(s) => return Err(s.into()),
+            }
+        }
+        Ok(())
+    }
+
+    /// The chaos to apply to the first result of a lease, once per process.
+    fn chaos_now(&mut self) -> Chaos {
+        match self.opts.chaos {
+            c @ (Chaos::FailOnce | Chaos::Malformed) if !self.chaos_used => {
+                self.chaos_used = true;
+                c
+            }
+            _ => Chaos::None,
+        }
+    }
+
+    /// A coordinated lease's cell tasks, as one submission.
+    async fn cells(
+        &mut self,
+        store: &PolicyStore,
+        ctx: &Arc<TrainingContext>,
+        lease: &pb::Lease,
+        lost: &Arc<AtomicBool>,
+    ) -> Result<Vec<pb::SubmitRequest>> {
+        let tasks: Vec<(TaskKey, u32)> = lease
+            .tasks
+            .iter()
+            .map(|t| Ok((tandem_proto::required_key(t.key, "tasks.key")?, t.attempt)))
+            .collect::<Result<_, tandem_proto::ConvertError>>()?;
+        let results: Vec<Outcome<TaskKey, FitRecord>> = match self.later(store, lease).await {
+            // The store being unreachable is transient: hand the tasks back.
+            Err(e) => retryable(&tasks, &format!("{e:#}")),
             Ok(later) => {
                 let pool = Arc::clone(&self.pool);
                 let ctx = Arc::clone(ctx);
-                let lost2 = Arc::clone(&lost);
+                let lost2 = Arc::clone(lost);
                 let tasks2 = tasks.clone();
                 let computed = tokio::task::spawn_blocking(move || {
                     pool.install(|| {
@@ -474,90 +618,156 @@ impl Worker {
                             Some((t, a, r.map(|f| FitRecord::new(t, &f)).map_err(classify)))
                         })
                         .collect(),
-                    // A panic in a task is a bug in that task's inputs or
-                    // code: deterministic, bounded by the coordinator.
-                    Err(e) => tasks
-                        .iter()
-                        .map(|&(t, a)| {
-                            (
-                                t,
-                                a,
-                                Err((pb::FailureKind::Deterministic, format!("task panicked: {e}"))),
-                            )
-                        })
-                        .collect(),
+                    Err(e) => panicked(&tasks, &e),
                 }
             }
         };
-        hb_task.abort();
-        if lost.load(Ordering::Relaxed) {
-            tracing::warn!(
-                lease = lease.lease_id,
-                "lease lost while working; results dropped"
-            );
-            return Ok(());
-        }
-        let mut req = pb::SubmitRequest {
-            worker_id,
-            lease_id: lease.lease_id,
-            fits: Vec::new(),
-            failures: Vec::new(),
-            release: false,
-        };
+        let mut req = pb::SubmitRequest::default();
         for (i, (t, a, r)) in results.into_iter().enumerate() {
-            match r {
-                Ok(mut rec) => {
-                    if !self.chaos_used && i == 0 {
-                        match self.opts.chaos {
-                            Chaos::FailOnce => {
-                                self.chaos_used = true;
-                                tracing::warn!("chaos: reporting a retryable failure");
-                                req.failures.push(pb::TaskFailure {
-                                    key: Some(t.into()),
-                                    attempt: a,
-                                    kind: pb::FailureKind::Retryable as i32,
-                                    message: "chaos: injected retryable failure".into(),
-                                });
-                                continue;
-                            }
-                            Chaos::Malformed => {
-                                self.chaos_used = true;
-                                tracing::warn!("chaos: sending a malformed result");
-                                rec.coef.pop();
-                            }
-                            Chaos::None | Chaos::Hang => {}
-                        }
+            let chaos = if i == 0 && r.is_ok() { self.chaos_now() } else { Chaos::None };
+            match (r, chaos) {
+                (Ok(_), Chaos::FailOnce) => req.failures.push(chaos_failure(Some(t.into()), None, a)),
+                (Ok(mut rec), c) => {
+                    if c == Chaos::Malformed {
+                        tracing::warn!("chaos: sending a malformed result");
+                        rec.coef.pop();
                     }
                     req.fits.push(pb::CellFit::from_record(&rec, a));
                 }
-                Err((kind, message)) => req.failures.push(pb::TaskFailure {
+                (Err((kind, message)), _) => req.failures.push(pb::TaskFailure {
                     key: Some(t.into()),
                     attempt: a,
                     kind: kind as i32,
                     message,
+                    chunk: None,
                 }),
             }
         }
-        match client.submit(req).await {
-            Ok(r) => {
-                let r = r.into_inner();
-                tracing::debug!(
-                    k,
-                    lease = lease.lease_id,
-                    accepted = r.accepted,
-                    ignored = r.ignored,
-                    "submitted"
-                );
-                Ok(())
+        Ok(vec![req])
+    }
+
+    /// An uncoordinated lease's chunk tasks, in submissions of at most
+    /// `MAX_RESULT_BYTES` of results each (the coordinator already caps a
+    /// lease at that; splitting keeps the limit whatever it grants).
+    async fn chunks(
+        &mut self,
+        store: &PolicyStore,
+        ctx: &Arc<UncoordinatedContext>,
+        lease: &pb::Lease,
+        lost: &Arc<AtomicBool>,
+    ) -> Result<Vec<pb::SubmitRequest>> {
+        let tasks: Vec<(UncoordinatedTask, u32)> = lease
+            .tasks
+            .iter()
+            .map(|t| Ok((tandem_proto::required_chunk(t.chunk, "tasks.chunk")?, t.attempt)))
+            .collect::<Result<_, tandem_proto::ConvertError>>()?;
+        let mut altitudes: Vec<usize> = tasks.iter().map(|(t, _)| t.altitude).collect();
+        altitudes.sort_unstable();
+        altitudes.dedup();
+        let results: Vec<Outcome<UncoordinatedTask, ChunkResult>> =
+            match self.tables(store, ctx, lease, &altitudes).await {
+                Err(e) => retryable(&tasks, &format!("{e:#}")),
+                Ok(tables) => {
+                    let pool = Arc::clone(&self.pool);
+                    let ctx = Arc::clone(ctx);
+                    let lost2 = Arc::clone(lost);
+                    let tasks2 = tasks.clone();
+                    let computed = tokio::task::spawn_blocking(move || {
+                        pool.install(|| {
+                            tasks2
+                                .par_iter()
+                                .map(|&(t, a)| {
+                                    if lost2.load(Ordering::Relaxed) {
+                                        return (t, a, None);
+                                    }
+                                    let r = match tables.get(&t.altitude) {
+                                        Some(v) => run_chunk(&ctx, t, v)
+                                            .map_err(|e| (pb::FailureKind::Deterministic, e.to_string())),
+                                        None => Err((
+                                            pb::FailureKind::Deterministic,
+                                            format!("the lease names no V_{} table for altitude index {}", t.k + 1, t.altitude),
+                                        )),
+                                    };
+                                    (t, a, Some(r))
+                                })
+                                .collect::<Vec<_>>()
+                        })
+                    })
+                    .await;
+                    match computed {
+                        Ok(v) => v.into_iter().filter_map(|(t, a, r)| Some((t, a, r?))).collect(),
+                        Err(e) => panicked(&tasks, &e),
+                    }
+                }
+            };
+        let mut out = vec![pb::SubmitRequest::default()];
+        let mut bytes = 0usize;
+        for (i, (t, a, r)) in results.into_iter().enumerate() {
+            let chaos = if i == 0 && r.is_ok() { self.chaos_now() } else { Chaos::None };
+            let item = match (r, chaos) {
+                (Ok(_), Chaos::FailOnce) => Err(chaos_failure(None, Some(t.into()), a)),
+                (Ok(mut res), c) => {
+                    if c == Chaos::Malformed {
+                        tracing::warn!("chaos: sending a malformed result");
+                        res.values.pop();
+                    }
+                    Ok(pb::ChunkResult::from_result(&res, a))
+                }
+                (Err((kind, message)), _) => Err(pb::TaskFailure {
+                    key: None,
+                    attempt: a,
+                    kind: kind as i32,
+                    message,
+                    chunk: Some(t.into()),
+                }),
+            };
+            match item {
+                Ok(c) => {
+                    if bytes > 0 && bytes + c.payload_bytes() > MAX_RESULT_BYTES {
+                        out.push(pb::SubmitRequest::default());
+                        bytes = 0;
+                    }
+                    bytes += c.payload_bytes();
+                    if let Some(req) = out.last_mut() {
+                        req.chunks.push(c);
+                    }
+                }
+                Err(f) => {
+                    if let Some(req) = out.last_mut() {
+                        req.failures.push(f);
+                    }
+                }
             }
-            Err(s) if s.code() == Code::InvalidArgument => {
-                // Our own result was refused; the lease is void and the
-                // coordinator leases the tasks again.
-                tracing::error!(error = s.message(), "coordinator rejected a result");
-                Ok(())
-            }
-            Err(s) => Err(s.into()),
         }
+        Ok(out)
+    }
+}
+
+/// Every task of a lease failed retryably with `msg`.
+fn retryable<K: Copy, R>(tasks: &[(K, u32)], msg: &str) -> Vec<Outcome<K, R>> {
+    tasks
+        .iter()
+        .map(|&(t, a)| (t, a, Err((pb::FailureKind::Retryable, msg.to_string()))))
+        .collect()
+}
+
+/// A panic in a task is a bug in that task's inputs or code:
+/// deterministic, bounded by the coordinator.
+fn panicked<K: Copy, R>(tasks: &[(K, u32)], e: &tokio::task::JoinError) -> Vec<Outcome<K, R>> {
+    tasks
+        .iter()
+        .map(|&(t, a)| (t, a, Err((pb::FailureKind::Deterministic, format!("task panicked: {e}")))))
+        .collect()
+}
+
+fn chaos_failure(key: Option<pb::TaskKey>, chunk: Option<pb::ChunkKey>, attempt: u32) -> pb::TaskFailure {
+    tracing::warn!("chaos: reporting a retryable failure");
+    pb::TaskFailure {
+        key,
+        attempt,
+        kind: pb::FailureKind::Retryable as i32,
+        message: "chaos: injected retryable failure".into(),
+        chunk,
     }
 }
 

@@ -8,10 +8,10 @@ use crate::cli::BenchWorkersArgs;
 use anyhow::{bail, Result};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use tandem::store::PolicyStore;
+use tandem::store::{JobKind, PolicyStore};
 use tandem::training::TrainingContext;
 use tandem::RollLibrary;
-use tandem_coordinator::job::{open_job, Job, JobOptions, StartMode};
+use tandem_coordinator::job::{open_job, Job, JobOptions, Model, StartMode};
 use tandem_coordinator::local::{self, ServeOptions};
 
 pub fn workers(args: &BenchWorkersArgs) -> Result<()> {
@@ -52,13 +52,13 @@ pub fn workers(args: &BenchWorkersArgs) -> Result<()> {
     for &n in &args.workers {
         let store = PolicyStore::open("memory://")?;
         let job_name = format!("bench-{n}");
-        let opened = rt.block_on(open_job(&store, &job_name, &cfg, &lib, StartMode::New))?;
+        let opened = rt.block_on(open_job(&store, &job_name, &cfg, &lib, JobKind::Coordinated, StartMode::New))?;
         let opts = JobOptions {
             store_url: store.url().to_string(),
             checkpoint_interval: Duration::from_secs(5),
             ..JobOptions::default()
         };
-        let job = Job::new(store, &opened, Arc::clone(&ctx), opts);
+        let job = Job::new(store, &opened, Model::Coordinated(Arc::clone(&ctx)), opts);
         let serve = ServeOptions {
             listen: "127.0.0.1:0".into(),
             token: "bench".into(),

@@ -14,18 +14,41 @@ use tandem::closed_loop::{GreedyStrategy, Strategy};
 use tandem::eval::{evaluate, EvalPlan, EvalResults, FigureData, Summary};
 use tandem::policy::Controller;
 use tandem::standoff::StandoffStrategy;
+use tandem::uncoordinated::UncoordinatedStrategy;
 use tandem::{Config, TransitionKernel};
 
-/// The single place the uncoordinated baseline (SPEC 7, single-UAV grid
-/// DP; `tandem::uncoordinated` on the issue5-grid branch) is constructed.
-/// Wiring it: load job `job` from `store_url`, build
-/// `tandem::uncoordinated::UncoordinatedStrategy` and return it boxed; the
-/// rest of the command (strategy list, summary, figures) needs no change.
+/// Config fields (prefixes of `Config::diff` keys) of the model both
+/// policies are trained on and evaluated in: a baseline trained on other
+/// dynamics, altitudes, rolls or sensors would be compared on a problem it
+/// never solved.
+const MODEL_FIELDS: &[&str] = &[
+    "uav.",
+    "roll_library.",
+    "timing.ts",
+    "target.",
+    "sensor.",
+];
+
+/// The single place the uncoordinated baseline (SPEC 7) is constructed:
+/// job `job` of `store_url` (trained with `tandem train --baseline
+/// uncoordinated`), verified as every store read is, and refused if its
+/// model differs from `cfg`'s (the coordinated job's).
 fn uncoordinated_strategy(store_url: &str, job: &str, cfg: &Config) -> Result<Box<dyn Strategy>> {
-    let _ = (store_url, cfg);
-    // The solver (tandem::uncoordinated) exists; training it as a store job
-    // through the distributed machinery is the open part of issue 5.
-    bail!("--uncoordinated {job}: uncoordinated jobs cannot be trained into a store yet (the solver exists, its job wiring does not)")
+    let (m, p) = super::policy::load_uncoordinated(store_url, job).with_context(|| format!("--uncoordinated {job}"))?;
+    let differ: Vec<String> = p
+        .config
+        .diff(cfg)
+        .into_iter()
+        .filter(|d| MODEL_FIELDS.iter().any(|f| d.starts_with(f)))
+        .collect();
+    if !differ.is_empty() {
+        bail!(
+            "--uncoordinated {job}: its model differs from the evaluated job's ({}; uncoordinated -> coordinated): train the baseline on the same model",
+            differ.join("; ")
+        );
+    }
+    tracing::info!(job = m.job, manifest = m.version, digest = ?m.policy_digest, "uncoordinated baseline loaded");
+    Ok(Box::new(UncoordinatedStrategy::new(&p)))
 }
 
 /// Creates `dir` if needed; an existing non-directory is an error naming the flag.

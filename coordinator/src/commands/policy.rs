@@ -1,11 +1,13 @@
-//! `tandem policy list | show | query | export`.
+//! `tandem policy list | show | query | export`. Uncoordinated baseline
+//! jobs are listed and shown; query, export and diff take coordinated jobs.
 
 use crate::cli::QueryArgs;
 use crate::output;
 use anyhow::{bail, Context, Result};
 use std::path::Path;
 use tandem::policy::{Controller, DeployedPolicy, PolicyData};
-use tandem::store::{Manifest, PolicyStore};
+use tandem::store::{JobKind, Manifest, PolicyStore};
+use tandem::uncoordinated::UncoordinatedPolicy;
 use tandem::{RollLibrary, RollSet, State, UavRel};
 
 /// Splits `JOB[@VERSION]`.
@@ -41,6 +43,14 @@ fn load_policy(
     job_ref: &str,
 ) -> Result<(Manifest, PolicyData)> {
     let m = manifest(store, rt, job_ref)?;
+    if m.kind != JobKind::Coordinated {
+        bail!(
+            "job `{}` is an {} baseline job, not a coordinated policy: evaluate it with `tandem eval --job COORDINATED_JOB --uncoordinated {}`",
+            m.job,
+            m.kind,
+            m.job
+        );
+    }
     let Some(hex) = &m.policy_blob else {
         bail!(
             "job `{}` manifest {} is not complete: {} steps committed (resume it with `tandem train --resume --job {}`)",
@@ -61,6 +71,50 @@ fn load_policy(
         );
     }
     Ok((m, p))
+}
+
+/// The complete uncoordinated baseline policy of a job reference, verified
+/// (blob hash, content checks, digest against the manifest).
+fn load_uncoordinated_policy(
+    store: &PolicyStore,
+    rt: &tokio::runtime::Runtime,
+    job_ref: &str,
+) -> Result<(Manifest, UncoordinatedPolicy)> {
+    let m = manifest(store, rt, job_ref)?;
+    if m.kind != JobKind::Uncoordinated {
+        bail!(
+            "job `{}` is a {} job, not an uncoordinated baseline (train one with `tandem train --baseline uncoordinated --job NAME`)",
+            m.job,
+            m.kind
+        );
+    }
+    let Some(hex) = &m.policy_blob else {
+        bail!(
+            "uncoordinated job `{}` manifest {} is not complete: {} steps committed (resume it with `tandem train --baseline uncoordinated --resume --job {}`)",
+            m.job,
+            m.version,
+            m.steps.len(),
+            m.job
+        );
+    };
+    let bytes = rt.block_on(store.get_blob(hex))?;
+    let p = UncoordinatedPolicy::from_bytes(&bytes)
+        .with_context(|| format!("policy blob {hex} of job `{}`", m.job))?;
+    let digest = p.digest();
+    if m.policy_digest.as_deref() != Some(digest.as_str()) {
+        bail!(
+            "policy blob {hex} of job `{}`: content digest {digest} does not match the manifest's",
+            m.job
+        );
+    }
+    Ok((m, p))
+}
+
+/// An uncoordinated baseline job's policy from the store, verified.
+pub fn load_uncoordinated(store_url: &str, job_ref: &str) -> Result<(Manifest, UncoordinatedPolicy)> {
+    let store = PolicyStore::open(store_url)?;
+    let rt = super::runtime()?;
+    load_uncoordinated_policy(&store, &rt, job_ref)
 }
 
 /// A trained job's policy and the roll library it was trained with (the
@@ -94,7 +148,7 @@ pub fn list(store_url: &str) -> Result<()> {
                     Some(d) => format!("complete digest {d}"),
                     None => format!("in progress ({} steps committed)", m.steps.len()),
                 };
-                out.push_str(&format!("{job} v{} {state}\n", m.version));
+                out.push_str(&format!("{job} v{} {} {state}\n", m.version, m.kind));
             }
             Ok(None) => {}
             Err(e) => out.push_str(&format!("{job} unreadable: {e}\n")),
@@ -106,10 +160,14 @@ pub fn list(store_url: &str) -> Result<()> {
 pub fn show(job_ref: &str, store_url: &str) -> Result<()> {
     let store = PolicyStore::open(store_url)?;
     let rt = super::runtime()?;
+    if manifest(&store, &rt, job_ref)?.kind == JobKind::Uncoordinated {
+        return show_uncoordinated(&store, &rt, job_ref);
+    }
     let (m, p) = load_policy(&store, &rt, job_ref)?;
     let c = &p.config;
     let mut s = String::new();
     s.push_str(&format!("job {} (manifest {})\n", m.job, m.version));
+    s.push_str("kind coordinated\n");
     s.push_str(&format!("digest {}\n", p.digest()));
     s.push_str(&format!("config_hash {}\n", p.provenance.config_hash));
     s.push_str(&format!("roll_library_hash {}\n", p.provenance.roll_library_hash));
@@ -130,6 +188,39 @@ pub fn show(job_ref: &str, store_url: &str) -> Result<()> {
             "{:<2} {:<7} {:<8.4} {:<8.4} {:<9.2} {:.2}\n",
             f.k, f.fits, f.mean_r2, f.min_r2, f.mean_nnz, f.mean_resid_sd
         ));
+    }
+    output::emit(None, &s)
+}
+
+fn show_uncoordinated(store: &PolicyStore, rt: &tokio::runtime::Runtime, job_ref: &str) -> Result<()> {
+    let (m, p) = load_uncoordinated_policy(store, rt, job_ref)?;
+    let g = &p.grid;
+    let mut s = String::new();
+    s.push_str(&format!("job {} (manifest {})\n", m.job, m.version));
+    s.push_str("kind uncoordinated\n");
+    s.push_str(&format!("digest {}\n", p.digest()));
+    s.push_str(&format!("config_hash {}\n", p.provenance.config_hash));
+    s.push_str(&format!("roll_library_hash {}\n", p.provenance.roll_library_hash));
+    s.push_str(&format!("seed {}\n", p.provenance.seed));
+    s.push_str(&format!("crate_version {}\n", p.provenance.crate_version));
+    s.push_str(&format!(
+        "horizon {} steps; grid {} x {} positions every {} m, {} headings, {} rolls, {} speeds ({} states per altitude); N_s {}\n",
+        p.horizon,
+        g.side,
+        g.side,
+        g.position_step,
+        g.headings,
+        g.rolls(),
+        g.speeds,
+        g.n_states(),
+        p.config.uncoordinated.samples
+    ));
+    s.push_str("altitude_m  mean_V0      min_V0\n");
+    for a in &p.altitudes {
+        let n = a.values.len().max(1) as f64;
+        let mean = a.values.iter().map(|&v| v as f64).sum::<f64>() / n;
+        let min = a.values.iter().copied().fold(f32::INFINITY, f32::min);
+        s.push_str(&format!("{:<11} {:<12.2} {:.2}\n", a.altitude_m, mean, min));
     }
     output::emit(None, &s)
 }

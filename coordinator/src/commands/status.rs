@@ -47,6 +47,9 @@ pub fn run(args: &StatusArgs) -> Result<()> {
 pub fn render(s: &pb::StatusReply) -> String {
     let mut o = String::new();
     o.push_str(&format!("job {}: {}\n", s.job, s.state));
+    if !s.kind.is_empty() {
+        o.push_str(&format!("kind {}\n", s.kind));
+    }
     if !s.policy_digest.is_empty() {
         o.push_str(&format!("digest {}\n", s.policy_digest));
     }
@@ -69,8 +72,9 @@ pub fn render(s: &pb::StatusReply) -> String {
     } else {
         "unknown".into()
     };
+    let unit = if s.kind == "uncoordinated" { "lookups" } else { "transitions" };
     o.push_str(&format!(
-        "throughput {:.3e} transitions/s, ETA {eta}\n",
+        "throughput {:.3e} {unit}/s, ETA {eta}\n",
         s.transitions_per_s
     ));
     o.push_str(&format!("workers {}\n", s.workers.len()));
@@ -95,7 +99,7 @@ fn status_json(s: &pb::StatusReply) -> String {
         })
         .collect();
     serde_json::json!({
-        "job": s.job, "state": s.state, "horizon": s.horizon, "step": s.step,
+        "job": s.job, "kind": s.kind, "state": s.state, "horizon": s.horizon, "step": s.step,
         "steps_done": s.steps_done, "step_tasks": s.step_tasks, "tasks_done": s.tasks_done,
         "tasks_leased": s.tasks_leased, "tasks_pending": s.tasks_pending,
         "transitions_per_s": s.transitions_per_s, "eta_s": s.eta_s,

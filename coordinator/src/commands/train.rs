@@ -1,17 +1,20 @@
 //! `tandem train`: the distributed backward pass. This process is the
 //! coordinator (gRPC server, lease table, store commits); with
 //! `--workers N > 0` it also starts N workers in-process, which talk to it
-//! over loopback gRPC exactly as remote `tandem-worker`s do.
+//! over loopback gRPC exactly as remote `tandem-worker`s do. With
+//! `--baseline uncoordinated` the job is SPEC 7's grid value iteration,
+//! through the same leases, checkpoints and commits.
 
-use crate::cli::TrainArgs;
+use crate::cli::{Baseline, TrainArgs};
 use anyhow::{anyhow, bail, Context, Result};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use tandem::store::PolicyStore;
+use tandem::store::{JobKind, PolicyStore};
 use tandem::training::TrainingContext;
+use tandem::uncoordinated::UncoordinatedContext;
 use tandem::RollLibrary;
-use tandem_coordinator::job::{open_job, Job, JobOptions, Phase, StartMode};
+use tandem_coordinator::job::{open_job, Job, JobOptions, Model, Phase, StartMode};
 use tandem_coordinator::lease::LeaseConfig;
 use tandem_coordinator::local::{self, ServeOptions};
 use tandem_coordinator::service::TlsFiles;
@@ -44,8 +47,12 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         (false, true) => StartMode::ResumeIfExists,
         (false, false) => StartMode::New,
     };
+    let kind = match args.baseline {
+        None => JobKind::Coordinated,
+        Some(Baseline::Uncoordinated) => JobKind::Uncoordinated,
+    };
     let rt = super::server_runtime()?;
-    let opened = rt.block_on(open_job(&store, &job_name, &cfg, &lib, mode))?;
+    let opened = rt.block_on(open_job(&store, &job_name, &cfg, &lib, kind, mode))?;
     if let Some(d) = &opened.manifest.policy_digest {
         println!(
             "job {job_name} is complete (manifest {}), policy digest {d}",
@@ -54,20 +61,35 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         return Ok(());
     }
 
-    eprintln!("building the stochastic mesh and partition ...");
     let t0 = Instant::now();
-    let ctx = {
-        let (cfg, lib) = (cfg.clone(), lib.clone());
-        TrainingContext::new(&cfg, &lib)?
+    let model = match kind {
+        JobKind::Coordinated => {
+            eprintln!("building the stochastic mesh and partition ...");
+            let ctx = TrainingContext::new(&cfg, &lib)?;
+            eprintln!(
+                "mesh: {} points, {} cells, {} roll pairs, {} (roll pair, action) combinations; {:.1} s",
+                ctx.mesh.len(),
+                ctx.n_cells(),
+                ctx.roll_pairs().len(),
+                ctx.n_combinations(),
+                t0.elapsed().as_secs_f64()
+            );
+            Model::Coordinated(Arc::new(ctx))
+        }
+        JobKind::Uncoordinated => {
+            let ctx = UncoordinatedContext::new(&cfg, &lib)?;
+            eprintln!(
+                "uncoordinated grid: {} states per altitude ({} computed, mirror mode {:?}), {} chunks per altitude and step, K = {}, N_s = {}",
+                ctx.grid.n_states(),
+                ctx.computed_states(),
+                ctx.mode,
+                ctx.n_chunks(),
+                ctx.horizon,
+                ctx.samples
+            );
+            Model::uncoordinated(ctx)?
+        }
     };
-    eprintln!(
-        "mesh: {} points, {} cells, {} roll pairs, {} (roll pair, action) combinations; {:.1} s",
-        ctx.mesh.len(),
-        ctx.n_cells(),
-        ctx.roll_pairs().len(),
-        ctx.n_combinations(),
-        t0.elapsed().as_secs_f64()
-    );
     let opts = JobOptions {
         lease: LeaseConfig {
             max_tasks_per_lease: args.lease_tasks as usize,
@@ -81,7 +103,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         checkpoint_interval: Duration::from_millis(args.checkpoint_ms),
         store_url: store.url().to_string(),
     };
-    let job = Job::new(store.clone(), &opened, Arc::new(ctx), opts);
+    let job = Job::new(store.clone(), &opened, model, opts);
     let listen = args.listen.clone().unwrap_or_else(|| {
         if local {
             "127.0.0.1:0".into()
@@ -115,8 +137,9 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         let secs = t0.elapsed().as_secs_f64();
         let (done, _) = job.transitions();
         eprintln!(
-            "trained job {job_name} in {secs:.1} s ({:.2e} transitions/s) into {}",
+            "trained {kind} job {job_name} in {secs:.1} s ({:.2e} {}/s) into {}",
             done as f64 / secs.max(1e-9),
+            unit(kind),
             store.url()
         );
         println!("digest {digest}");
@@ -125,16 +148,26 @@ pub fn run(args: &TrainArgs) -> Result<()> {
 }
 
 /// Progress bar (or, with --quiet, one line per committed step).
+/// What the job's throughput counts.
+fn unit(kind: JobKind) -> &'static str {
+    match kind {
+        JobKind::Coordinated => "transitions",
+        JobKind::Uncoordinated => "lookups",
+    }
+}
+
 async fn show_progress(job: Arc<Job>, quiet: bool) {
     let (done, total) = job.transitions();
+    let template = format!(
+        "{{msg}} [{{elapsed_precise}}] {{wide_bar}} {{percent}}% {{tps}} {}/s, ETA {{eta}}",
+        unit(job.model.kind())
+    );
     let bar = ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::stderr());
     if quiet {
         bar.set_draw_target(ProgressDrawTarget::hidden());
     }
     bar.set_style(
-        ProgressStyle::with_template(
-            "{msg} [{elapsed_precise}] {wide_bar} {percent}% {tps} transitions/s, ETA {eta}",
-        )
+        ProgressStyle::with_template(&template)
         .map(|st| {
             st.with_key(
                 "tps",
