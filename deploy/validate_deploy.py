@@ -46,7 +46,7 @@ TRAIN_FLAGS = {
     "--tls-cert": "value", "--tls-key": "value",
     "--lease-tasks": "value", "--heartbeat-ms": "value", "--worker-timeout-ms": "value",
     "--lease-ttl-ms": "value", "--lease-max-s": "value", "--max-attempts": "value",
-    "--checkpoint-ms": "value",
+    "--checkpoint-ms": "value", "--baseline": "value",
 }
 WORKER_FLAGS = {
     "--coordinator": "value", "--threads": "value", "--store": "value", "--name": "value",

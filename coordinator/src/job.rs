@@ -213,10 +213,15 @@ pub async fn open_job(
             JobKind::Coordinated => "without --baseline",
             JobKind::Uncoordinated => "with --baseline uncoordinated",
         };
+        let a = |k: JobKind| match k {
+            JobKind::Coordinated => "a coordinated",
+            JobKind::Uncoordinated => "an uncoordinated",
+        };
         bail!(
-            "job `{job}` in {} is a {} job, not a {kind} one: train it {flag}, or choose another --job",
+            "job `{job}` in {} is {} job, not {} one: train it {flag}, or choose another --job",
             store.url(),
-            m.kind
+            a(m.kind),
+            a(kind)
         );
     }
     let manifest = match (latest, mode) {
@@ -353,12 +358,7 @@ pub struct Job {
 }
 
 impl Job {
-    pub fn new(
-        store: PolicyStore,
-        opened: &OpenedJob,
-        model: Model,
-        opts: JobOptions,
-    ) -> Arc<Job> {
+    pub fn new(store: PolicyStore, opened: &OpenedJob, model: Model, opts: JobOptions) -> Arc<Job> {
         let m = &opened.manifest;
         let horizon = model.horizon();
         let work: Vec<(u64, u64)> = (0..horizon).map(|k| model.step_work(k)).collect();
@@ -500,7 +500,10 @@ impl Job {
             Unsaved::Chunks(results) => tokio::task::spawn_blocking(move || {
                 ChunkBatch {
                     k,
-                    results: results.into_iter().map(|(_, r)| Arc::unwrap_or_clone(r)).collect(),
+                    results: results
+                        .into_iter()
+                        .map(|(_, r)| Arc::unwrap_or_clone(r))
+                        .collect(),
                 }
                 .to_bytes()
             })
@@ -517,7 +520,12 @@ impl Job {
     }
 
     /// Fits of step `k` saved in the manifest's checkpoints (resume).
-    async fn recover(&self, ctx: &TrainingContext, m: &Manifest, k: usize) -> Result<BTreeMap<TaskKey, CellFit>> {
+    async fn recover(
+        &self,
+        ctx: &TrainingContext,
+        m: &Manifest,
+        k: usize,
+    ) -> Result<BTreeMap<TaskKey, CellFit>> {
         let mut out = BTreeMap::new();
         let Some(p) = m.in_progress.as_ref().filter(|p| p.k == k) else {
             return Ok(out);
@@ -644,7 +652,11 @@ impl Job {
         Ok(digest)
     }
 
-    async fn drive_cells(self: &Arc<Self>, ctx: Arc<TrainingContext>, manifest: &mut Manifest) -> Result<String> {
+    async fn drive_cells(
+        self: &Arc<Self>,
+        ctx: Arc<TrainingContext>,
+        manifest: &mut Manifest,
+    ) -> Result<String> {
         let horizon = ctx.config.timing.horizon;
         let (n_rp, n_cells) = (ctx.roll_pairs().len(), ctx.n_cells());
         let mut steps: BTreeMap<usize, StepBlob> = BTreeMap::new();
@@ -740,7 +752,11 @@ impl Job {
         let mut index: BTreeMap<usize, StepTables> = BTreeMap::new();
         for (&k, hex) in &manifest.steps {
             if k >= horizon {
-                bail!("manifest {} of job `{}` names step {k}, beyond the horizon {horizon}", manifest.version, self.name);
+                bail!(
+                    "manifest {} of job `{}` names step {k}, beyond the horizon {horizon}",
+                    manifest.version,
+                    self.name
+                );
             }
             let bytes = self.store.get_blob(hex).await?;
             let s = StepTables::from_bytes(&bytes, k)

@@ -678,12 +678,17 @@ mod tests {
     fn chunk_tasks_of_both_altitudes_share_the_rules() {
         use std::sync::Arc;
         use tandem::uncoordinated::{ChunkResult, UncoordinatedTask};
-        let mut t: super::LeaseTable<UncoordinatedTask, Arc<ChunkResult>> = super::LeaseTable::new(LeaseConfig {
-            max_tasks_per_lease: 3,
-            ..LeaseConfig::default()
-        });
+        let mut t: super::LeaseTable<UncoordinatedTask, Arc<ChunkResult>> =
+            super::LeaseTable::new(LeaseConfig {
+                max_tasks_per_lease: 3,
+                ..LeaseConfig::default()
+            });
         let now = Instant::now();
-        let task = |altitude, chunk| UncoordinatedTask { altitude, k: 4, chunk };
+        let task = |altitude, chunk| UncoordinatedTask {
+            altitude,
+            k: 4,
+            chunk,
+        };
         let tasks: Vec<_> = (0..2).flat_map(|a| (0..2).map(move |c| task(a, c))).collect();
         t.start_step(4, &tasks, BTreeMap::new());
         let w = t.register("a", 1, now);
@@ -710,8 +715,14 @@ mod tests {
             panic!("expected a grant")
         };
         assert_eq!(g3.tasks, vec![(task(1, 1), 2)]);
-        t.submit(w, g3.lease_id, vec![(task(1, 1), 2, result(task(1, 1)))], vec![], now)
-            .unwrap();
+        t.submit(
+            w,
+            g3.lease_id,
+            vec![(task(1, 1), 2, result(task(1, 1)))],
+            vec![],
+            now,
+        )
+        .unwrap();
         assert!(t.is_step_complete());
         assert_eq!(t.take_unsaved().len(), 4);
         let all = t.take_fits();

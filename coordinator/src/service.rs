@@ -8,10 +8,10 @@ use std::collections::BTreeSet;
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Instant;
-use tandem_proto::pb::coordinator_server::{Coordinator, CoordinatorServer};
 use tandem::lasso::CellFit;
 use tandem::training::TaskKey;
 use tandem::uncoordinated::{ChunkResult, UncoordinatedTask};
+use tandem_proto::pb::coordinator_server::{Coordinator, CoordinatorServer};
 use tandem_proto::{pb, CheckToken, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use tonic::transport::{Identity, Server, ServerTlsConfig};
 use tonic::{Request, Response, Status};
@@ -233,10 +233,7 @@ fn wire_lease<K: Copy>(g: &Grant<K>, ttl_ms: u32, task: impl Fn(K) -> pb::Task) 
         tasks: g
             .tasks
             .iter()
-            .map(|&(key, attempt)| pb::Task {
-                attempt,
-                ..task(key)
-            })
+            .map(|&(key, attempt)| pb::Task { attempt, ..task(key) })
             .collect(),
         ..pb::Lease::default()
     }
@@ -247,7 +244,10 @@ type Failures<K> = Vec<(K, u32, FailureKind, String)>;
 /// A submission checked against the job's kind and step.
 enum Validated {
     Cells(Vec<(TaskKey, u32, CellFit)>, Failures<TaskKey>),
-    Chunks(Vec<(UncoordinatedTask, u32, Arc<ChunkResult>)>, Failures<UncoordinatedTask>),
+    Chunks(
+        Vec<(UncoordinatedTask, u32, Arc<ChunkResult>)>,
+        Failures<UncoordinatedTask>,
+    ),
 }
 
 fn failure_kind(kind: i32) -> Result<FailureKind, Status> {

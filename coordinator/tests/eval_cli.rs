@@ -342,21 +342,6 @@ fn eval_writes_a_consistent_report_and_simulate_replays_its_runs() {
     assert!(e.contains("--runs") && e.contains("at least 1"), "{e}");
     let e = err(&["eval", "--job", "nope", "--store", &store, "--out", p(&out)]);
     assert!(e.contains("`nope` not found"), "{e}");
-    let e = err(&[
-        "eval",
-        "--job",
-        "t",
-        "--store",
-        &store,
-        "--uncoordinated",
-        "u",
-        "--out",
-        p(&out),
-    ]);
-    assert!(
-        e.contains("--uncoordinated") && e.contains("cannot be trained into a store yet"),
-        "{e}"
-    );
     let file = dir.path().join("a_file");
     std::fs::write(&file, "x").unwrap();
     let e = err(&[
@@ -407,4 +392,140 @@ fn eval_writes_a_consistent_report_and_simulate_replays_its_runs() {
         "x.csv",
     ]);
     assert!(e.contains("--strategy"), "{e}");
+}
+
+/// `tiny_config` with a small uncoordinated grid (13 x 13 positions every
+/// 10 m, 8 headings, 3 speeds) and `extra` replacements.
+fn tiny_uncoordinated_config(dir: &Path, name: &str, extra: &[(&str, &str)]) -> String {
+    let mut text = std::fs::read_to_string(tiny_config(dir)).unwrap();
+    for (a, b) in [
+        ("position_step = 15.0", "position_step = 10.0"),
+        ("position_max = 225.0", "position_max = 60.0"),
+        ("heading_step_deg = 15.0", "heading_step_deg = 45.0"),
+        ("speed_step = 1.0", "speed_step = 4.0"),
+        ("samples = 200", "samples = 16"),
+        ("chunk_states = 16384", "chunk_states = 1000"),
+    ]
+    .iter()
+    .chain(extra)
+    {
+        assert!(text.contains(a), "{a} in the quick preset");
+        text = text.replacen(a, b, 1);
+    }
+    let path = dir.join(name);
+    std::fs::write(&path, text).unwrap();
+    path.to_string_lossy().into_owned()
+}
+
+#[test]
+fn eval_with_an_uncoordinated_job_from_the_store() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = trained(dir.path());
+    let ucfg = tiny_uncoordinated_config(dir.path(), "unc.toml", &[]);
+    let train_u = |cfg: &str, job: &str| {
+        ok(&[
+            "train",
+            "--baseline",
+            "uncoordinated",
+            "--config",
+            cfg,
+            "--job",
+            job,
+            "--store",
+            &store,
+            "--workers",
+            "1",
+            "--quiet",
+        ])
+    };
+    let out_u = train_u(&ucfg, "u");
+    assert!(out_u.contains("digest "), "{out_u}");
+    // Training it again is a no-op; a coordinated train of it is refused.
+    assert!(train_u(&ucfg, "u").contains("is complete"));
+    let e = err(&[
+        "train", "--config", &ucfg, "--job", "u", "--store", &store, "--quiet",
+    ]);
+    assert!(e.contains("job `u`") && e.contains("uncoordinated job"), "{e}");
+    let list = ok(&["policy", "list", "--store", &store]);
+    assert!(
+        list.contains("u v") && list.contains("uncoordinated complete"),
+        "{list}"
+    );
+    let e = err(&[
+        "policy",
+        "export",
+        "u",
+        "--store",
+        &store,
+        "--out",
+        p(&dir.path().join("x.bin")),
+    ]);
+    assert!(e.contains("uncoordinated"), "{e}");
+
+    let out = dir.path().join("eval_u");
+    let stdout = ok(&[
+        "eval",
+        "--job",
+        "t",
+        "--store",
+        &store,
+        "--uncoordinated",
+        "u",
+        "--runs",
+        "3",
+        "--transient-runs",
+        "2",
+        "--quiet",
+        "--out",
+        p(&out),
+    ]);
+    assert!(stdout.contains("uncoordinated"), "{stdout}");
+    let summary: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let names: Vec<&str> = summary["strategies"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["coordinated", "uncoordinated", "standoff", "greedy"]);
+    assert_eq!(summary["labels"]["uncoordinated_job"], "u");
+
+    // Refusals name the job and the reason.
+    let eval_u = |job: &str| {
+        err(&[
+            "eval",
+            "--job",
+            "t",
+            "--store",
+            &store,
+            "--uncoordinated",
+            job,
+            "--runs",
+            "1",
+            "--out",
+            p(&out),
+        ])
+    };
+    let e = eval_u("t");
+    assert!(
+        e.contains("--uncoordinated t") && e.contains("coordinated job"),
+        "{e}"
+    );
+    let e = eval_u("nope");
+    assert!(
+        e.contains("--uncoordinated nope") && e.contains("not found"),
+        "{e}"
+    );
+    let other = tiny_uncoordinated_config(
+        dir.path(),
+        "other.toml",
+        &[("attitude_var_deg2 = 9.0", "attitude_var_deg2 = 4.0")],
+    );
+    train_u(&other, "u_other");
+    let e = eval_u("u_other");
+    assert!(
+        e.contains("--uncoordinated u_other") && e.contains("sensor.attitude_var_deg2"),
+        "{e}"
+    );
 }

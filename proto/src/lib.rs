@@ -156,7 +156,10 @@ impl pb::JobInputs {
         match pb::JobKind::try_from(self.kind) {
             Ok(pb::JobKind::Coordinated) => Ok(JobKind::Coordinated),
             Ok(pb::JobKind::Uncoordinated) => Ok(JobKind::Uncoordinated),
-            Err(_) => Err(ConvertError::new("inputs.kind", format!("unknown job kind {}", self.kind))),
+            Err(_) => Err(ConvertError::new(
+                "inputs.kind",
+                format!("unknown job kind {}", self.kind),
+            )),
         }
     }
 }
@@ -182,7 +185,10 @@ impl From<pb::ChunkKey> for UncoordinatedTask {
 }
 
 /// The chunk key of a message field that must be present.
-pub fn required_chunk(key: Option<pb::ChunkKey>, field: &'static str) -> Result<UncoordinatedTask, ConvertError> {
+pub fn required_chunk(
+    key: Option<pb::ChunkKey>,
+    field: &'static str,
+) -> Result<UncoordinatedTask, ConvertError> {
     key.map(UncoordinatedTask::from)
         .ok_or_else(|| ConvertError::new(field, "missing chunk key"))
 }

@@ -459,15 +459,23 @@ mod tests {
             let mut m = manifest(1);
             m.kind = JobKind::Uncoordinated;
             s.commit(&m).await.unwrap();
-            assert_eq!(s.latest("j1").await.unwrap().unwrap().kind, JobKind::Uncoordinated);
+            assert_eq!(
+                s.latest("j1").await.unwrap().unwrap().kind,
+                JobKind::Uncoordinated
+            );
             let text = serde_json::to_string(&m).unwrap();
             assert!(text.contains(r#""kind":"uncoordinated""#), "{text}");
-            let bad = text.replace("uncoordinated", "sideways").replace(r#""version":1"#, r#""version":2"#);
+            let bad = text
+                .replace("uncoordinated", "sideways")
+                .replace(r#""version":1"#, r#""version":2"#);
             s.overwrite_raw("jobs/j1/manifest/00000000000000000002.json", bad.into_bytes())
                 .await
                 .unwrap();
             let e = s.manifest("j1", 2).await.unwrap_err().to_string();
-            assert!(e.contains("00000000000000000002.json") && e.contains("sideways"), "{e}");
+            assert!(
+                e.contains("00000000000000000002.json") && e.contains("sideways"),
+                "{e}"
+            );
         });
     }
 }

@@ -1334,7 +1334,10 @@ fn decode_blob<T: for<'de> Deserialize<'de>>(magic: &[u8; 8], bytes: &[u8]) -> R
     let (v, rest) =
         postcard::take_from_bytes(&bytes[12..]).map_err(|e| UncoordinatedError::Decode(e.to_string()))?;
     if !rest.is_empty() {
-        return Err(UncoordinatedError::Decode(format!("{} trailing bytes", rest.len())));
+        return Err(UncoordinatedError::Decode(format!(
+            "{} trailing bytes",
+            rest.len()
+        )));
     }
     Ok(v)
 }
@@ -1402,7 +1405,12 @@ impl UncoordinatedContext {
     /// Decodes a committed `V_k` table of `altitude` and checks it against
     /// the grid (sizes, finite values, allowed actions): workers and the
     /// coordinator read these from the store.
-    pub fn decode_table(&self, bytes: &[u8], altitude: usize, k: usize) -> Result<ValueTable, UncoordinatedError> {
+    pub fn decode_table(
+        &self,
+        bytes: &[u8],
+        altitude: usize,
+        k: usize,
+    ) -> Result<ValueTable, UncoordinatedError> {
         let t: ValueTable = decode_blob(MAGIC_TABLE, bytes)?;
         let bad = |m: String| Err(UncoordinatedError::Table(m));
         if t.altitude != altitude || t.k != k {
@@ -1426,7 +1434,9 @@ impl UncoordinatedContext {
         for (i, &u) in t.actions.iter().enumerate() {
             let ir = self.grid.block_coords(i / plane).2 as RollIndex;
             if !self.rolls.is_allowed(ir, u) {
-                return bad(format!("pi_{k}: action {u} of state {i} is not allowed from roll {ir}"));
+                return bad(format!(
+                    "pi_{k}: action {u} of state {i} is not allowed from roll {ir}"
+                ));
             }
         }
         Ok(t)
@@ -2253,7 +2263,10 @@ mod tests {
         ));
         let mut cut = batch.to_bytes().unwrap();
         cut.truncate(cut.len() - 3);
-        assert!(matches!(ChunkBatch::from_bytes(&cut), Err(UncoordinatedError::Decode(_))));
+        assert!(matches!(
+            ChunkBatch::from_bytes(&cut),
+            Err(UncoordinatedError::Decode(_))
+        ));
         // Each kind of malformed result is refused, naming the task.
         let expect = |f: &dyn Fn(&mut ChunkResult), step: usize, what: &str| {
             let mut r = results[1].clone();
@@ -2261,8 +2274,8 @@ mod tests {
             let e = ctx.check_result(&r, step).unwrap_err().to_string();
             assert!(e.contains(what) && e.contains("chunk: 1"), "{what}: {e}");
         };
-        expect(&|r| drop(r.values.pop()), k, "values and");
-        expect(&|r| drop(r.actions.push(0)), k, "values and");
+        expect(&|r| r.values.truncate(r.values.len() - 1), k, "values and");
+        expect(&|r| r.actions.push(0), k, "values and");
         expect(&|r| r.values[3] = f32::NAN, k, "not finite");
         expect(&|r| r.actions[0] = 200, k, "not allowed");
         expect(&|_| {}, k - 1, "not a task of step");
@@ -2279,7 +2292,10 @@ mod tests {
         assert!(ctx.decode_table(&bytes, 1, k - 1).is_err());
         let mut bad = table.clone();
         bad.values[7] = f32::INFINITY;
-        let e = ctx.decode_table(&bad.to_bytes().unwrap(), 1, k).unwrap_err().to_string();
+        let e = ctx
+            .decode_table(&bad.to_bytes().unwrap(), 1, k)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("state 7"), "{e}");
         let idx = StepTables {
             k,

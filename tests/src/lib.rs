@@ -61,6 +61,31 @@ pub fn tiny_config(seed: u64) -> Config {
     c
 }
 
+/// `tiny_config` with a small uncoordinated grid (25 x 25 positions, 8
+/// headings, 3 rolls, the quick speeds) split into many chunks, sized so a
+/// step lasts long enough for the fault tests to act mid-step.
+pub fn tiny_uncoordinated_config(seed: u64) -> Config {
+    let mut c = tiny_config(seed);
+    c.uncoordinated.position_max = 60.0;
+    c.uncoordinated.position_step = 5.0;
+    c.uncoordinated.heading_step_deg = 45.0;
+    c.uncoordinated.speed_step = 1.0;
+    c.uncoordinated.samples = 300;
+    c.uncoordinated.horizon = Some(3);
+    c.uncoordinated.chunk_states = 2000;
+    c.validate().expect("tiny uncoordinated config is valid");
+    c
+}
+
+/// The uncoordinated policy digest of the library's in-process `solve`.
+pub fn reference_uncoordinated_digest(cfg: &Config) -> String {
+    let lib = tandem::RollLibrary::for_config(cfg).expect("roll library");
+    let ctx = tandem::uncoordinated::UncoordinatedContext::new(cfg, &lib).expect("context");
+    tandem::uncoordinated::solve(&ctx, &|_| {})
+        .expect("solve")
+        .digest()
+}
+
 pub fn write_config(dir: &Path, cfg: &Config) -> PathBuf {
     let p = dir.join("tiny.toml");
     std::fs::write(&p, cfg.to_toml()).expect("write config");

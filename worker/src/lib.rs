@@ -285,7 +285,9 @@ impl Worker {
         let t0 = Instant::now();
         let model = tokio::task::spawn_blocking(move || {
             pool.install(|| match kind {
-                JobKind::Coordinated => TrainingContext::new(&cfg, &lib).map(|c| JobModel::Cells(Arc::new(c))).map_err(anyhow::Error::from),
+                JobKind::Coordinated => TrainingContext::new(&cfg, &lib)
+                    .map(|c| JobModel::Cells(Arc::new(c)))
+                    .map_err(anyhow::Error::from),
                 JobKind::Uncoordinated => UncoordinatedContext::new(&cfg, &lib)
                     .map(|c| JobModel::Chunks(Arc::new(c)))
                     .map_err(anyhow::Error::from),
@@ -624,7 +626,11 @@ impl Worker {
         };
         let mut req = pb::SubmitRequest::default();
         for (i, (t, a, r)) in results.into_iter().enumerate() {
-            let chaos = if i == 0 && r.is_ok() { self.chaos_now() } else { Chaos::None };
+            let chaos = if i == 0 && r.is_ok() {
+                self.chaos_now()
+            } else {
+                Chaos::None
+            };
             match (r, chaos) {
                 (Ok(_), Chaos::FailOnce) => req.failures.push(chaos_failure(Some(t.into()), None, a)),
                 (Ok(mut rec), c) => {
@@ -685,7 +691,11 @@ impl Worker {
                                             .map_err(|e| (pb::FailureKind::Deterministic, e.to_string())),
                                         None => Err((
                                             pb::FailureKind::Deterministic,
-                                            format!("the lease names no V_{} table for altitude index {}", t.k + 1, t.altitude),
+                                            format!(
+                                                "the lease names no V_{} table for altitude index {}",
+                                                t.k + 1,
+                                                t.altitude
+                                            ),
                                         )),
                                     };
                                     (t, a, Some(r))
@@ -703,7 +713,11 @@ impl Worker {
         let mut out = vec![pb::SubmitRequest::default()];
         let mut bytes = 0usize;
         for (i, (t, a, r)) in results.into_iter().enumerate() {
-            let chaos = if i == 0 && r.is_ok() { self.chaos_now() } else { Chaos::None };
+            let chaos = if i == 0 && r.is_ok() {
+                self.chaos_now()
+            } else {
+                Chaos::None
+            };
             let item = match (r, chaos) {
                 (Ok(_), Chaos::FailOnce) => Err(chaos_failure(None, Some(t.into()), a)),
                 (Ok(mut res), c) => {
@@ -756,7 +770,13 @@ fn retryable<K: Copy, R>(tasks: &[(K, u32)], msg: &str) -> Vec<Outcome<K, R>> {
 fn panicked<K: Copy, R>(tasks: &[(K, u32)], e: &tokio::task::JoinError) -> Vec<Outcome<K, R>> {
     tasks
         .iter()
-        .map(|&(t, a)| (t, a, Err((pb::FailureKind::Deterministic, format!("task panicked: {e}")))))
+        .map(|&(t, a)| {
+            (
+                t,
+                a,
+                Err((pb::FailureKind::Deterministic, format!("task panicked: {e}"))),
+            )
+        })
         .collect()
 }
 

@@ -52,7 +52,14 @@ pub fn workers(args: &BenchWorkersArgs) -> Result<()> {
     for &n in &args.workers {
         let store = PolicyStore::open("memory://")?;
         let job_name = format!("bench-{n}");
-        let opened = rt.block_on(open_job(&store, &job_name, &cfg, &lib, JobKind::Coordinated, StartMode::New))?;
+        let opened = rt.block_on(open_job(
+            &store,
+            &job_name,
+            &cfg,
+            &lib,
+            JobKind::Coordinated,
+            StartMode::New,
+        ))?;
         let opts = JobOptions {
             store_url: store.url().to_string(),
             checkpoint_interval: Duration::from_secs(5),

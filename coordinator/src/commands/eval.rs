@@ -21,20 +21,15 @@ use tandem::{Config, TransitionKernel};
 /// policies are trained on and evaluated in: a baseline trained on other
 /// dynamics, altitudes, rolls or sensors would be compared on a problem it
 /// never solved.
-const MODEL_FIELDS: &[&str] = &[
-    "uav.",
-    "roll_library.",
-    "timing.ts",
-    "target.",
-    "sensor.",
-];
+const MODEL_FIELDS: &[&str] = &["uav.", "roll_library.", "timing.ts", "target.", "sensor."];
 
 /// The single place the uncoordinated baseline (SPEC 7) is constructed:
 /// job `job` of `store_url` (trained with `tandem train --baseline
 /// uncoordinated`), verified as every store read is, and refused if its
 /// model differs from `cfg`'s (the coordinated job's).
 fn uncoordinated_strategy(store_url: &str, job: &str, cfg: &Config) -> Result<Box<dyn Strategy>> {
-    let (m, p) = super::policy::load_uncoordinated(store_url, job).with_context(|| format!("--uncoordinated {job}"))?;
+    let (m, p) = super::policy::load_uncoordinated(store_url, job)
+        .with_context(|| format!("--uncoordinated {job}"))?;
     let differ: Vec<String> = p
         .config
         .diff(cfg)

@@ -72,7 +72,11 @@ pub fn render(s: &pb::StatusReply) -> String {
     } else {
         "unknown".into()
     };
-    let unit = if s.kind == "uncoordinated" { "lookups" } else { "transitions" };
+    let unit = if s.kind == "uncoordinated" {
+        "lookups"
+    } else {
+        "transitions"
+    };
     o.push_str(&format!(
         "throughput {:.3e} {unit}/s, ETA {eta}\n",
         s.transitions_per_s

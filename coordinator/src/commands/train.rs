@@ -168,15 +168,15 @@ async fn show_progress(job: Arc<Job>, quiet: bool) {
     }
     bar.set_style(
         ProgressStyle::with_template(&template)
-        .map(|st| {
-            st.with_key(
-                "tps",
-                |s: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
-                    let _ = write!(w, "{:.2e}", s.per_sec());
-                },
-            )
-        })
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+            .map(|st| {
+                st.with_key(
+                    "tps",
+                    |s: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
+                        let _ = write!(w, "{:.2e}", s.per_sec());
+                    },
+                )
+            })
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     bar.set_position(done);
     let mut steps_seen = job.lock().steps_done;
