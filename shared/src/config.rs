@@ -171,13 +171,6 @@ pub struct RegressionConfig {
     /// Square-root lasso penalty; 0 means plain least squares.
     pub lambda: f64,
     pub symmetry: Symmetry,
-    /// Pathwise samples of one mesh point share their random draws across
-    /// the joint actions of a (step, roll pair, cell): still one fresh
-    /// sample per (point, roll pair, action), but the target path and
-    /// disturbances are common, so the fitted `Q(., u) - Q(., u')` the
-    /// argmin compares is not swamped by the noise they all share.
-    #[serde(default)]
-    pub common_random_numbers: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

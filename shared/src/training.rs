@@ -23,10 +23,6 @@ use crate::roll::{RollLibrary, RollLibraryError};
 use crate::state::{JointAction, RollPair, State, UavRel};
 use rayon::prelude::*;
 
-/// The action components of a task's stream key under
-/// `regression.common_random_numbers` (no roll index is this large).
-const COMMON_ACTION: u8 = u8::MAX - 1;
-
 /// Identity of one task; also the key of its random streams. The derived
 /// order is the canonical task order of [`TrainingContext::tasks`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
@@ -126,14 +122,9 @@ impl TrainingContext {
     /// task keeps its draws, so `exact` trains bit-identically to the part
     /// of `none` it keeps, and differences between modes come only from
     /// the states a reduction maps.
-    pub fn task_stream(&self, key: TaskKey) -> StreamKey {
+    fn task_stream(&self, key: TaskKey) -> StreamKey {
         let rp = self.roll_pairs()[key.roll_pair];
-        let a = if self.config.regression.common_random_numbers {
-            // Not a roll index: every action of the block draws alike.
-            [COMMON_ACTION; 2]
-        } else {
-            slot_action(&self.eval.rolls, rp, key.slot).map_or([u8::MAX; 2], |a| a.0)
-        };
+        let a = slot_action(&self.eval.rolls, rp, key.slot).map_or([u8::MAX; 2], |a| a.0);
         let part = self.partition();
         let per = part.cells_per_combo() as u64;
         let (c1, c2) = part.cell_pair(key.cell);

@@ -49,8 +49,9 @@ use sha2::{Digest, Sha256};
 use std::collections::HashMap;
 use std::f64::consts::{PI, TAU};
 
-/// Version of the uncoordinated policy file schema; bump on any incompatible change.
-pub const UNCOORDINATED_SCHEMA: u32 = 1;
+/// Version of the uncoordinated policy file schema; bump on any incompatible
+/// change (2: the config is embedded as TOML text, like policy schema 2).
+pub const UNCOORDINATED_SCHEMA: u32 = 2;
 const MAGIC: &[u8; 8] = b"TANDEMU\x01";
 
 /// Something wrong with a task, a table, a policy file or the inputs.
@@ -1151,6 +1152,7 @@ pub fn solve(
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct UncoordinatedPolicy {
     pub provenance: Provenance,
+    #[serde(with = "crate::config::as_toml")]
     pub config: Config,
     pub grid: GridSpec,
     pub horizon: usize,
