@@ -461,3 +461,28 @@ fn moto_server() -> PathBuf {
     );
     exe
 }
+
+/// The newest manifest of `job` in the file store at `store` (names sort
+/// by version), as JSON; `None` if the job has none yet.
+pub fn latest_manifest(store: &str, job: &str) -> Option<serde_json::Value> {
+    let dir = std::path::Path::new(store)
+        .join("jobs")
+        .join(job)
+        .join("manifest");
+    let mut names: Vec<_> = std::fs::read_dir(dir)
+        .ok()?
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .collect();
+    names.sort();
+    let text = std::fs::read_to_string(names.last()?).ok()?;
+    serde_json::from_str(&text).ok()
+}
+
+/// Whether the newest manifest of `job` holds checkpointed tasks of a
+/// step after at least one committed step.
+pub fn has_mid_step_checkpoint(store: &str, job: &str) -> bool {
+    latest_manifest(store, job).is_some_and(|m| {
+        m.get("in_progress").is_some() && m["steps"].as_object().is_some_and(|s| !s.is_empty())
+    })
+}

@@ -91,22 +91,32 @@ fn uncoordinated_digest_on_2_workers_is_the_in_process_solve() {
 fn uncoordinated_coordinator_killed_mid_step_then_resumed() {
     let _g = serial();
     let s = setup(22);
-    let mut c = Coordinator::start(&train_args(&s, "ucrash"), "127.0.0.1:0", &[]);
-    let port = c.port;
-    let _a = WorkerProc::start(&c.url, &[], &[]);
-    let _b = WorkerProc::start(&c.url, &[], &[]);
-    // Mid-step with checkpointed chunks: after the first step, some of the next.
-    c.wait_for("mid-step", LONG, |st| {
-        st.kind == "uncoordinated" && st.steps_done >= 1 && st.tasks_done >= 8
-    });
-    c.kill();
-    let mut args = train_args(&s, "ucrash");
-    args.push("--resume");
-    let c2 = Coordinator::start(&args, &format!("127.0.0.1:{port}"), &[]);
-    let (st, digest, log) = c2.finish(LONG);
-    assert!(st.success(), "{log}");
-    assert!(log.contains("resumed step from checkpoints"), "{log}");
-    assert_eq!(digest.as_deref(), Some(s.reference.as_str()), "{log}");
+    // As in distributed.rs: repeat until a kill lands between a checkpoint
+    // and the step's commit; every attempt must resume to the reference.
+    for attempt in 0..5 {
+        let job = format!("ucrash{attempt}");
+        let mut c = Coordinator::start(&train_args(&s, &job), "127.0.0.1:0", &[]);
+        let port = c.port;
+        let _a = WorkerProc::start(&c.url, &[], &[]);
+        let _b = WorkerProc::start(&c.url, &[], &[]);
+        c.wait_for("mid-step", LONG, |st| {
+            st.kind == "uncoordinated" && st.steps_done >= 1 && st.tasks_done >= 8
+        });
+        c.kill();
+        let mid_step = has_mid_step_checkpoint(&s.store, &job);
+        let mut args = train_args(&s, &job);
+        args.push("--resume");
+        let c2 = Coordinator::start(&args, &format!("127.0.0.1:{port}"), &[]);
+        let (st, digest, log) = c2.finish(LONG);
+        assert!(st.success(), "{log}");
+        assert_eq!(digest.as_deref(), Some(s.reference.as_str()), "{log}");
+        if mid_step {
+            assert!(log.contains("resumed step from checkpoints"), "{log}");
+            return;
+        }
+        eprintln!("attempt {attempt}: the kill missed the mid-step window; again");
+    }
+    panic!("no kill landed between a checkpoint and the step's commit in 5 attempts");
 }
 
 #[test]
