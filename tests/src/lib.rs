@@ -462,6 +462,34 @@ fn moto_server() -> PathBuf {
     exe
 }
 
+/// Generous bound on any one scenario step (a slow CI machine).
+pub const LONG: Duration = Duration::from_secs(600);
+
+/// A scenario's inputs: a config file in a temporary directory, a file
+/// store beside it, and the digest the single-process library gives.
+pub struct Setup {
+    _dir: tempfile::TempDir,
+    pub config: String,
+    pub store: String,
+    pub reference: String,
+}
+
+impl Setup {
+    /// Writes `cfg`; the reference is computed from the file read back, as
+    /// the coordinator reads it.
+    pub fn new(cfg: &Config, reference: impl Fn(&Config) -> String) -> Setup {
+        let dir = tempfile::tempdir().expect("temporary directory");
+        let path = write_config(dir.path(), cfg);
+        let cfg = Config::from_file(&path).expect("the written config reads back");
+        Setup {
+            reference: reference(&cfg),
+            config: path.to_string_lossy().into_owned(),
+            store: dir.path().join("store").to_string_lossy().into_owned(),
+            _dir: dir,
+        }
+    }
+}
+
 /// The newest manifest of `job` in the file store at `store` (names sort
 /// by version), as JSON; `None` if the job has none yet.
 pub fn latest_manifest(store: &str, job: &str) -> Option<serde_json::Value> {
@@ -485,4 +513,44 @@ pub fn has_mid_step_checkpoint(store: &str, job: &str) -> bool {
     latest_manifest(store, job).is_some_and(|m| {
         m.get("in_progress").is_some() && m["steps"].as_object().is_some_and(|s| !s.is_empty())
     })
+}
+
+/// The coordinator SIGKILLed mid-step with 2 workers, then `--resume`d on
+/// the same port (the workers reconnect by themselves): the job must
+/// finish with the reference digest and resume from its checkpoints.
+/// `args(job)` are the train arguments; `mid_step` says when to kill.
+///
+/// The kill must land after a checkpoint of the step in progress and
+/// before the step commits; on a loaded machine either edge can be missed,
+/// so the scenario is repeated (a new job each time) until one kill lands
+/// mid-step. Every attempt must still resume to the reference digest.
+pub fn coordinator_crash_resumes(
+    s: &Setup,
+    args: impl Fn(&str) -> Vec<String>,
+    mid_step: impl Fn(&pb::StatusReply) -> bool,
+) {
+    for attempt in 0..5 {
+        let job = format!("crash{attempt}");
+        let train = args(&job);
+        let train: Vec<&str> = train.iter().map(String::as_str).collect();
+        let mut c = Coordinator::start(&train, "127.0.0.1:0", &[]);
+        let port = c.port;
+        let _a = WorkerProc::start(&c.url, &[], &[]);
+        let _b = WorkerProc::start(&c.url, &[], &[]);
+        c.wait_for("mid-step", LONG, &mid_step);
+        c.kill();
+        let checkpointed = has_mid_step_checkpoint(&s.store, &job);
+        let mut resume = train.clone();
+        resume.push("--resume");
+        let c2 = Coordinator::start(&resume, &format!("127.0.0.1:{port}"), &[]);
+        let (st, digest, log) = c2.finish(LONG);
+        assert!(st.success(), "{log}");
+        assert_eq!(digest.as_deref(), Some(s.reference.as_str()), "{log}");
+        if checkpointed {
+            assert!(log.contains("resumed step from checkpoints"), "{log}");
+            return;
+        }
+        eprintln!("attempt {attempt}: the kill missed the mid-step window; again");
+    }
+    panic!("no kill landed between a checkpoint and the step's commit in 5 attempts");
 }

@@ -8,29 +8,8 @@ use std::time::Duration;
 use tandem_e2e::*;
 use tandem_proto::pb;
 
-const LONG: Duration = Duration::from_secs(600);
-
-struct Setup {
-    _dir: tempfile::TempDir,
-    config: String,
-    store: String,
-    reference: String,
-}
-
 fn setup(seed: u64) -> Setup {
-    let dir = tempfile::tempdir().unwrap();
-    let cfg = tiny_uncoordinated_config(seed);
-    let path = write_config(dir.path(), &cfg);
-    // The coordinator reads the file: so does the reference.
-    let cfg = tandem::Config::from_file(&path).unwrap();
-    let config = path.to_string_lossy().into_owned();
-    let store = dir.path().join("store").to_string_lossy().into_owned();
-    Setup {
-        reference: reference_uncoordinated_digest(&cfg),
-        _dir: dir,
-        config,
-        store,
-    }
+    Setup::new(&tiny_uncoordinated_config(seed), reference_uncoordinated_digest)
 }
 
 fn train_args<'a>(s: &'a Setup, job: &'a str) -> Vec<&'a str> {
@@ -91,32 +70,11 @@ fn uncoordinated_digest_on_2_workers_is_the_in_process_solve() {
 fn uncoordinated_coordinator_killed_mid_step_then_resumed() {
     let _g = serial();
     let s = setup(22);
-    // As in distributed.rs: repeat until a kill lands between a checkpoint
-    // and the step's commit; every attempt must resume to the reference.
-    for attempt in 0..5 {
-        let job = format!("ucrash{attempt}");
-        let mut c = Coordinator::start(&train_args(&s, &job), "127.0.0.1:0", &[]);
-        let port = c.port;
-        let _a = WorkerProc::start(&c.url, &[], &[]);
-        let _b = WorkerProc::start(&c.url, &[], &[]);
-        c.wait_for("mid-step", LONG, |st| {
-            st.kind == "uncoordinated" && st.steps_done >= 1 && st.tasks_done >= 8
-        });
-        c.kill();
-        let mid_step = has_mid_step_checkpoint(&s.store, &job);
-        let mut args = train_args(&s, &job);
-        args.push("--resume");
-        let c2 = Coordinator::start(&args, &format!("127.0.0.1:{port}"), &[]);
-        let (st, digest, log) = c2.finish(LONG);
-        assert!(st.success(), "{log}");
-        assert_eq!(digest.as_deref(), Some(s.reference.as_str()), "{log}");
-        if mid_step {
-            assert!(log.contains("resumed step from checkpoints"), "{log}");
-            return;
-        }
-        eprintln!("attempt {attempt}: the kill missed the mid-step window; again");
-    }
-    panic!("no kill landed between a checkpoint and the step's commit in 5 attempts");
+    coordinator_crash_resumes(
+        &s,
+        |job| train_args(&s, job).into_iter().map(String::from).collect(),
+        |st| st.kind == "uncoordinated" && st.steps_done >= 1 && st.tasks_done >= 8,
+    );
 }
 
 #[test]

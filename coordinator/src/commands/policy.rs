@@ -5,7 +5,7 @@ use crate::cli::QueryArgs;
 use crate::output;
 use anyhow::{bail, Context, Result};
 use std::path::Path;
-use tandem::policy::{Controller, DeployedPolicy, PolicyData};
+use tandem::policy::{Controller, DeployedPolicy, PolicyData, Provenance};
 use tandem::store::{JobKind, Manifest, PolicyStore};
 use tandem::uncoordinated::UncoordinatedPolicy;
 use tandem::{RollLibrary, RollSet, State, UavRel};
@@ -157,6 +157,14 @@ pub fn list(store_url: &str) -> Result<()> {
     output::emit(None, &out)
 }
 
+/// The lines `policy show` prints for any kind of job.
+fn header(m: &Manifest, kind: &str, digest: &str, prov: &Provenance) -> String {
+    format!(
+        "job {} (manifest {})\nkind {kind}\ndigest {digest}\nconfig_hash {}\nroll_library_hash {}\nseed {}\ncrate_version {}\n",
+        m.job, m.version, prov.config_hash, prov.roll_library_hash, prov.seed, prov.crate_version
+    )
+}
+
 pub fn show(job_ref: &str, store_url: &str) -> Result<()> {
     let store = PolicyStore::open(store_url)?;
     let rt = super::runtime()?;
@@ -165,14 +173,7 @@ pub fn show(job_ref: &str, store_url: &str) -> Result<()> {
     }
     let (m, p) = load_policy(&store, &rt, job_ref)?;
     let c = &p.config;
-    let mut s = String::new();
-    s.push_str(&format!("job {} (manifest {})\n", m.job, m.version));
-    s.push_str("kind coordinated\n");
-    s.push_str(&format!("digest {}\n", p.digest()));
-    s.push_str(&format!("config_hash {}\n", p.provenance.config_hash));
-    s.push_str(&format!("roll_library_hash {}\n", p.provenance.roll_library_hash));
-    s.push_str(&format!("seed {}\n", p.provenance.seed));
-    s.push_str(&format!("crate_version {}\n", p.provenance.crate_version));
+    let mut s = header(&m, "coordinated", &p.digest(), &p.provenance);
     s.push_str(&format!(
         "horizon {} steps of {} s; symmetry {:?}; lambda {}; cells {:?} x {} points\n",
         c.timing.horizon,
@@ -195,14 +196,7 @@ pub fn show(job_ref: &str, store_url: &str) -> Result<()> {
 fn show_uncoordinated(store: &PolicyStore, rt: &tokio::runtime::Runtime, job_ref: &str) -> Result<()> {
     let (m, p) = load_uncoordinated_policy(store, rt, job_ref)?;
     let g = &p.grid;
-    let mut s = String::new();
-    s.push_str(&format!("job {} (manifest {})\n", m.job, m.version));
-    s.push_str("kind uncoordinated\n");
-    s.push_str(&format!("digest {}\n", p.digest()));
-    s.push_str(&format!("config_hash {}\n", p.provenance.config_hash));
-    s.push_str(&format!("roll_library_hash {}\n", p.provenance.roll_library_hash));
-    s.push_str(&format!("seed {}\n", p.provenance.seed));
-    s.push_str(&format!("crate_version {}\n", p.provenance.crate_version));
+    let mut s = header(&m, "uncoordinated", &p.digest(), &p.provenance);
     s.push_str(&format!(
         "horizon {} steps; grid {} x {} positions every {} m, {} headings, {} rolls, {} speeds ({} states per altitude); N_s {}\n",
         p.horizon,
