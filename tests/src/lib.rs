@@ -329,12 +329,28 @@ pub fn runtime() -> tokio::runtime::Runtime {
 }
 
 /// A raw protocol client with the given token.
-pub async fn client(
-    url: &str,
-    token: &str,
-) -> pb::coordinator_client::CoordinatorClient<
+/// The client [`client`] returns.
+pub type Client = pb::coordinator_client::CoordinatorClient<
     tonic::codegen::InterceptedService<tonic::transport::Channel, tandem_proto::AddToken>,
-> {
+>;
+
+/// Asks for up to `max_tasks` tasks until a lease is granted (the
+/// coordinator answers "wait" while it opens the job or between steps).
+pub async fn lease_granted(cl: &mut Client, worker_id: u64, max_tasks: u32) -> pb::Lease {
+    loop {
+        let r = cl
+            .lease(pb::LeaseRequest { worker_id, max_tasks })
+            .await
+            .expect("lease")
+            .into_inner();
+        match r.outcome {
+            Some(pb::lease_reply::Outcome::Lease(l)) => return l,
+            _ => tokio::time::sleep(Duration::from_millis(50)).await,
+        }
+    }
+}
+
+pub async fn client(url: &str, token: &str) -> Client {
     let ch = tonic::transport::Endpoint::from_shared(url.to_string())
         .expect("url")
         .connect()

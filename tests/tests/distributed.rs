@@ -162,20 +162,7 @@ fn bad_peers_are_refused() {
         assert_eq!(bad_version.code(), tonic::Code::FailedPrecondition);
         let a = cl.register(reg("a")).await.unwrap().into_inner().worker_id;
         let b = cl.register(reg("b")).await.unwrap().into_inner().worker_id;
-        let lease = loop {
-            let r = cl
-                .lease(pb::LeaseRequest {
-                    worker_id: a,
-                    max_tasks: 2,
-                })
-                .await
-                .unwrap()
-                .into_inner();
-            match r.outcome {
-                Some(pb::lease_reply::Outcome::Lease(l)) => break l,
-                _ => tokio::time::sleep(Duration::from_millis(50)).await,
-            }
-        };
+        let lease = lease_granted(&mut cl, a, 2).await;
         let task = lease.tasks[0];
         let fit = |n: usize, x: f64| pb::CellFit {
             key: task.key,

@@ -96,20 +96,7 @@ fn malformed_chunk_results_are_rejected() {
         let inputs = reg.inputs.unwrap();
         assert_eq!(inputs.kind, pb::JobKind::Uncoordinated as i32);
         let w = reg.worker_id;
-        let lease = loop {
-            let r = cl
-                .lease(pb::LeaseRequest {
-                    worker_id: w,
-                    max_tasks: 2,
-                })
-                .await
-                .unwrap()
-                .into_inner();
-            match r.outcome {
-                Some(pb::lease_reply::Outcome::Lease(l)) => break l,
-                _ => tokio::time::sleep(Duration::from_millis(50)).await,
-            }
-        };
+        let lease = lease_granted(&mut cl, w, 2).await;
         let task = lease.tasks[0];
         assert!(task.chunk.is_some() && task.key.is_none(), "{task:?}");
         // The first step is k = K-1: V_K is computed, no table is named.
@@ -132,20 +119,7 @@ fn malformed_chunk_results_are_rejected() {
         assert!(e.message().contains("values and"), "{}", e.message());
         // The lease was voided (its tasks are leased again); a cell fit in
         // an uncoordinated job is malformed too.
-        let lease2 = loop {
-            let r = cl
-                .lease(pb::LeaseRequest {
-                    worker_id: w,
-                    max_tasks: 1,
-                })
-                .await
-                .unwrap()
-                .into_inner();
-            match r.outcome {
-                Some(pb::lease_reply::Outcome::Lease(l)) => break l,
-                _ => tokio::time::sleep(Duration::from_millis(50)).await,
-            }
-        };
+        let lease2 = lease_granted(&mut cl, w, 1).await;
         let e = cl
             .submit(pb::SubmitRequest {
                 worker_id: w,
