@@ -115,6 +115,15 @@ pub const FAST: &[&str] = &[
     "8",
 ];
 
+/// What a started train command did.
+pub enum Started {
+    Listening(Coordinator),
+    /// The job was complete: reported with its digest, nothing served.
+    Complete {
+        digest: String,
+    },
+}
+
 pub struct Coordinator {
     child: Child,
     pub url: String,
@@ -129,6 +138,16 @@ impl Coordinator {
     /// started once more (seen once under heavy load, with no output; the
     /// report keeps it visible).
     pub fn start(args: &[&str], listen: &str, env: &[(&str, &str)]) -> Coordinator {
+        match Self::start_or_complete(args, listen, env) {
+            Started::Listening(c) => c,
+            Started::Complete { digest } => panic!("the job was already complete (digest {digest})"),
+        }
+    }
+
+    /// As `start`, but a job that is already complete (the train command
+    /// then reports its digest and exits without listening) is a result,
+    /// not a failure: a resume after a kill that landed too late.
+    pub fn start_or_complete(args: &[&str], listen: &str, env: &[(&str, &str)]) -> Started {
         match Self::try_start(args, listen, env) {
             Ok(c) => c,
             Err(first) => {
@@ -138,7 +157,7 @@ impl Coordinator {
         }
     }
 
-    fn try_start(args: &[&str], listen: &str, env: &[(&str, &str)]) -> Result<Coordinator, String> {
+    fn try_start(args: &[&str], listen: &str, env: &[(&str, &str)]) -> Result<Started, String> {
         let mut cmd = Command::new(tandem_bin());
         cmd.arg("train")
             .args(["--workers", "0", "--listen", listen, "--quiet"])
@@ -174,6 +193,22 @@ impl Coordinator {
             Err(e) => {
                 let _ = child.kill();
                 let status = child.wait();
+                let mut out = String::new();
+                if let Some(mut o) = child.stdout.take() {
+                    use std::io::Read;
+                    let _ = o.read_to_string(&mut out);
+                }
+                let complete = out
+                    .lines()
+                    .find(|l| l.contains(" is complete "))
+                    .and_then(|l| l.split("policy digest ").nth(1));
+                if let (Some(d), Ok(st)) = (complete, &status) {
+                    if st.success() {
+                        return Ok(Started::Complete {
+                            digest: d.trim().to_string(),
+                        });
+                    }
+                }
                 return Err(format!(
                     "coordinator did not start ({e:?}, exit {status:?}):\n{}",
                     log.lock().unwrap()
@@ -182,13 +217,13 @@ impl Coordinator {
         };
         let port = url.rsplit(':').next().and_then(|p| p.parse().ok()).expect("port");
         let stdout = child.stdout.take();
-        Ok(Coordinator {
+        Ok(Started::Listening(Coordinator {
             child,
             url,
             port,
             log,
             stdout,
-        })
+        }))
     }
 
     pub fn log(&self) -> String {
@@ -553,17 +588,31 @@ pub fn coordinator_crash_resumes(
         let port = c.port;
         let _a = WorkerProc::start(&c.url, &[], &[]);
         let _b = WorkerProc::start(&c.url, &[], &[]);
-        c.wait_for("mid-step", LONG, &mid_step);
+        // A finished job lingers and still answers status; that is not
+        // mid-step.
+        c.wait_for("mid-step", LONG, |st| st.policy_digest.is_empty() && mid_step(st));
         c.kill();
         let checkpointed = has_mid_step_checkpoint(&s.store, &job);
         let mut resume = train.clone();
         resume.push("--resume");
-        let c2 = Coordinator::start(&resume, &format!("127.0.0.1:{port}"), &[]);
+        let c2 = match Coordinator::start_or_complete(&resume, &format!("127.0.0.1:{port}"), &[]) {
+            Started::Listening(c2) => c2,
+            Started::Complete { digest } => {
+                assert_eq!(digest, s.reference);
+                eprintln!("attempt {attempt}: the kill landed after the job completed; again");
+                continue;
+            }
+        };
         let (st, digest, log) = c2.finish(LONG);
         assert!(st.success(), "{log}");
         assert_eq!(digest.as_deref(), Some(s.reference.as_str()), "{log}");
         if checkpointed {
             assert!(log.contains("resumed step from checkpoints"), "{log}");
+            // Resuming the finished job reports it, digest and all.
+            match Coordinator::start_or_complete(&resume, "127.0.0.1:0", &[]) {
+                Started::Complete { digest } => assert_eq!(digest, s.reference),
+                Started::Listening(_) => panic!("a complete job was served again"),
+            }
             return;
         }
         eprintln!("attempt {attempt}: the kill missed the mid-step window; again");

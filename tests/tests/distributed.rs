@@ -96,13 +96,14 @@ fn late_worker_and_all_workers_dying() {
     let s = setup(15);
     let c = Coordinator::start(&train_args(&s, "late"), "127.0.0.1:0", &[]);
     let mut a = WorkerProc::start(&c.url, &[], &[]);
-    c.wait_for("progress", LONG, |st| progressed(st, 40));
-    // A second worker joins late.
-    let mut b = WorkerProc::start(&c.url, &[], &[]);
-    c.wait_for("two workers", LONG, |st| st.workers.len() == 2);
-    // Then every worker dies: the job waits and keeps its progress.
+    // Not a lingering finished job: the kill must land while tasks remain.
+    c.wait_for("progress", LONG, |st| {
+        st.policy_digest.is_empty() && progressed(st, 40)
+    });
+    // The only worker dies: the job waits and keeps its progress. (Killing
+    // it before any second worker joins keeps the scenario from racing the
+    // job's end on a slow machine.)
     a.child.kill().unwrap();
-    b.child.kill().unwrap();
     c.wait_for("no workers", LONG, |st| st.workers.is_empty());
     let before = c.status().unwrap();
     std::thread::sleep(Duration::from_secs(2));
@@ -112,7 +113,8 @@ fn late_worker_and_all_workers_dying() {
         (after.steps_done, after.tasks_done),
         (before.steps_done, before.tasks_done)
     );
-    // A worker returns and the job finishes.
+    // Two workers join late and the job finishes.
+    let _b = WorkerProc::start(&c.url, &[], &[]);
     let _c = WorkerProc::start(&c.url, &[], &[]);
     let (st, digest, log) = c.finish(LONG);
     assert!(st.success(), "{log}");

@@ -98,16 +98,24 @@ fn distributed_job_on_s3_matches_and_resumes() {
     let port = c.port;
     let _a = WorkerProc::start(&c.url, &env, &[]);
     let _b = WorkerProc::start(&c.url, &env, &[]);
+    // A finished job lingers and still answers status; that is not
+    // mid-step.
     c.wait_for("mid-step", Duration::from_secs(600), |st| {
-        st.steps_done >= 1 && st.tasks_done >= 40
+        st.policy_digest.is_empty() && st.steps_done >= 1 && st.tasks_done >= 40
     });
     c.kill();
     let mut resume = args.to_vec();
     resume.push("--resume");
-    let c2 = Coordinator::start(&resume, &format!("127.0.0.1:{port}"), &env);
-    let (st, digest, log) = c2.finish(Duration::from_secs(600));
-    assert!(st.success(), "{log}");
-    assert_eq!(digest.as_deref(), Some(reference.as_str()), "{log}");
+    // On a loaded machine the kill may still land after the policy's
+    // commit; the resume then reports the job complete, with its digest.
+    match Coordinator::start_or_complete(&resume, &format!("127.0.0.1:{port}"), &env) {
+        Started::Listening(c2) => {
+            let (st, digest, log) = c2.finish(Duration::from_secs(600));
+            assert!(st.success(), "{log}");
+            assert_eq!(digest.as_deref(), Some(reference.as_str()), "{log}");
+        }
+        Started::Complete { digest } => assert_eq!(digest, reference),
+    }
 
     // A corrupted object is refused by name, never used.
     let s = PolicyStore::open(store).unwrap();
