@@ -90,6 +90,61 @@ impl tonic::service::Interceptor for AddToken {
     }
 }
 
+/// A coordinator client that sends the job token with every call.
+pub type Client = pb::coordinator_client::CoordinatorClient<
+    tonic::service::interceptor::InterceptedService<tonic::transport::Channel, AddToken>,
+>;
+
+/// A coordinator client could not be set up or could not connect.
+#[derive(Debug, thiserror::Error)]
+pub enum ConnectError {
+    #[error("--coordinator {url}: not a valid URL: {source}")]
+    Url {
+        url: String,
+        source: tonic::transport::Error,
+    },
+    #[error("TLS configuration: {0}")]
+    Tls(tonic::transport::Error),
+    #[error("--coordinator {url}: cannot connect: {source}")]
+    Connect {
+        url: String,
+        source: tonic::transport::Error,
+    },
+    #[error(transparent)]
+    Token(#[from] ConvertError),
+}
+
+/// Connects to the coordinator at `url` (TLS for `https://`, trusting the
+/// PEM `ca` if given) with `token` on every call and the protocol's
+/// message size limits: the one client setup of workers and `status`.
+pub async fn connect(url: &str, ca: Option<&[u8]>, token: &str) -> Result<Client, ConnectError> {
+    use tonic::transport::{Certificate, ClientTlsConfig, Endpoint};
+    let add = AddToken::new(token)?;
+    let mut ep = Endpoint::from_shared(url.to_string())
+        .map_err(|source| ConnectError::Url {
+            url: url.to_string(),
+            source,
+        })?
+        .connect_timeout(std::time::Duration::from_secs(5))
+        .tcp_nodelay(true);
+    if url.starts_with("https://") {
+        let mut tls = ClientTlsConfig::new();
+        if let Some(pem) = ca {
+            tls = tls.ca_certificate(Certificate::from_pem(pem));
+        }
+        ep = ep.tls_config(tls).map_err(ConnectError::Tls)?;
+    }
+    let channel = ep.connect().await.map_err(|source| ConnectError::Connect {
+        url: url.to_string(),
+        source,
+    })?;
+    Ok(
+        pb::coordinator_client::CoordinatorClient::with_interceptor(channel, add)
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES),
+    )
+}
+
 /// A wire message that does not convert.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{field}: {msg}")]

@@ -363,11 +363,8 @@ pub fn runtime() -> tokio::runtime::Runtime {
         .expect("runtime")
 }
 
-/// A raw protocol client with the given token.
 /// The client [`client`] returns.
-pub type Client = pb::coordinator_client::CoordinatorClient<
-    tonic::codegen::InterceptedService<tonic::transport::Channel, tandem_proto::AddToken>,
->;
+pub use tandem_proto::Client;
 
 /// Asks for up to `max_tasks` tasks until a lease is granted (the
 /// coordinator answers "wait" while it opens the job or between steps).
@@ -385,16 +382,9 @@ pub async fn lease_granted(cl: &mut Client, worker_id: u64, max_tasks: u32) -> p
     }
 }
 
+/// A raw protocol client with the given token (the workers' own setup).
 pub async fn client(url: &str, token: &str) -> Client {
-    let ch = tonic::transport::Endpoint::from_shared(url.to_string())
-        .expect("url")
-        .connect()
-        .await
-        .expect("connect");
-    pb::coordinator_client::CoordinatorClient::with_interceptor(
-        ch,
-        tandem_proto::AddToken::new(token).expect("token"),
-    )
+    tandem_proto::connect(url, None, token).await.expect("connect")
 }
 
 pub fn status(url: &str) -> Option<pb::StatusReply> {

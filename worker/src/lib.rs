@@ -27,14 +27,10 @@ use tandem::store::{JobKind, PolicyStore};
 use tandem::training::{FitRecord, TaskKey, TrainingContext, TrainingError};
 use tandem::uncoordinated::{run_chunk, ChunkResult, UncoordinatedContext, UncoordinatedTask, ValueTable};
 use tandem::{Config, RollLibrary};
-use tandem_proto::pb::coordinator_client::CoordinatorClient;
-use tandem_proto::{pb, AddToken, MAX_MESSAGE_BYTES, MAX_RESULT_BYTES, PROTOCOL_VERSION};
+use tandem_proto::{pb, Client, MAX_RESULT_BYTES, PROTOCOL_VERSION};
 use tokio::sync::watch;
-use tonic::codegen::InterceptedService;
-use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
+use tonic::transport::Endpoint;
 use tonic::Code;
-
-type Client = CoordinatorClient<InterceptedService<Channel, AddToken>>;
 
 /// One task's result or classified failure, with its attempt.
 type Outcome<K, R> = (K, u32, Result<R, (pb::FailureKind, String)>);
@@ -161,25 +157,8 @@ impl Worker {
     }
 
     async fn connect(&self) -> Result<Client> {
-        let url = self.opts.coordinator.clone();
-        let mut ep = Endpoint::from_shared(url.clone())
-            .map_err(|e| anyhow!("--coordinator {url}: not a valid URL: {e}"))?
-            .connect_timeout(Duration::from_secs(5))
-            .tcp_nodelay(true);
-        if url.starts_with("https://") {
-            let mut tls = ClientTlsConfig::new();
-            if let Some(ca) = &self.opts.ca_cert {
-                tls = tls.ca_certificate(Certificate::from_pem(ca));
-            }
-            ep = ep
-                .tls_config(tls)
-                .map_err(|e| anyhow!("TLS configuration: {e}"))?;
-        }
-        let channel = ep.connect().await?;
-        let add = AddToken::new(&self.opts.token)?;
-        Ok(CoordinatorClient::with_interceptor(channel, add)
-            .max_decoding_message_size(MAX_MESSAGE_BYTES)
-            .max_encoding_message_size(MAX_MESSAGE_BYTES))
+        let o = &self.opts;
+        Ok(tandem_proto::connect(&o.coordinator, o.ca_cert.as_deref(), &o.token).await?)
     }
 
     /// Connects and registers, retrying while the coordinator is not

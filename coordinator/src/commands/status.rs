@@ -2,10 +2,7 @@
 
 use crate::cli::StatusArgs;
 use anyhow::{anyhow, Context, Result};
-use std::time::Duration;
-use tandem_proto::pb::coordinator_client::CoordinatorClient;
-use tandem_proto::{pb, AddToken};
-use tonic::transport::{Certificate, ClientTlsConfig, Endpoint};
+use tandem_proto::pb;
 
 pub fn run(args: &StatusArgs) -> Result<()> {
     tandem_proto::install_crypto();
@@ -13,22 +10,11 @@ pub fn run(args: &StatusArgs) -> Result<()> {
         .context("TANDEM_TOKEN is not set: status needs the job's token")?;
     let rt = super::runtime()?;
     let s = rt.block_on(async {
-        let mut ep = Endpoint::from_shared(args.coordinator.clone())
-            .map_err(|e| anyhow!("--coordinator {}: not a valid URL: {e}", args.coordinator))?
-            .connect_timeout(Duration::from_secs(5));
-        if args.coordinator.starts_with("https://") {
-            let mut tls = ClientTlsConfig::new();
-            if let Some(p) = &args.ca_cert {
-                let pem = std::fs::read(p).with_context(|| format!("--ca-cert {}", p.display()))?;
-                tls = tls.ca_certificate(Certificate::from_pem(pem));
-            }
-            ep = ep.tls_config(tls)?;
-        }
-        let ch = ep
-            .connect()
-            .await
-            .with_context(|| format!("--coordinator {}: cannot connect", args.coordinator))?;
-        let mut c = CoordinatorClient::with_interceptor(ch, AddToken::new(&token)?);
+        let ca = match &args.ca_cert {
+            Some(p) => Some(std::fs::read(p).with_context(|| format!("--ca-cert {}", p.display()))?),
+            None => None,
+        };
+        let mut c = tandem_proto::connect(&args.coordinator, ca.as_deref(), &token).await?;
         let r = c
             .status(pb::StatusRequest {})
             .await
