@@ -387,6 +387,9 @@ pub async fn client(url: &str, token: &str) -> Client {
     tandem_proto::connect(url, None, token).await.expect("connect")
 }
 
+/// One status poll; `None` if the coordinator does not answer. Not via
+/// `connect`: a poll uses a short connect timeout, so waiting on a killed
+/// or restarting coordinator does not stall.
 pub fn status(url: &str) -> Option<pb::StatusReply> {
     runtime().block_on(async {
         let ch = tonic::transport::Endpoint::from_shared(url.to_string())
