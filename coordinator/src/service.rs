@@ -334,7 +334,17 @@ pub async fn serve(
             .tls_config(ServerTlsConfig::new().identity(Identity::from_pem(t.cert, t.key)))
             .map_err(|e| anyhow::anyhow!("TLS configuration: {e}"))?;
     }
-    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    // Without TCP_NODELAY, a reply that leaves in two segments waits for
+    // the peer's delayed ACK (40 ms on Linux): measured, that turned every
+    // lease of the horizon's first step (whose reply names the most later
+    // steps) into a 41 ms stall and left the workers idle 70% of the time.
+    let incoming =
+        tokio_stream::StreamExt::map(tokio_stream::wrappers::TcpListenerStream::new(listener), |conn| {
+            conn.and_then(|s| {
+                s.set_nodelay(true)?;
+                Ok(s)
+            })
+        });
     builder
         .add_service(svc)
         .serve_with_incoming_shutdown(incoming, shutdown)

@@ -395,9 +395,15 @@ impl Worker {
     }
 
     /// Runs until the job ends or `stop` turns true.
+    ///
+    /// The loop is pipelined: while the rayon pool computes lease `n`, the
+    /// runtime submits lease `n - 1`'s results and asks for lease `n + 1`,
+    /// so the pool never waits on a round trip (measured before: one
+    /// thread idle 1 ms in every 5 on quick, and stalled 41 ms a lease
+    /// without TCP_NODELAY). At most two leases are held at once.
     pub async fn run(&mut self, mut stop: watch::Receiver<bool>) -> Result<Exit> {
         'session: loop {
-            let Some((mut client, reg)) = self.register(&mut stop).await? else {
+            let Some((client, reg)) = self.register(&mut stop).await? else {
                 return Ok(Exit::Shutdown);
             };
             let inputs = reg
@@ -408,140 +414,142 @@ impl Worker {
             tracing::info!(worker_id, job = inputs.job, "registered");
             let store = self.store(&inputs).await?;
             let model = self.context(&store, &inputs).await?;
-            let max_tasks = self.opts.max_tasks.unwrap_or(4 * self.opts.threads.max(1) as u32);
+            let mut sizer = LeaseSizer::new(self.opts.max_tasks, self.opts.threads);
+            let held = Held::default();
+            let heartbeats = AbortOnDrop(spawn_heartbeats(client.clone(), worker_id, hb, held.clone()));
+            let mut ask = LeaseAsk {
+                client: client.clone(),
+                worker_id,
+                max_tasks: sizer.tasks(),
+            };
+            // A granted lease not yet started, and the submission in flight.
+            let mut next: Option<pb::Lease> = None;
+            let mut submitting: Option<tokio::task::JoinHandle<Result<()>>> = None;
             loop {
-                if *stop.borrow() {
-                    return Ok(Exit::Shutdown);
-                }
-                let reply = client.lease(pb::LeaseRequest { worker_id, max_tasks }).await;
-                let reply = match reply {
-                    Ok(r) => r.into_inner(),
-                    Err(s) if coordinator_lost(&s) => {
-                        tracing::warn!(error = s.message(), "lost the coordinator; registering again");
-                        continue 'session;
-                    }
-                    Err(s) => bail!("lease: {}", s.message()),
-                };
-                match reply.outcome {
-                    Some(pb::lease_reply::Outcome::Done(d)) => {
-                        return Ok(if d.error.is_empty() {
-                            Exit::Complete(d.policy_digest)
-                        } else {
-                            Exit::JobFailed(d.error)
-                        });
-                    }
-                    Some(pb::lease_reply::Outcome::Wait(w)) => {
-                        let d = Duration::from_millis(w.retry_after_ms.clamp(10, 5000) as u64);
-                        tokio::select! {
-                            _ = tokio::time::sleep(d) => {}
-                            _ = stop.changed() => {}
+                let lease = match next.take() {
+                    Some(l) => l,
+                    None => {
+                        // Nothing prefetched: settle the last submission first
+                        // (its results may be what completes the step).
+                        if let Some(h) = submitting.take() {
+                            if let Some(lost) = settle(h).await? {
+                                tracing::warn!(error = lost, "lost the coordinator; registering again");
+                                continue 'session;
+                            }
                         }
-                    }
-                    Some(pb::lease_reply::Outcome::Lease(lease)) => {
-                        if self.opts.chaos == Chaos::Hang {
-                            tracing::warn!("chaos: hanging with a lease");
-                            self.hung = true;
-                            std::future::pending::<()>().await;
+                        if *stop.borrow() {
+                            return Ok(Exit::Shutdown);
                         }
-                        match self.work(&mut client, worker_id, &store, &model, lease, hb).await {
-                            Ok(()) => {}
-                            Err(e) => {
-                                if let Some(s) = e.downcast_ref::<tonic::Status>() {
-                                    if coordinator_lost(s) {
-                                        tracing::warn!(
-                                            error = s.message(),
-                                            "lost the coordinator; registering again"
-                                        );
-                                        continue 'session;
-                                    }
+                        match ask.lease().await? {
+                            Reply::Lease(l) => l,
+                            Reply::Done(exit) => return Ok(exit),
+                            Reply::Lost(e) => {
+                                tracing::warn!(error = e, "lost the coordinator; registering again");
+                                continue 'session;
+                            }
+                            Reply::Wait(d) => {
+                                tokio::select! {
+                                    _ = tokio::time::sleep(d) => {}
+                                    _ = stop.changed() => {}
                                 }
-                                return Err(e);
+                                continue;
                             }
                         }
                     }
-                    None => bail!("coordinator sent an empty lease reply"),
+                };
+                if self.opts.chaos == Chaos::Hang {
+                    tracing::warn!("chaos: hanging with a lease");
+                    self.hung = true;
+                    heartbeats.0.abort();
+                    std::future::pending::<()>().await;
+                }
+                let lost = Arc::new(AtomicBool::new(false));
+                lock(&held).insert(lease.lease_id, Arc::clone(&lost));
+                // Compute this lease; meanwhile finish the previous
+                // submission and, unless stopping, ask for the next lease.
+                let prev = submitting.take();
+                let prefetch = !*stop.borrow();
+                let t0 = Instant::now();
+                let (requests, (prev, reply)) = tokio::join!(
+                    async {
+                        let r = self.compute(&store, &model, &lease, &lost).await;
+                        sizer.observe(lease.tasks.len(), t0.elapsed());
+                        r
+                    },
+                    async {
+                        let prev = match prev {
+                            Some(h) => Some(settle(h).await),
+                            None => None,
+                        };
+                        let reply = if prefetch { Some(ask.lease().await) } else { None };
+                        (prev, reply)
+                    }
+                );
+                if let Some(p) = prev {
+                    if let Some(e) = p? {
+                        tracing::warn!(error = e, "lost the coordinator; registering again");
+                        continue 'session;
+                    }
+                }
+                let requests = match requests {
+                    Ok(r) => r,
+                    Err(e) => {
+                        lock(&held).remove(&lease.lease_id);
+                        return Err(e);
+                    }
+                };
+                submitting = Some(tokio::spawn(submit(
+                    client.clone(),
+                    worker_id,
+                    lease,
+                    requests,
+                    lost,
+                    held.clone(),
+                )));
+                ask.max_tasks = sizer.tasks();
+                match reply.transpose()? {
+                    None => {}
+                    Some(Reply::Lease(l)) => next = Some(l),
+                    Some(Reply::Wait(_)) => {}
+                    Some(Reply::Done(exit)) => {
+                        if let Some(h) = submitting.take() {
+                            let _ = settle(h).await;
+                        }
+                        return Ok(exit);
+                    }
+                    Some(Reply::Lost(e)) => {
+                        if let Some(h) = submitting.take() {
+                            let _ = settle(h).await;
+                        }
+                        tracing::warn!(error = e, "lost the coordinator; registering again");
+                        continue 'session;
+                    }
                 }
             }
         }
     }
 
-    /// One lease: compute its tasks while heartbeating, then submit.
-    async fn work(
+    /// One lease's results (or classified failures), computed on the pool.
+    async fn compute(
         &mut self,
-        client: &mut Client,
-        worker_id: u64,
         store: &PolicyStore,
         model: &JobModel,
-        lease: pb::Lease,
-        hb: Duration,
-    ) -> Result<()> {
-        let lost = Arc::new(AtomicBool::new(false));
-        // Heartbeats on their own task, so a long lease (and the fetch of
-        // what it needs) stays alive.
-        let hb_task = {
-            let mut c = client.clone();
-            let lost = Arc::clone(&lost);
-            let id = lease.lease_id;
-            tokio::spawn(async move {
-                let mut tick = tokio::time::interval(hb);
-                tick.tick().await;
-                loop {
-                    tick.tick().await;
-                    match c
-                        .heartbeat(pb::HeartbeatRequest {
-                            worker_id,
-                            lease_ids: vec![id],
-                        })
-                        .await
-                    {
-                        Ok(r) => {
-                            let r = r.into_inner();
-                            if r.job_over || r.lost_lease_ids.contains(&id) {
-                                lost.store(true, Ordering::Relaxed);
-                            }
-                        }
-                        Err(e) => tracing::debug!(error = e.message(), "heartbeat failed"),
-                    }
-                }
-            })
+        lease: &pb::Lease,
+        lost: &Arc<AtomicBool>,
+    ) -> Result<Vec<pb::SubmitRequest>> {
+        let t0 = Instant::now();
+        let r = match model {
+            JobModel::Cells(ctx) => self.cells(store, ctx, lease, lost).await,
+            JobModel::Chunks(ctx) => self.chunks(store, ctx, lease, lost).await,
         };
-        let requests = match model {
-            JobModel::Cells(ctx) => self.cells(store, ctx, &lease, &lost).await,
-            JobModel::Chunks(ctx) => self.chunks(store, ctx, &lease, &lost).await,
-        };
-        hb_task.abort();
-        let requests = requests?;
-        if lost.load(Ordering::Relaxed) {
-            tracing::warn!(
-                lease = lease.lease_id,
-                "lease lost while working; results dropped"
-            );
-            return Ok(());
-        }
-        for mut req in requests {
-            req.worker_id = worker_id;
-            req.lease_id = lease.lease_id;
-            match client.submit(req).await {
-                Ok(r) => {
-                    let r = r.into_inner();
-                    tracing::debug!(
-                        k = lease.k,
-                        lease = lease.lease_id,
-                        accepted = r.accepted,
-                        ignored = r.ignored,
-                        "submitted"
-                    );
-                }
-                Err(s) if s.code() == Code::InvalidArgument => {
-                    // Our own result was refused; the lease is void and the
-                    // coordinator leases the tasks again.
-                    tracing::error!(error = s.message(), "coordinator rejected a result");
-                    return Ok(());
-                }
-                Err(s) => return Err(s.into()),
-            }
-        }
-        Ok(())
+        tracing::debug!(
+            k = lease.k,
+            lease = lease.lease_id,
+            tasks = lease.tasks.len(),
+            ms = t0.elapsed().as_secs_f64() * 1e3,
+            "computed"
+        );
+        r
     }
 
     /// The chaos to apply to the first result of a lease, once per process.
@@ -572,23 +580,20 @@ impl Worker {
             // The store being unreachable is transient: hand the tasks back.
             Err(e) => retryable(&tasks, &format!("{e:#}")),
             Ok(later) => {
-                let pool = Arc::clone(&self.pool);
                 let ctx = Arc::clone(ctx);
                 let lost2 = Arc::clone(lost);
                 let tasks2 = tasks.clone();
-                let computed = tokio::task::spawn_blocking(move || {
-                    pool.install(|| {
-                        tasks2
-                            .par_iter()
-                            .map_init(LassoWorkspace::default, |ws, &(t, a)| {
-                                if lost2.load(Ordering::Relaxed) {
-                                    return (t, a, None);
-                                }
-                                let r = ctx.run_task_with(ws, t, &later);
-                                (t, a, Some(r))
-                            })
-                            .collect::<Vec<_>>()
-                    })
+                let computed = on_pool(&self.pool, move || {
+                    tasks2
+                        .par_iter()
+                        .map_init(LassoWorkspace::default, |ws, &(t, a)| {
+                            if lost2.load(Ordering::Relaxed) {
+                                return (t, a, None);
+                            }
+                            let r = ctx.run_task_with(ws, t, &later);
+                            (t, a, Some(r))
+                        })
+                        .collect::<Vec<_>>()
                 })
                 .await;
                 match computed {
@@ -657,30 +662,28 @@ impl Worker {
                     let ctx = Arc::clone(ctx);
                     let lost2 = Arc::clone(lost);
                     let tasks2 = tasks.clone();
-                    let computed = tokio::task::spawn_blocking(move || {
-                        pool.install(|| {
-                            tasks2
-                                .par_iter()
-                                .map(|&(t, a)| {
-                                    if lost2.load(Ordering::Relaxed) {
-                                        return (t, a, None);
-                                    }
-                                    let r = match tables.get(&t.altitude) {
-                                        Some(v) => run_chunk(&ctx, t, v)
-                                            .map_err(|e| (pb::FailureKind::Deterministic, e.to_string())),
-                                        None => Err((
-                                            pb::FailureKind::Deterministic,
-                                            format!(
-                                                "the lease names no V_{} table for altitude index {}",
-                                                t.k + 1,
-                                                t.altitude
-                                            ),
-                                        )),
-                                    };
-                                    (t, a, Some(r))
-                                })
-                                .collect::<Vec<_>>()
-                        })
+                    let computed = on_pool(&pool, move || {
+                        tasks2
+                            .par_iter()
+                            .map(|&(t, a)| {
+                                if lost2.load(Ordering::Relaxed) {
+                                    return (t, a, None);
+                                }
+                                let r = match tables.get(&t.altitude) {
+                                    Some(v) => run_chunk(&ctx, t, v)
+                                        .map_err(|e| (pb::FailureKind::Deterministic, e.to_string())),
+                                    None => Err((
+                                        pb::FailureKind::Deterministic,
+                                        format!(
+                                            "the lease names no V_{} table for altitude index {}",
+                                            t.k + 1,
+                                            t.altitude
+                                        ),
+                                    )),
+                                };
+                                (t, a, Some(r))
+                            })
+                            .collect::<Vec<_>>()
                     })
                     .await;
                     match computed {
@@ -736,6 +739,238 @@ impl Worker {
     }
 }
 
+/// The leases this worker holds, each with the flag its heartbeats set
+/// once the coordinator says the lease (or the job) is gone.
+type Held = Arc<std::sync::Mutex<HashMap<u64, Arc<AtomicBool>>>>;
+
+fn lock(h: &Held) -> std::sync::MutexGuard<'_, HashMap<u64, Arc<AtomicBool>>> {
+    // The map holds flags only: a panic elsewhere cannot leave it torn.
+    h.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// Aborts a background task when the session that owns it ends.
+struct AbortOnDrop(tokio::task::JoinHandle<()>);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
+/// Heartbeats for the whole session, naming every lease held, so a long
+/// lease (and the fetch of what it needs) stays alive and the worker stays
+/// live between leases.
+fn spawn_heartbeats(
+    mut c: Client,
+    worker_id: u64,
+    every: Duration,
+    held: Held,
+) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(every);
+        tick.tick().await;
+        loop {
+            tick.tick().await;
+            let lease_ids: Vec<u64> = lock(&held).keys().copied().collect();
+            match c
+                .heartbeat(pb::HeartbeatRequest {
+                    worker_id,
+                    lease_ids: lease_ids.clone(),
+                })
+                .await
+            {
+                Ok(r) => {
+                    let r = r.into_inner();
+                    let held = lock(&held);
+                    for (id, flag) in held.iter() {
+                        if r.job_over || r.lost_lease_ids.contains(id) {
+                            flag.store(true, Ordering::Relaxed);
+                        }
+                    }
+                }
+                Err(e) => tracing::debug!(error = e.message(), "heartbeat failed"),
+            }
+        }
+    })
+}
+
+/// How many tasks to ask for: enough for about [`LeaseSizer::TARGET`] of
+/// work a lease, so the per-lease cost (two RPCs, a hand-off to the pool,
+/// validation) stays around 1% however long a task is, while a step's last
+/// lease still ends soon after the others. `--max-tasks` fixes the size.
+struct LeaseSizer {
+    fixed: Option<u32>,
+    threads: u32,
+    /// Smoothed seconds of wall time per task on this worker.
+    per_task: Option<f64>,
+}
+
+impl LeaseSizer {
+    const TARGET: Duration = Duration::from_millis(150);
+
+    fn new(fixed: Option<u32>, threads: usize) -> Self {
+        LeaseSizer {
+            fixed,
+            threads: threads.max(1) as u32,
+            per_task: None,
+        }
+    }
+
+    fn observe(&mut self, tasks: usize, wall: Duration) {
+        if tasks == 0 {
+            return;
+        }
+        let x = wall.as_secs_f64() / tasks as f64;
+        self.per_task = Some(self.per_task.map_or(x, |p| 0.7 * p + 0.3 * x));
+    }
+
+    fn tasks(&self) -> u32 {
+        if let Some(n) = self.fixed {
+            return n.max(1);
+        }
+        let (lo, hi) = (self.threads, 64 * self.threads);
+        match self.per_task {
+            None => 4 * self.threads,
+            Some(p) => ((Self::TARGET.as_secs_f64() / p.max(1e-6)).round() as u32).clamp(lo, hi),
+        }
+    }
+}
+
+/// What a lease request came back with.
+enum Reply {
+    Lease(pb::Lease),
+    Wait(Duration),
+    Done(Exit),
+    /// The coordinator restarted or is gone (register again).
+    Lost(String),
+}
+
+/// Everything a lease request needs, cheap to clone into a future.
+struct LeaseAsk {
+    client: Client,
+    worker_id: u64,
+    max_tasks: u32,
+}
+
+impl LeaseAsk {
+    async fn lease(&self) -> Result<Reply> {
+        let t0 = Instant::now();
+        let reply = self
+            .client
+            .clone()
+            .lease(pb::LeaseRequest {
+                worker_id: self.worker_id,
+                max_tasks: self.max_tasks,
+            })
+            .await;
+        tracing::debug!(ms = t0.elapsed().as_secs_f64() * 1e3, "lease request");
+        let reply = match reply {
+            Ok(r) => r.into_inner(),
+            Err(s) if coordinator_lost(&s) => return Ok(Reply::Lost(s.message().to_string())),
+            Err(s) => bail!("lease: {}", s.message()),
+        };
+        Ok(match reply.outcome {
+            Some(pb::lease_reply::Outcome::Done(d)) => Reply::Done(if d.error.is_empty() {
+                Exit::Complete(d.policy_digest)
+            } else {
+                Exit::JobFailed(d.error)
+            }),
+            Some(pb::lease_reply::Outcome::Wait(w)) => {
+                Reply::Wait(Duration::from_millis(w.retry_after_ms.clamp(10, 5000) as u64))
+            }
+            Some(pb::lease_reply::Outcome::Lease(l)) => Reply::Lease(l),
+            None => bail!("coordinator sent an empty lease reply"),
+        })
+    }
+}
+
+/// Submits one lease's results, unless the lease was lost meanwhile, and
+/// stops heartbeating it.
+async fn submit(
+    mut client: Client,
+    worker_id: u64,
+    lease: pb::Lease,
+    requests: Vec<pb::SubmitRequest>,
+    lost: Arc<AtomicBool>,
+    held: Held,
+) -> Result<()> {
+    let t0 = Instant::now();
+    let r = async {
+        if lost.load(Ordering::Relaxed) {
+            tracing::warn!(
+                lease = lease.lease_id,
+                "lease lost while working; results dropped"
+            );
+            return Ok(());
+        }
+        for mut req in requests {
+            req.worker_id = worker_id;
+            req.lease_id = lease.lease_id;
+            match client.submit(req).await {
+                Ok(r) => {
+                    let r = r.into_inner();
+                    tracing::debug!(
+                        k = lease.k,
+                        lease = lease.lease_id,
+                        accepted = r.accepted,
+                        ignored = r.ignored,
+                        "submitted"
+                    );
+                }
+                Err(s) if s.code() == Code::InvalidArgument => {
+                    // Our own result was refused; the lease is void and the
+                    // coordinator leases the tasks again.
+                    tracing::error!(error = s.message(), "coordinator rejected a result");
+                    return Ok(());
+                }
+                Err(s) => return Err(anyhow::Error::from(s)),
+            }
+        }
+        Ok(())
+    }
+    .await;
+    lock(&held).remove(&lease.lease_id);
+    tracing::debug!(
+        lease = lease.lease_id,
+        ms = t0.elapsed().as_secs_f64() * 1e3,
+        "submit"
+    );
+    r
+}
+
+/// Waits for a submission: `Ok(Some(why))` when the coordinator was lost
+/// on the way (register again), an error for anything else.
+async fn settle(h: tokio::task::JoinHandle<Result<()>>) -> Result<Option<String>> {
+    match h.await.context("submission task")? {
+        Ok(()) => Ok(None),
+        Err(e) => match e.downcast_ref::<tonic::Status>() {
+            Some(s) if coordinator_lost(s) => Ok(Some(s.message().to_string())),
+            _ => Err(e),
+        },
+    }
+}
+
+/// Runs `f` on the worker's rayon pool and awaits it without blocking the
+/// runtime: one hand-off to the pool (`spawn_blocking` + `install` took
+/// two, 0.2 ms a lease). A panic comes back as its message.
+async fn on_pool<T: Send + 'static>(
+    pool: &rayon::ThreadPool,
+    f: impl FnOnce() -> T + Send + 'static,
+) -> Result<T, String> {
+    let (tx, rx) = tokio::sync::oneshot::channel();
+    pool.spawn(move || {
+        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).map_err(|p| {
+            p.downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| p.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".into())
+        });
+        let _ = tx.send(r);
+    });
+    rx.await
+        .map_err(|_| "the worker pool dropped the task".to_string())?
+}
+
 /// Every task of a lease failed retryably with `msg`.
 fn retryable<K: Copy, R>(tasks: &[(K, u32)], msg: &str) -> Vec<Outcome<K, R>> {
     tasks
@@ -746,7 +981,7 @@ fn retryable<K: Copy, R>(tasks: &[(K, u32)], msg: &str) -> Vec<Outcome<K, R>> {
 
 /// A panic in a task is a bug in that task's inputs or code:
 /// deterministic, bounded by the coordinator.
-fn panicked<K: Copy, R>(tasks: &[(K, u32)], e: &tokio::task::JoinError) -> Vec<Outcome<K, R>> {
+fn panicked<K: Copy, R>(tasks: &[(K, u32)], e: &str) -> Vec<Outcome<K, R>> {
     tasks
         .iter()
         .map(|&(t, a)| {
