@@ -57,9 +57,11 @@ pub enum BenchCommand {
 pub struct BenchWorkersArgs {
     #[command(flatten)]
     pub source: ConfigSource,
-    /// Override the horizon K (shorter runs, same kernel and cells).
-    #[arg(long, value_name = "K", value_parser = parse_at_least_one)]
-    pub horizon: Option<u64>,
+    /// Horizons K to run, comma-separated (same kernel and cells; K = 4
+    /// gives tasks of realistic length in a few minutes, the preset's own K
+    /// the real job).
+    #[arg(long, value_name = "K,K,...", value_delimiter = ',', default_values_t = [4u64], value_parser = parse_at_least_one)]
+    pub horizon: Vec<u64>,
     /// Worker counts to run, comma-separated.
     #[arg(long, value_name = "N,N,...", value_delimiter = ',', default_values_t = [1u32, 2])]
     pub workers: Vec<u32>,

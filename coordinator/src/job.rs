@@ -351,6 +351,9 @@ pub struct Job {
     state: Mutex<JobState>,
     /// Wakes the driver when results arrive.
     pub wake: tokio::sync::Notify,
+    /// Wakes lease requests waiting for work: a step started, tasks went
+    /// back to pending, or the job ended.
+    pub leasable: tokio::sync::Notify,
     /// Work of the whole job: transitions (coordinated) or grid lookups.
     transitions_total: u64,
     /// Work per task of each step.
@@ -397,6 +400,7 @@ impl Job {
             }),
             opts,
             wake: tokio::sync::Notify::new(),
+            leasable: tokio::sync::Notify::new(),
         })
     }
 
@@ -404,6 +408,11 @@ impl Job {
     /// table is still consistent (every mutation is one call), so go on.
     pub fn lock(&self) -> MutexGuard<'_, JobState> {
         self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Tells waiting lease requests to look again.
+    pub fn kick_leasers(&self) {
+        self.leasable.notify_waiters();
     }
 
     /// Counts finished tasks for throughput.
@@ -576,6 +585,8 @@ impl Job {
     /// Leases step `k` out until every task is done: expiry ticks,
     /// checkpoints, and a stop (after checkpointing) when the table fails.
     async fn run_step(&self, manifest: &mut Manifest, k: usize) -> Result<()> {
+        // The step's tasks are in the table: wake the waiting leasers.
+        self.kick_leasers();
         let mut last_checkpoint = Instant::now();
         loop {
             // Wake on results or on the expiry tick, whichever first.
@@ -585,6 +596,7 @@ impl Job {
                 let expired = st.table.expire(Instant::now());
                 if expired > 0 {
                     tracing::warn!(k, expired, "leases expired; tasks go back to pending");
+                    self.kick_leasers();
                 }
                 let complete = st.table.is_step_complete();
                 let due = complete || last_checkpoint.elapsed() >= self.opts.checkpoint_interval;
@@ -617,6 +629,7 @@ impl Job {
 
     fn fail(&self, error: String) -> anyhow::Error {
         self.lock().phase = Phase::Failed { error: error.clone() };
+        self.kick_leasers();
         anyhow!(error)
     }
 
@@ -632,6 +645,8 @@ impl Job {
                     st.phase = Phase::Failed { error: msg };
                 }
                 st.table.idle();
+                drop(st);
+                self.kick_leasers();
                 Err(e)
             }
         }
@@ -649,6 +664,7 @@ impl Job {
         self.lock().phase = Phase::Complete {
             digest: digest.clone(),
         };
+        self.kick_leasers();
         Ok(digest)
     }
 

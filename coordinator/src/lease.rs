@@ -246,7 +246,17 @@ impl<K: Key, R: Clone> LeaseTable<K, R> {
         if self.failure.is_some() {
             return Ok(LeaseOutcome::Wait);
         }
-        let n = max.clamp(1, self.cfg.max_tasks_per_lease.max(1));
+        // Guided self-scheduling: no lease takes more than an even share
+        // of what is left among the registered threads, so leases shrink
+        // toward the end of a step and the workers finish it together
+        // instead of one idling through the other's last full lease.
+        let threads = self
+            .workers
+            .values()
+            .map(|w| w.threads.max(1) as usize)
+            .sum::<usize>();
+        let share = self.queue.len().div_ceil(threads.max(1)).max(1);
+        let n = max.clamp(1, self.cfg.max_tasks_per_lease.max(1)).min(share);
         let id = self.next_lease;
         let mut granted = BTreeMap::new();
         while granted.len() < n {

@@ -41,35 +41,17 @@ fn over(phase: &Phase) -> Option<pb::Done> {
     }
 }
 
-#[tonic::async_trait]
-impl Coordinator for CoordinatorService {
-    async fn register(
-        &self,
-        req: Request<pb::RegisterRequest>,
-    ) -> Result<Response<pb::RegisterReply>, Status> {
-        let r = req.into_inner();
-        if r.protocol_version != PROTOCOL_VERSION {
-            return Err(Status::failed_precondition(format!(
-                "protocol version {} is not this coordinator's {PROTOCOL_VERSION}: run matching tandem releases",
-                r.protocol_version
-            )));
-        }
-        let name: String = r.name.chars().filter(|c| !c.is_control()).take(128).collect();
-        let worker_id = self.job.lock().table.register(&name, r.threads, Instant::now());
-        tracing::info!(worker_id, name, threads = r.threads, "worker registered");
-        Ok(Response::new(pb::RegisterReply {
-            worker_id,
-            inputs: Some(self.job.inputs.clone()),
-            heartbeat_interval_ms: self.job.opts.heartbeat_interval.as_millis() as u32,
-        }))
-    }
+/// How long a lease request waits for work before it answers "wait".
+const LONG_POLL: std::time::Duration = std::time::Duration::from_millis(500);
 
-    async fn lease(&self, req: Request<pb::LeaseRequest>) -> Result<Response<pb::LeaseReply>, Status> {
-        let r = req.into_inner();
+impl CoordinatorService {
+    /// One look at the lease table: a lease, "done", or `None` (nothing
+    /// leasable now).
+    fn try_lease(&self, r: &pb::LeaseRequest) -> Result<Option<pb::LeaseReply>, Status> {
         let mut st = self.job.lock();
         if let Some(done) = over(&st.phase) {
             st.told_over.insert(r.worker_id);
-            return Ok(Response::new(pb::LeaseReply {
+            return Ok(Some(pb::LeaseReply {
                 outcome: Some(pb::lease_reply::Outcome::Done(done)),
             }));
         }
@@ -125,18 +107,61 @@ impl Coordinator for CoordinatorService {
                 LeaseOutcome::Wait => None,
             },
         };
-        let outcome = match lease {
-            Some(l) => pb::lease_reply::Outcome::Lease(l),
-            None => pb::lease_reply::Outcome::Wait(pb::Wait {
-                retry_after_ms: 200,
-                reason: "no task leasable now".into(),
-            }),
-        };
-        Ok(Response::new(pb::LeaseReply {
-            outcome: Some(outcome),
+        Ok(lease.map(|l| pb::LeaseReply {
+            outcome: Some(pb::lease_reply::Outcome::Lease(l)),
+        }))
+    }
+}
+
+#[tonic::async_trait]
+impl Coordinator for CoordinatorService {
+    async fn register(
+        &self,
+        req: Request<pb::RegisterRequest>,
+    ) -> Result<Response<pb::RegisterReply>, Status> {
+        let r = req.into_inner();
+        if r.protocol_version != PROTOCOL_VERSION {
+            return Err(Status::failed_precondition(format!(
+                "protocol version {} is not this coordinator's {PROTOCOL_VERSION}: run matching tandem releases",
+                r.protocol_version
+            )));
+        }
+        let name: String = r.name.chars().filter(|c| !c.is_control()).take(128).collect();
+        let worker_id = self.job.lock().table.register(&name, r.threads, Instant::now());
+        tracing::info!(worker_id, name, threads = r.threads, "worker registered");
+        Ok(Response::new(pb::RegisterReply {
+            worker_id,
+            inputs: Some(self.job.inputs.clone()),
+            heartbeat_interval_ms: self.job.opts.heartbeat_interval.as_millis() as u32,
         }))
     }
 
+    /// Long-polls: with nothing leasable the request waits up to
+    /// [`LONG_POLL`] for a step to start or tasks to come back before it
+    /// answers "wait", so workers start a new step at once rather than on
+    /// their next retry (200 ms at every step boundary before).
+    async fn lease(&self, req: Request<pb::LeaseRequest>) -> Result<Response<pb::LeaseReply>, Status> {
+        let r = req.into_inner();
+        let deadline = tokio::time::Instant::now() + LONG_POLL;
+        loop {
+            let notified = self.job.leasable.notified();
+            tokio::pin!(notified);
+            // Registered before looking, so a kick in between is not lost.
+            notified.as_mut().enable();
+            if let Some(reply) = self.try_lease(&r)? {
+                return Ok(Response::new(reply));
+            }
+            if tokio::time::Instant::now() >= deadline {
+                return Ok(Response::new(pb::LeaseReply {
+                    outcome: Some(pb::lease_reply::Outcome::Wait(pb::Wait {
+                        retry_after_ms: 10,
+                        reason: "no task leasable now".into(),
+                    })),
+                }));
+            }
+            let _ = tokio::time::timeout_at(deadline, notified).await;
+        }
+    }
     async fn heartbeat(
         &self,
         req: Request<pb::HeartbeatRequest>,
@@ -178,6 +203,8 @@ impl Coordinator for CoordinatorService {
                 st.table
                     .release(r.worker_id, r.lease_id, now)
                     .map_err(table_err)?;
+                drop(st);
+                self.job.kick_leasers();
                 return Err(status);
             }
             // Between steps every lease is stale.
@@ -213,6 +240,10 @@ impl Coordinator for CoordinatorService {
         }
         drop(st);
         self.job.wake.notify_one();
+        // Failures and voided leases put tasks back.
+        if !r.failures.is_empty() || r.release {
+            self.job.kick_leasers();
+        }
         Ok(Response::new(pb::SubmitReply {
             accepted: out.accepted,
             ignored: out.ignored,

@@ -366,29 +366,53 @@ impl QEvaluator {
 
     /// Evaluates the states grouped by Q block: a task's states cluster in
     /// a few (roll pair, cell) blocks, so grouping turns most 2.6 KB block
-    /// fetches into cache hits. Each state's arithmetic is unchanged, so
-    /// the decisions are exactly those of [`Self::decide`].
+    /// fetches into cache hits. The grouping is a counting sort (linear; a
+    /// comparison sort of the keys was 4% of a training run) into
+    /// per-thread scratch, so a call allocates nothing. Each state's
+    /// arithmetic is unchanged, so the decisions are exactly those of
+    /// [`Self::decide`].
     #[inline(always)]
     fn decide_all_portable(&self, q: &StepQ, batch: &StateBatch, out: &mut [JointAction]) {
         let n = out.len().min(batch.len());
-        let mut located: Vec<Option<Located>> = Vec::with_capacity(n);
-        let mut order: Vec<(u32, u32)> = Vec::with_capacity(n);
-        for i in 0..n {
-            let l = self.locate(&batch.get(i));
-            order.push((l.as_ref().map_or(u32::MAX, |l| l.block), i as u32));
-            located.push(l);
+        // Taken out of the thread-local rather than used inside `with`: a
+        // closure there is compiled without this function's AVX2 (measured
+        // 20% slower decisions).
+        let mut scratch = DECIDE_SCRATCH.take();
+        {
+            let sc = &mut scratch;
+            sc.located.clear();
+            sc.keys.clear();
+            // Blocks, then one bucket for states outside the tables.
+            let outside = (q.n_roll_pairs * q.n_cells) as u32;
+            for i in 0..n {
+                let l = self.locate(&batch.get(i));
+                sc.keys.push(l.as_ref().map_or(outside, |l| l.block.min(outside)));
+                sc.located.push(l);
+            }
+            sc.start.clear();
+            sc.start.resize(outside as usize + 2, 0);
+            for &k in &sc.keys {
+                sc.start[k as usize + 1] += 1;
+            }
+            for b in 1..sc.start.len() {
+                sc.start[b] += sc.start[b - 1];
+            }
+            sc.order.clear();
+            sc.order.resize(n, 0);
+            for (i, &k) in sc.keys.iter().enumerate() {
+                let p = &mut sc.start[k as usize];
+                sc.order[*p as usize] = i as u32;
+                *p += 1;
+            }
+            for &i in &sc.order {
+                let i = i as usize;
+                out[i] = match &sc.located[i] {
+                    Some(l) => self.finish(l, self.evaluate(q, l)).0,
+                    None => JointAction([batch.r1[i], batch.r2[i]]),
+                };
+            }
         }
-        order.sort_unstable();
-        for &(_, i) in &order {
-            let i = i as usize;
-            out[i] = match &located[i] {
-                Some(l) => self.finish(l, self.evaluate(q, l)).0,
-                None => {
-                    let s = batch.get(i);
-                    JointAction([s.uav[0].roll, s.uav[1].roll])
-                }
-            };
-        }
+        DECIDE_SCRATCH.set(scratch);
     }
 
     /// Canonical form, roll pair, Q block and clamped `chi` of a state.
@@ -473,6 +497,19 @@ impl QEvaluator {
             None => (JointAction([s.uav[0].roll, s.uav[1].roll]), f64::NAN),
         }
     }
+}
+
+/// Reused buffers of [`QEvaluator::decide_all`], one set per thread.
+#[derive(Default)]
+struct DecideScratch {
+    located: Vec<Option<Located>>,
+    keys: Vec<u32>,
+    start: Vec<u32>,
+    order: Vec<u32>,
+}
+
+thread_local! {
+    static DECIDE_SCRATCH: std::cell::Cell<DecideScratch> = std::cell::Cell::new(DecideScratch::default());
 }
 
 /// A state placed in the policy's tables (see [`QEvaluator::decide`]).

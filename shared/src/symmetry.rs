@@ -60,6 +60,33 @@ pub struct Symmetries {
     roll_pairs: Vec<RollPair>,
     /// Index into `roll_pairs` by `r1 * n + r2`, or `u16::MAX`.
     roll_pair_slot: Vec<u16>,
+    /// The map [`Symmetries::canonicalize`] picks, by (sign class of UAV
+    /// 1, of UAV 2, roll pair): see [`sign_class`]. Whether a mapped state
+    /// is canonical depends on nothing else, so one lookup replaces trying
+    /// up to four maps (the policy's hot loop).
+    canonical_map: Vec<SymmetryMap>,
+}
+
+/// What canonicalisation sees of a UAV's position: `x < 0`, and `y`
+/// negative, positive, or neither (zero, either sign, or NaN: reflection
+/// leaves those on the non-negative side, as [`quadrant`] reads them).
+#[inline(always)]
+fn sign_class(x: f64, y: f64) -> usize {
+    let yc = if y < 0.0 {
+        0
+    } else if y > 0.0 {
+        1
+    } else {
+        2
+    };
+    (x < 0.0) as usize * 3 + yc
+}
+
+/// A position of each sign class (the inverse of [`sign_class`]).
+fn class_representative(c: usize) -> (f64, f64) {
+    let x = if c / 3 == 1 { -1.0 } else { 1.0 };
+    let y = [-1.0, 1.0, 0.0][c % 3];
+    (x, y)
 }
 
 impl Symmetries {
@@ -77,13 +104,35 @@ impl Symmetries {
         for (i, rp) in roll_pairs.iter().enumerate() {
             roll_pair_slot[rp.0[0] as usize * n as usize + rp.0[1] as usize] = i as u16;
         }
-        Symmetries {
+        let mut sym = Symmetries {
             mode,
             rolls: rolls.clone(),
             kept_quadrants,
             roll_pairs,
             roll_pair_slot,
+            canonical_map: Vec::new(),
+        };
+        // Tabulate the search on one representative of every class.
+        let nr = n as usize;
+        let mut table = Vec::with_capacity(36 * nr * nr);
+        for c1 in 0..6 {
+            for c2 in 0..6 {
+                for r1 in 0..n {
+                    for r2 in 0..n {
+                        let (x1, y1) = class_representative(c1);
+                        let (x2, y2) = class_representative(c2);
+                        let u = |x, y, roll| crate::state::UavRel { x, y, psi: 0.0, roll };
+                        let s = State {
+                            uav: [u(x1, y1, r1), u(x2, y2, r2)],
+                            v: 8.0,
+                        };
+                        table.push(sym.canonicalize_search(&s).1);
+                    }
+                }
+            }
         }
+        sym.canonical_map = table;
+        sym
     }
 
     /// The roll pairs trained (paper: `r1 >= r2`; otherwise all).
@@ -108,8 +157,28 @@ impl Symmetries {
 
     /// The canonical representative of `s` and the map that produced it.
     /// `None` mode keeps everything: the identity.
-    #[inline]
+    /// The canonical representative of `s` and the map that gives it
+    /// (applied to `s`): the first of the mode's maps whose image has a
+    /// kept quadrant pair and a kept roll pair.
+    #[inline(always)]
     pub fn canonicalize(&self, s: &State) -> (State, SymmetryMap) {
+        if self.mode == Symmetry::None {
+            return (*s, SymmetryMap::Identity);
+        }
+        let nr = self.rolls.len();
+        let [a, b] = s.uav;
+        let i =
+            ((sign_class(a.x, a.y) * 6 + sign_class(b.x, b.y)) * nr + a.roll as usize) * nr + b.roll as usize;
+        match self.canonical_map.get(i) {
+            Some(&g) => (g.apply(s, &self.rolls), g),
+            // A roll outside the set: no map can make it canonical.
+            None => (*s, SymmetryMap::Identity),
+        }
+    }
+
+    /// [`Self::canonicalize`] by trying the maps in order (builds the table,
+    /// and is what the tests compare the table against).
+    fn canonicalize_search(&self, s: &State) -> (State, SymmetryMap) {
         let allowed: &[SymmetryMap] = match self.mode {
             Symmetry::None => return (*s, SymmetryMap::Identity),
             Symmetry::Exact => &SymmetryMap::ORDER[..2],
@@ -141,7 +210,48 @@ mod tests {
         assert_eq!(Symmetries::new(Symmetry::None, &rolls()).roll_pairs().len(), 25);
     }
 
+    /// The tabulated map is the searched one, on random states and on
+    /// positions on the axes (either zero, NaN).
+    #[test]
+    fn table_lookup_equals_search() {
+        let rs = rolls();
+        let coords = [-3.0, -0.0, 0.0, 2.0, f64::NAN];
+        for mode in [Symmetry::Paper, Symmetry::Exact, Symmetry::None] {
+            let sym = Symmetries::new(mode, &rs);
+            for &x1 in &coords {
+                for &y1 in &coords {
+                    for &x2 in &coords {
+                        for &y2 in &coords {
+                            for r1 in 0..rs.len() as u8 {
+                                for r2 in 0..rs.len() as u8 {
+                                    let u = |x, y, roll| crate::state::UavRel { x, y, psi: 0.5, roll };
+                                    let s = State {
+                                        uav: [u(x1, y1, r1), u(x2, y2, r2)],
+                                        v: 6.0,
+                                    };
+                                    let (a, ga) = sym.canonicalize(&s);
+                                    let (b, gb) = sym.canonicalize_search(&s);
+                                    assert_eq!(ga, gb, "{s:?} in {mode:?}");
+                                    assert_eq!(format!("{a:?}"), format!("{b:?}"));
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
     proptest! {
+        #[test]
+        fn table_equals_search_on_random_states(s in arb_state()) {
+            let rs = rolls();
+            for mode in [Symmetry::Paper, Symmetry::Exact, Symmetry::None] {
+                let sym = Symmetries::new(mode, &rs);
+                prop_assert_eq!(sym.canonicalize(&s), sym.canonicalize_search(&s));
+            }
+        }
+
         #[test]
         fn canonical_form_is_canonical_and_maps_back(s in arb_state()) {
             let rs = rolls();

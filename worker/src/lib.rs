@@ -470,11 +470,27 @@ impl Worker {
                 let prev = submitting.take();
                 let prefetch = !*stop.borrow();
                 let t0 = Instant::now();
-                let (requests, (prev, reply)) = tokio::join!(
+                let (submitted, (prev, reply)) = tokio::join!(
                     async {
                         let r = self.compute(&store, &model, &lease, &lost).await;
                         sizer.observe(lease.tasks.len(), t0.elapsed());
-                        r
+                        // Submit at once, not after the prefetch: near a
+                        // step's end the prefetch long-polls until these
+                        // very results complete the step.
+                        match r {
+                            Ok(requests) => Ok(tokio::spawn(submit(
+                                client.clone(),
+                                worker_id,
+                                lease.clone(),
+                                requests,
+                                Arc::clone(&lost),
+                                held.clone(),
+                            ))),
+                            Err(e) => {
+                                lock(&held).remove(&lease.lease_id);
+                                Err(e)
+                            }
+                        }
                     },
                     async {
                         let prev = match prev {
@@ -485,27 +501,13 @@ impl Worker {
                         (prev, reply)
                     }
                 );
+                submitting = Some(submitted?);
                 if let Some(p) = prev {
                     if let Some(e) = p? {
                         tracing::warn!(error = e, "lost the coordinator; registering again");
                         continue 'session;
                     }
                 }
-                let requests = match requests {
-                    Ok(r) => r,
-                    Err(e) => {
-                        lock(&held).remove(&lease.lease_id);
-                        return Err(e);
-                    }
-                };
-                submitting = Some(tokio::spawn(submit(
-                    client.clone(),
-                    worker_id,
-                    lease,
-                    requests,
-                    lost,
-                    held.clone(),
-                )));
                 ask.max_tasks = sizer.tasks();
                 match reply.transpose()? {
                     None => {}
