@@ -12,7 +12,7 @@ use crate::basis::N_BASIS;
 use crate::config::Config;
 use crate::gec::CostKind;
 use crate::kernel::{StateBatch, TransitionKernel};
-use crate::lasso::{fit_cell_with, CellFit, FitDiagnostics, FitError, LassoWorkspace};
+use crate::lasso::{fit_cell_with_design, CellDesign, CellFit, FitDiagnostics, FitError, LassoWorkspace};
 use crate::mesh::{combo_index, Mesh};
 use crate::partition::Partition;
 use crate::policy::{
@@ -65,6 +65,10 @@ pub struct TrainingContext {
     /// Built from the mesh, which it reorders so each cell is contiguous.
     pub layout: Partition,
     pub eval: QEvaluator,
+    /// Per cell, what its fits share whatever the response (basis means and
+    /// Gram block): computed once here instead of in each of the cell's
+    /// `K x combinations` fits.
+    designs: Vec<CellDesign>,
 }
 
 impl TrainingContext {
@@ -73,6 +77,13 @@ impl TrainingContext {
         let mut mesh = Mesh::generate(config).map_err(|e| TrainingError::Mesh(e.to_string()))?;
         let layout = Partition::new(config, &mut mesh).map_err(|e| TrainingError::Mesh(e.to_string()))?;
         let eval = QEvaluator::with_partition(config, layout.clone());
+        let designs = (0..layout.n_cells() as u32)
+            .into_par_iter()
+            .map_init(LassoWorkspace::default, |ws, cell| {
+                CellDesign::new(ws, &mesh.points()[layout.cell_range(cell)])
+                    .map_err(|e| TrainingError::Mesh(format!("cell {cell}: {e}")))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
         Ok(TrainingContext {
             config: config.clone(),
             roll_library_hash: lib.content_hash(),
@@ -80,6 +91,7 @@ impl TrainingContext {
             mesh,
             layout,
             eval,
+            designs,
         })
     }
 
@@ -236,7 +248,11 @@ impl TrainingContext {
         let y = self.simulate(key, later)?;
         let range = self.layout.cell_range(key.cell);
         let chi = &self.mesh.points()[range];
-        fit_cell_with(ws, chi, &y, self.config.regression.lambda)
+        let design = self
+            .designs
+            .get(key.cell as usize)
+            .ok_or(TrainingError::BadTask(key))?;
+        fit_cell_with_design(ws, design, chi, &y, self.config.regression.lambda)
             .map_err(|source| TrainingError::Fit { key, source })
     }
 

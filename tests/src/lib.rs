@@ -45,14 +45,17 @@ pub fn worker_bin() -> PathBuf {
 }
 
 /// The quick preset shrunk to seconds: 3 steps, a 3-roll set, 16 cells of
-/// 120 points.
+/// 600 points. A run must last long enough (several seconds with one
+/// worker) for the fault scenarios to act mid-step: at 120 points the
+/// faster lease loop finished the whole job in about a second, before a
+/// frozen worker's timeout or a mid-step kill could land.
 pub fn tiny_config(seed: u64) -> Config {
     let mut c = Config::preset("quick").expect("quick preset");
     c.seed = seed;
     c.timing.horizon = 3;
     c.uav.roll_set_deg = vec![-15.0, 0.0, 15.0];
     c.partition.cells = [2, 2, 1, 2, 2, 1, 1];
-    c.partition.points_per_cell = 120;
+    c.partition.points_per_cell = 600;
     c.roll_library.trajectories = 10;
     // The transient start's rolls must be in the smaller roll set.
     c.evaluation.transient_z0[3] = 0.0;
