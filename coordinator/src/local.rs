@@ -62,6 +62,7 @@ pub async fn run(
             max_tasks: None,
             give_up_after: Duration::from_secs(30),
             chaos: Chaos::None,
+            task_delay: Duration::ZERO,
         };
         let rx = stop_rx.clone();
         workers.push(tokio::spawn(async move { Worker::new(w)?.run(rx).await }));

@@ -5,6 +5,9 @@
 //! - `fit`: whole fit (`fit_cell_with`, reused workspace), lambda = 3 and 0,
 //!   and `fit_cell` (fresh workspace each call);
 //! - `prepare`: the O(n) part alone (basis, centring, Gram, LS refinement);
+//! - `fit_with_design`: a training task's fit, the cell's design (basis
+//!   means and Gram block) computed once per cell beforehand, and that
+//!   design's own cost;
 //! - `solve`: the Gram-form part alone (`PreparedCell::fit`), for a
 //!   whole-mesh design and for a narrow cell (strongly correlated columns);
 //! - `eval_quadratic`: 1000 evaluations of a fitted quadratic.
@@ -13,7 +16,9 @@ use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use std::f64::consts::PI;
 use std::hint::black_box;
 use tandem::basis::{eval_quadratic, N_BASIS, N_CHI};
-use tandem::lasso::{fit_cell, fit_cell_with, prepare_cell, LassoWorkspace};
+use tandem::lasso::{
+    fit_cell, fit_cell_with, fit_cell_with_design, prepare_cell, CellDesign, LassoWorkspace,
+};
 use tandem::{Purpose, Stream};
 
 const N: usize = 10_000;
@@ -89,9 +94,27 @@ fn bench(c: &mut Criterion) {
     });
     g.finish();
 
+    // Throughput in points: criterion's "elem/s" is points per second, its
+    // time per iteration / 10,000 the ns per point.
     let mut g = c.benchmark_group("prepare");
+    g.throughput(Throughput::Elements(N as u64));
     g.bench_function("n=10000", |b| {
         b.iter(|| prepare_cell(&mut ws, black_box(&chi), black_box(&y)).unwrap())
+    });
+    g.finish();
+
+    // What a training task pays: the cell's design (basis means and Gram
+    // block) is computed once per cell, each task fits its own response.
+    let design = CellDesign::new(&mut ws, &chi).unwrap();
+    let mut g = c.benchmark_group("fit_with_design");
+    g.throughput(Throughput::Elements(N as u64));
+    for lambda in [3.0, 0.0] {
+        g.bench_function(format!("lambda={lambda}"), |b| {
+            b.iter(|| fit_cell_with_design(&mut ws, &design, black_box(&chi), black_box(&y), lambda).unwrap())
+        });
+    }
+    g.bench_function("design_once_per_cell", |b| {
+        b.iter(|| CellDesign::new(&mut ws, black_box(&chi)).unwrap())
     });
     g.finish();
 

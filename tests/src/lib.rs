@@ -45,17 +45,16 @@ pub fn worker_bin() -> PathBuf {
 }
 
 /// The quick preset shrunk to seconds: 3 steps, a 3-roll set, 16 cells of
-/// 600 points. A run must last long enough (several seconds with one
-/// worker) for the fault scenarios to act mid-step: at 120 points the
-/// faster lease loop finished the whole job in about a second, before a
-/// frozen worker's timeout or a mid-step kill could land.
+/// 120 points. Its tasks take microseconds, so the workers the harness
+/// starts are paced ([`TASK_DELAY_MS`]) to keep steps long enough for the
+/// fault scenarios to act mid-step.
 pub fn tiny_config(seed: u64) -> Config {
     let mut c = Config::preset("quick").expect("quick preset");
     c.seed = seed;
     c.timing.horizon = 3;
     c.uav.roll_set_deg = vec![-15.0, 0.0, 15.0];
     c.partition.cells = [2, 2, 1, 2, 2, 1, 1];
-    c.partition.points_per_cell = 600;
+    c.partition.points_per_cell = 120;
     c.roll_library.trajectories = 10;
     // The transient start's rolls must be in the smaller roll set.
     c.evaluation.transient_z0[3] = 0.0;
@@ -300,6 +299,12 @@ pub struct WorkerProc {
     pub child: Child,
 }
 
+/// Milliseconds every task of a harness worker also sleeps: the tiny job
+/// then takes about 10 s on one worker, a step about 1 s on two, so a kill,
+/// a freeze or a lease expiry lands mid-step on any machine (the job's own
+/// compute finishes in well under a second).
+pub const TASK_DELAY_MS: &str = "10";
+
 impl WorkerProc {
     pub fn start(url: &str, env: &[(&str, &str)], extra: &[&str]) -> WorkerProc {
         let mut cmd = Command::new(worker_bin());
@@ -315,6 +320,7 @@ impl WorkerProc {
         ])
         .args(extra)
         .env("TANDEM_TOKEN", TOKEN)
+        .env("TANDEM_TEST_TASK_DELAY_MS", TASK_DELAY_MS)
         .env("RUST_LOG", "warn")
         .stdout(Stdio::null())
         .stderr(Stdio::piped());

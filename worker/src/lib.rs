@@ -85,11 +85,15 @@ pub struct WorkerOptions {
     pub store: StoreChoice,
     /// PEM CA certificate to trust for an `https://` coordinator.
     pub ca_cert: Option<Vec<u8>>,
-    /// Tasks asked for per lease [default: 4 per thread].
+    /// Tasks asked for per lease [default: sized for about 150 ms of work].
     pub max_tasks: Option<u32>,
     /// Give up when the coordinator is unreachable this long.
     pub give_up_after: Duration,
     pub chaos: Chaos,
+    /// Test-only pacing: every task also sleeps this long on its pool
+    /// thread, so the end-to-end fault scenarios see steps that last
+    /// seconds whatever the speed of the code (zero otherwise).
+    pub task_delay: Duration,
 }
 
 /// How a worker run ended.
@@ -585,6 +589,7 @@ impl Worker {
                 let ctx = Arc::clone(ctx);
                 let lost2 = Arc::clone(lost);
                 let tasks2 = tasks.clone();
+                let delay = self.opts.task_delay;
                 let computed = on_pool(&self.pool, move || {
                     tasks2
                         .par_iter()
@@ -592,6 +597,7 @@ impl Worker {
                             if lost2.load(Ordering::Relaxed) {
                                 return (t, a, None);
                             }
+                            pace(delay);
                             let r = ctx.run_task_with(ws, t, &later);
                             (t, a, Some(r))
                         })
@@ -660,17 +666,18 @@ impl Worker {
             match self.tables(store, ctx, lease, &altitudes).await {
                 Err(e) => retryable(&tasks, &format!("{e:#}")),
                 Ok(tables) => {
-                    let pool = Arc::clone(&self.pool);
                     let ctx = Arc::clone(ctx);
                     let lost2 = Arc::clone(lost);
                     let tasks2 = tasks.clone();
-                    let computed = on_pool(&pool, move || {
+                    let delay = self.opts.task_delay;
+                    let computed = on_pool(&self.pool, move || {
                         tasks2
                             .par_iter()
                             .map(|&(t, a)| {
                                 if lost2.load(Ordering::Relaxed) {
                                     return (t, a, None);
                                 }
+                                pace(delay);
                                 let r = match tables.get(&t.altitude) {
                                     Some(v) => run_chunk(&ctx, t, v)
                                         .map_err(|e| (pb::FailureKind::Deterministic, e.to_string())),
@@ -949,6 +956,13 @@ async fn settle(h: tokio::task::JoinHandle<Result<()>>) -> Result<Option<String>
             Some(s) if coordinator_lost(s) => Ok(Some(s.message().to_string())),
             _ => Err(e),
         },
+    }
+}
+
+/// The test-only pause of [`WorkerOptions::task_delay`].
+fn pace(delay: Duration) {
+    if !delay.is_zero() {
+        std::thread::sleep(delay);
     }
 }
 

@@ -29,7 +29,8 @@ struct Args {
     /// PEM CA certificate that signed the coordinator's TLS certificate.
     #[arg(long, value_name = "FILE")]
     ca_cert: Option<std::path::PathBuf>,
-    /// Tasks asked for per lease [default: 4 per thread].
+    /// Tasks asked for per lease [default: sized for about 150 ms of work,
+    /// from the measured time per task; 4 per thread at first].
     #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..=100_000))]
     max_tasks: Option<u32>,
     /// Give up when the coordinator has been unreachable this long.
@@ -41,6 +42,9 @@ struct Args {
     /// Fault injection for the end-to-end tests.
     #[arg(long, hide = true, env = "TANDEM_CHAOS", default_value = "none")]
     chaos: Chaos,
+    /// Test-only pacing: every task also sleeps this many milliseconds.
+    #[arg(long, hide = true, env = "TANDEM_TEST_TASK_DELAY_MS", default_value_t = 0)]
+    task_delay_ms: u64,
 }
 
 fn main() -> ExitCode {
@@ -88,6 +92,7 @@ fn run(args: Args) -> Result<Exit> {
         max_tasks: args.max_tasks,
         give_up_after: Duration::from_secs(args.give_up_after),
         chaos: args.chaos,
+        task_delay: Duration::from_millis(args.task_delay_ms),
     };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
