@@ -48,7 +48,7 @@ pub fn workers(args: &BenchWorkersArgs) -> Result<()> {
         cfg.validate()?;
         horizon(&cfg, &args.workers)?;
     }
-    println!("(cpu: process CPU seconds / wall seconds, 100% = one core busy; efficiency: 1-worker wall / (n x n-worker wall); overhead/task: (1-worker - single) / tasks, incl. the worker's own mesh build)");
+    println!("(cpu: process CPU seconds / wall seconds, 100% = one core busy; efficiency: 1-worker wall (or, without a 1-worker run, the single pass's) / (n x n-worker wall); overhead/task: (1-worker - single) / tasks, incl. the worker's own mesh build)");
     Ok(())
 }
 
@@ -108,7 +108,12 @@ fn horizon(cfg: &tandem::Config, counts: &[u32]) -> Result<()> {
         if digest != reference {
             bail!("{n} workers gave digest {digest}, the single process {reference}");
         }
-        let base = *one_worker.get_or_insert(wall);
+        // Efficiency against one worker where it ran, else the single pass.
+        let base = if n == 1 {
+            *one_worker.insert(wall)
+        } else {
+            one_worker.unwrap_or(single)
+        };
         let overhead_ms = if n == 1 {
             format!("{:.3} ms", (wall - single) / tasks as f64 * 1e3)
         } else {
