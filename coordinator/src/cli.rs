@@ -65,6 +65,11 @@ pub struct BenchWorkersArgs {
     /// Worker counts to run, comma-separated.
     #[arg(long, value_name = "N,N,...", value_delimiter = ',', default_values_t = [1u32, 2])]
     pub workers: Vec<u32>,
+    /// Internal: run one mode (`single` or a worker count) at one horizon
+    /// in this process and print its result line. Every mode runs in a
+    /// fresh child process this way, so none inherits another's heap.
+    #[arg(long, hide = true, value_name = "MODE")]
+    pub only: Option<String>,
 }
 
 /// Default policy store: a directory beside the working directory.

@@ -1,14 +1,17 @@
 //! `tandem bench workers`: throughput of the distributed job with 1, 2, ...
-//! in-process workers (one thread each, real loopback gRPC, memory store)
+//! local workers (one thread each, real loopback gRPC, memory store)
 //! against the single-process backward pass on one thread, on the same
-//! config, at one or more horizons. For every mode it reports wall time,
+//! config, at one or more horizons. Each mode runs in a fresh child process
+//! (this binary with the hidden `--only`): run one after another in one
+//! process, the later modes measured up to 14% slow from the heap state the
+//! earlier ones left. For every mode it reports wall time,
 //! transitions per second, the process's CPU utilisation over the run
 //! (user + system CPU seconds / wall seconds, so 200% is both cores of a
 //! 2-core machine busy), speedup and parallel efficiency, and checks every
 //! run gives the single-process digest.
 
 use crate::cli::BenchWorkersArgs;
-use anyhow::{bail, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tandem::store::{JobKind, PolicyStore};
@@ -42,50 +45,69 @@ pub fn workers(args: &BenchWorkersArgs) -> Result<()> {
         bail!("--workers: give worker counts of at least 1, e.g. --workers 1,2");
     }
     let base = super::resolve_config(&args.source)?;
+    if let Some(mode) = &args.only {
+        let [h] = args.horizon[..] else {
+            bail!("--only runs one horizon; give a single --horizon");
+        };
+        let mut cfg = base.clone();
+        cfg.timing.horizon = h as usize;
+        cfg.validate()?;
+        let r = run_mode(&cfg, mode)?;
+        println!(
+            "{RESULT} wall={} cpu={} digest={} tasks={} transitions={} cells={} points={}",
+            r.wall, r.cpu, r.digest, r.tasks, r.transitions, r.cells, r.points
+        );
+        return Ok(());
+    }
     for &h in &args.horizon {
         let mut cfg = base.clone();
         cfg.timing.horizon = h as usize;
         cfg.validate()?;
-        horizon(&cfg, &args.workers)?;
+        horizon(args, h, &args.workers)?;
     }
-    println!("(cpu: process CPU seconds / wall seconds, 100% = one core busy; efficiency: 1-worker wall (or, without a 1-worker run, the single pass's) / (n x n-worker wall); overhead/task: (1-worker - single) / tasks, incl. the worker's own mesh build)");
+    println!("(each mode ran in a fresh process; cpu: its CPU seconds / wall seconds, 100% = one core busy; efficiency: 1-worker wall (or, without a 1-worker run, the single pass's) / (n x n-worker wall); overhead/task: (1-worker - single) / tasks, incl. the worker's own mesh build)");
     Ok(())
 }
 
-fn horizon(cfg: &tandem::Config, counts: &[u32]) -> Result<()> {
+/// Marks the result line of a `--only` child.
+const RESULT: &str = "bench-result";
+
+/// One mode's measurement.
+struct ModeResult {
+    wall: f64,
+    cpu: f64,
+    digest: String,
+    tasks: usize,
+    transitions: u64,
+    cells: usize,
+    points: usize,
+}
+
+/// Runs `mode` (`single`: the in-process pass on one thread; `N`: N local
+/// workers of one thread over loopback gRPC) in this process.
+fn run_mode(cfg: &tandem::Config, mode: &str) -> Result<ModeResult> {
     let lib = RollLibrary::for_config(cfg)?;
     let ctx = Arc::new(TrainingContext::new(cfg, &lib)?);
     let horizon = cfg.timing.horizon;
     let tasks: usize = (0..horizon).map(|k| ctx.tasks(k).len()).sum();
     let transitions: u64 = (0..horizon).map(|k| ctx.transitions(k)).sum();
-    println!(
-        "config: horizon {horizon}, {} cells x {} points, {tasks} tasks, {transitions:.3e} transitions",
-        ctx.n_cells(),
-        cfg.partition.points_per_cell
-    );
-
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
-    let (reference, single, single_cpu) = timed(|| {
-        Ok(pool
-            .install(|| ctx.backward_pass(&|_| {}, &mut |_, _| {}))?
-            .digest())
-    })?;
-    println!("mode               wall_s   transitions/s  cpu    speedup  efficiency  overhead/task");
-    println!(
-        "single process x1  {single:<8.2} {:<14.3e} {:<6} {:<8} {:<11} -",
-        transitions as f64 / single,
-        format!("{:.0}%", 100.0 * single_cpu / single),
-        "1.00",
-        "1.00"
-    );
-    let rt = super::server_runtime()?;
-    let mut one_worker = None;
-    for &n in counts {
+    let (digest, wall, cpu) = if mode == "single" {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+        timed(|| {
+            Ok(pool
+                .install(|| ctx.backward_pass(&|_| {}, &mut |_, _| {}))?
+                .digest())
+        })?
+    } else {
+        let n: u32 = match mode.parse() {
+            Ok(n) if n > 0 => n,
+            _ => bail!("--only {mode}: expected `single` or a worker count of at least 1"),
+        };
+        let rt = super::server_runtime()?;
         let store = PolicyStore::open("memory://")?;
-        let job_name = format!("bench-{n}");
         let opened = rt.block_on(open_job(
             &store,
-            &job_name,
+            &format!("bench-{n}"),
             cfg,
             &lib,
             JobKind::Coordinated,
@@ -104,9 +126,87 @@ fn horizon(cfg: &tandem::Config, counts: &[u32]) -> Result<()> {
             local_workers: n,
             threads: 1,
         };
-        let (digest, wall, cpu) = timed(|| rt.block_on(local::run(job, opened.manifest, serve, |_| {})))?;
-        if digest != reference {
-            bail!("{n} workers gave digest {digest}, the single process {reference}");
+        timed(|| rt.block_on(local::run(job, opened.manifest, serve, |_| {})))?
+    };
+    Ok(ModeResult {
+        wall,
+        cpu,
+        digest,
+        tasks,
+        transitions,
+        cells: ctx.n_cells(),
+        points: cfg.partition.points_per_cell,
+    })
+}
+
+/// Runs one mode in a fresh child process (this binary with `--only`).
+fn child(args: &BenchWorkersArgs, h: u64, mode: &str) -> Result<ModeResult> {
+    let exe = std::env::current_exe().context("cannot find this program to run a bench mode")?;
+    let mut cmd = std::process::Command::new(exe);
+    cmd.args(["bench", "workers", "--horizon", &h.to_string(), "--only", mode]);
+    if let Some(p) = &args.source.preset {
+        cmd.args(["--preset", p]);
+    }
+    if let Some(c) = &args.source.config {
+        cmd.arg("--config").arg(c);
+    }
+    let out = cmd
+        .stderr(std::process::Stdio::inherit())
+        .output()
+        .with_context(|| format!("running bench mode {mode}"))?;
+    if !out.status.success() {
+        bail!("bench mode {mode} at K = {h} failed ({})", out.status);
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text
+        .lines()
+        .find(|l| l.starts_with(RESULT))
+        .ok_or_else(|| anyhow!("bench mode {mode} printed no result line"))?;
+    let field = |name: &str| -> Result<&str> {
+        line.split_whitespace()
+            .find_map(|kv| kv.strip_prefix(name)?.strip_prefix('='))
+            .ok_or_else(|| anyhow!("bench mode {mode}: no `{name}` in its result line"))
+    };
+    let num = |name: &str| -> Result<f64> {
+        field(name)?
+            .parse::<f64>()
+            .map_err(|e| anyhow!("bench mode {mode}: `{name}`: {e}"))
+    };
+    Ok(ModeResult {
+        wall: num("wall")?,
+        cpu: num("cpu")?,
+        digest: field("digest")?.to_string(),
+        tasks: num("tasks")? as usize,
+        transitions: num("transitions")? as u64,
+        cells: num("cells")? as usize,
+        points: num("points")? as usize,
+    })
+}
+
+fn horizon(args: &BenchWorkersArgs, h: u64, counts: &[u32]) -> Result<()> {
+    let s = child(args, h, "single")?;
+    println!(
+        "config: horizon {h}, {} cells x {} points, {} tasks, {:.3e} transitions",
+        s.cells, s.points, s.tasks, s.transitions
+    );
+    let (single, reference) = (s.wall, s.digest.clone());
+    println!("mode               wall_s   transitions/s  cpu    speedup  efficiency  overhead/task");
+    println!(
+        "single process x1  {single:<8.2} {:<14.3e} {:<6} {:<8} {:<11} -",
+        s.transitions as f64 / single,
+        format!("{:.0}%", 100.0 * s.cpu / single),
+        "1.00",
+        "1.00"
+    );
+    let mut one_worker = None;
+    for &n in counts {
+        let r = child(args, h, &n.to_string())?;
+        let wall = r.wall;
+        if r.digest != reference {
+            bail!(
+                "{n} workers gave digest {}, the single process {reference}",
+                r.digest
+            );
         }
         // Efficiency against one worker where it ran, else the single pass.
         let base = if n == 1 {
@@ -115,15 +215,15 @@ fn horizon(cfg: &tandem::Config, counts: &[u32]) -> Result<()> {
             one_worker.unwrap_or(single)
         };
         let overhead_ms = if n == 1 {
-            format!("{:.3} ms", (wall - single) / tasks as f64 * 1e3)
+            format!("{:.3} ms", (wall - single) / s.tasks as f64 * 1e3)
         } else {
             "-".into()
         };
         println!(
             "{:<18} {wall:<8.2} {:<14.3e} {:<6} {:<8.2} {:<11.2} {overhead_ms}",
             format!("{n} worker(s) x1"),
-            transitions as f64 / wall,
-            format!("{:.0}%", 100.0 * cpu / wall),
+            s.transitions as f64 / wall,
+            format!("{:.0}%", 100.0 * r.cpu / wall),
             single / wall,
             base / (n as f64 * wall),
         );
