@@ -627,9 +627,10 @@ impl Job {
         }
     }
 
+    /// Marks the job failed; the error then ends [`Job::drive`], which wakes
+    /// the waiting leasers.
     fn fail(&self, error: String) -> anyhow::Error {
         self.lock().phase = Phase::Failed { error: error.clone() };
-        self.kick_leasers();
         anyhow!(error)
     }
 

@@ -485,7 +485,7 @@ impl Worker {
                             Ok(requests) => Ok(tokio::spawn(submit(
                                 client.clone(),
                                 worker_id,
-                                lease.clone(),
+                                (lease.lease_id, lease.k),
                                 requests,
                                 Arc::clone(&lost),
                                 held.clone(),
@@ -781,13 +781,7 @@ fn spawn_heartbeats(
         loop {
             tick.tick().await;
             let lease_ids: Vec<u64> = lock(&held).keys().copied().collect();
-            match c
-                .heartbeat(pb::HeartbeatRequest {
-                    worker_id,
-                    lease_ids: lease_ids.clone(),
-                })
-                .await
-            {
+            match c.heartbeat(pb::HeartbeatRequest { worker_id, lease_ids }).await {
                 Ok(r) => {
                     let r = r.into_inner();
                     let held = lock(&held);
@@ -898,7 +892,7 @@ impl LeaseAsk {
 async fn submit(
     mut client: Client,
     worker_id: u64,
-    lease: pb::Lease,
+    (lease_id, k): (u64, u32),
     requests: Vec<pb::SubmitRequest>,
     lost: Arc<AtomicBool>,
     held: Held,
@@ -906,21 +900,18 @@ async fn submit(
     let t0 = Instant::now();
     let r = async {
         if lost.load(Ordering::Relaxed) {
-            tracing::warn!(
-                lease = lease.lease_id,
-                "lease lost while working; results dropped"
-            );
+            tracing::warn!(lease = lease_id, "lease lost while working; results dropped");
             return Ok(());
         }
         for mut req in requests {
             req.worker_id = worker_id;
-            req.lease_id = lease.lease_id;
+            req.lease_id = lease_id;
             match client.submit(req).await {
                 Ok(r) => {
                     let r = r.into_inner();
                     tracing::debug!(
-                        k = lease.k,
-                        lease = lease.lease_id,
+                        k,
+                        lease = lease_id,
                         accepted = r.accepted,
                         ignored = r.ignored,
                         "submitted"
@@ -938,12 +929,8 @@ async fn submit(
         Ok(())
     }
     .await;
-    lock(&held).remove(&lease.lease_id);
-    tracing::debug!(
-        lease = lease.lease_id,
-        ms = t0.elapsed().as_secs_f64() * 1e3,
-        "submit"
-    );
+    lock(&held).remove(&lease_id);
+    tracing::debug!(lease = lease_id, ms = t0.elapsed().as_secs_f64() * 1e3, "submit");
     r
 }
 

@@ -20,24 +20,11 @@ use tandem::RollLibrary;
 use tandem_coordinator::job::{open_job, Job, JobOptions, Model, StartMode};
 use tandem_coordinator::local::{self, ServeOptions};
 
-/// This process's CPU time so far (user + system), in seconds.
-pub fn cpu_seconds() -> f64 {
-    // SAFETY: getrusage only writes the struct it is given, which is a
-    // plain C struct for which all-zero bytes are a valid value.
-    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
-    // SAFETY: RUSAGE_SELF with a valid pointer to a rusage struct.
-    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) } != 0 {
-        return f64::NAN;
-    }
-    let t = |tv: libc::timeval| tv.tv_sec as f64 + tv.tv_usec as f64 * 1e-6;
-    t(ru.ru_utime) + t(ru.ru_stime)
-}
-
 /// Wall and CPU seconds of `f`.
 fn timed<T>(f: impl FnOnce() -> Result<T>) -> Result<(T, f64, f64)> {
-    let (c0, t0) = (cpu_seconds(), Instant::now());
+    let (c0, t0) = (super::cpu_seconds(), Instant::now());
     let v = f()?;
-    Ok((v, t0.elapsed().as_secs_f64(), cpu_seconds() - c0))
+    Ok((v, t0.elapsed().as_secs_f64(), super::cpu_seconds() - c0))
 }
 
 pub fn workers(args: &BenchWorkersArgs) -> Result<()> {

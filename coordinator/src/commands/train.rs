@@ -182,7 +182,7 @@ async fn show_progress(job: Arc<Job>, quiet: bool) {
     let mut steps_seen = job.lock().steps_done;
     // Per-step wall and CPU: the utilisation line says whether the cores
     // were busy through the whole step (local workers run in this process).
-    let (mut step_wall, mut step_cpu, mut step_done) = (Instant::now(), super::bench::cpu_seconds(), done);
+    let (mut step_wall, mut step_cpu, mut step_done) = (Instant::now(), super::cpu_seconds(), done);
     loop {
         tokio::time::sleep(Duration::from_millis(250)).await;
         let s = job.status();
@@ -197,14 +197,11 @@ async fn show_progress(job: Arc<Job>, quiet: bool) {
         ));
         if s.steps_done as usize > steps_seen {
             steps_seen = s.steps_done as usize;
-            let (wall, cpu) = (
-                step_wall.elapsed().as_secs_f64(),
-                super::bench::cpu_seconds() - step_cpu,
-            );
+            let (wall, cpu) = (step_wall.elapsed().as_secs_f64(), super::cpu_seconds() - step_cpu);
             let (_, total) = job.transitions();
             // The last step's rate predicts the rest: steps get longer
             // (work grows as K - k) but the rate per transition holds.
-            let rate = (done - step_done.min(done)) as f64 / wall.max(1e-9);
+            let rate = done.saturating_sub(step_done) as f64 / wall.max(1e-9);
             let eta = (total.saturating_sub(done)) as f64 / rate.max(1e-9);
             let line = format!(
                 "committed {} of {} steps (step {:.1} s, {:.2e} {}/s, CPU {:.0}% of {} cores; ETA {:.0} s)",
@@ -217,7 +214,7 @@ async fn show_progress(job: Arc<Job>, quiet: bool) {
                 std::thread::available_parallelism().map_or(1, |n| n.get()),
                 eta
             );
-            (step_wall, step_cpu, step_done) = (Instant::now(), super::bench::cpu_seconds(), done);
+            (step_wall, step_cpu, step_done) = (Instant::now(), super::cpu_seconds(), done);
             if quiet {
                 eprintln!("{line}");
             } else {
