@@ -46,6 +46,37 @@ pub fn slot_action(rolls: &RollSet, rp: RollPair, slot: usize) -> Option<JointAc
     (u1 >= 0 && u1 < n && u2 >= 0 && u2 < n).then_some(JointAction([u1 as RollIndex, u2 as RollIndex]))
 }
 
+/// Bit `slot` set when [`slot_action`] of `slot` from `rp` is allowed: the
+/// argmin's filter as one mask per state instead of nine range checks.
+#[inline(always)]
+fn allowed_slots(rolls: &RollSet, rp: RollPair) -> u16 {
+    let n = rolls.len();
+    let side = |r: u8| -> u16 { (r > 0) as u16 | 2 | (((r as usize + 1) < n) as u16) << 2 };
+    let (rows, cols) = (side(rp.0[0]), side(rp.0[1]));
+    let mut m = 0u16;
+    for row in 0..3 {
+        if rows >> row & 1 == 1 {
+            m |= cols << (3 * row);
+        }
+    }
+    m
+}
+
+/// The lowest slot of minimal value among the `allowed` ones (NaN never
+/// wins; `usize::MAX` when none is finite and below infinity).
+#[inline(always)]
+fn argmin_allowed(acc: &[f64; ACTION_SLOTS], allowed: u16) -> (usize, f64) {
+    // Branch-free (selects, not jumps): which slot wins is data-dependent
+    // and mispredicted often enough to cost 7% of a training run.
+    let (mut bs, mut bv) = (usize::MAX, f64::INFINITY);
+    for (slot, &v) in acc.iter().enumerate() {
+        let take = (v < bv) & (allowed >> slot & 1 == 1);
+        bs = if take { slot } else { bs };
+        bv = if take { v } else { bv };
+    }
+    (bs, bv)
+}
+
 /// Coefficients of one `Q_k` for every kept roll pair, cell and action slot.
 /// Unallowed slots hold zeros and are never evaluated.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -404,12 +435,34 @@ impl QEvaluator {
                 sc.order[*p as usize] = i as u32;
                 *p += 1;
             }
-            for &i in &sc.order {
-                let i = i as usize;
-                out[i] = match &sc.located[i] {
-                    Some(l) => self.finish(l, self.evaluate(q, l)).0,
-                    None => JointAction([batch.r1[i], batch.r2[i]]),
+            // Runs of one block, four states at a time: one state's nine
+            // sums are a chain of 36 dependent adds (latency-bound); four
+            // states' chains interleave. Each (state, slot) sum keeps its
+            // term order, so the bits are those of `evaluate`.
+            let mut j = 0;
+            while j < n {
+                let i0 = sc.order[j] as usize;
+                let key = sc.keys[i0];
+                let Some(l0) = &sc.located[i0] else {
+                    out[i0] = JointAction([batch.r1[i0], batch.r2[i0]]);
+                    j += 1;
+                    continue;
                 };
+                if j + 4 <= n && sc.keys[sc.order[j + 3] as usize] == key {
+                    let idx: [usize; 4] = std::array::from_fn(|t| sc.order[j + t] as usize);
+                    let ls: [&Located; 4] = std::array::from_fn(|t| match &sc.located[idx[t]] {
+                        Some(l) => l,
+                        None => l0, // unreachable: same key as l0, so located
+                    });
+                    let best = self.evaluate4(q, &ls);
+                    for t in 0..4 {
+                        out[idx[t]] = self.finish(ls[t], best[t]).0;
+                    }
+                    j += 4;
+                } else {
+                    out[i0] = self.finish(l0, self.evaluate(q, l0)).0;
+                    j += 1;
+                }
             }
         }
         DECIDE_SCRATCH.set(scratch);
@@ -444,11 +497,39 @@ impl QEvaluator {
                 *a += r * bi;
             }
         }
-        let mut best = (usize::MAX, f64::INFINITY);
-        for (slot, &v) in acc.iter().enumerate() {
-            if v < best.1 && slot_action(&self.rolls, l.rp, slot).is_some() {
-                best = (slot, v);
+        argmin_allowed(&acc, allowed_slots(&self.rolls, l.rp))
+    }
+
+    /// [`Self::evaluate`] of four states in one block (`ls[t].block` all
+    /// equal): the same arithmetic per state, interleaved.
+    #[inline(always)]
+    fn evaluate4(&self, q: &StepQ, ls: &[&Located; 4]) -> [(usize, f64); 4] {
+        // Basis transposed (term, state) and sums as (slot, state): the
+        // four states of a term are one 4-lane vector, the nine slots nine
+        // independent accumulators.
+        let mut bt = [[0.0f64; 4]; N_BASIS];
+        for (t, l) in ls.iter().enumerate() {
+            for (i, v) in quadratic_basis(&l.x).into_iter().enumerate() {
+                bt[i][t] = v;
             }
+        }
+        let o = ls[0].block as usize * N_BASIS * ACTION_SLOTS;
+        let block = &q.coef[o..o + N_BASIS * ACTION_SLOTS];
+        let mut sums = [[0.0f64; 4]; ACTION_SLOTS];
+        for (bv, row) in bt.iter().zip(block.chunks_exact(ACTION_SLOTS)) {
+            for (acc, &r) in sums.iter_mut().zip(row) {
+                for t in 0..4 {
+                    acc[t] += r * bv[t];
+                }
+            }
+        }
+        let mut best = [(0, 0.0); 4];
+        for (t, b) in best.iter_mut().enumerate() {
+            let mut acc = [0.0; ACTION_SLOTS];
+            for (a, s) in acc.iter_mut().zip(&sums) {
+                *a = s[t];
+            }
+            *b = argmin_allowed(&acc, allowed_slots(&self.rolls, ls[t].rp));
         }
         best
     }
@@ -607,6 +688,23 @@ mod tests {
             assert!(
                 ev.rolls.is_allowed(s.uav[0].roll, act.0[0]) && ev.rolls.is_allowed(s.uav[1].roll, act.0[1])
             );
+        }
+    }
+
+    #[test]
+    fn allowed_slot_mask_matches_slot_action() {
+        for n in 1..=7usize {
+            let rolls = RollSet::new(&(0..n).map(|i| i as f64 * 10.0).collect::<Vec<_>>());
+            for r1 in 0..n as u8 {
+                for r2 in 0..n as u8 {
+                    let rp = RollPair([r1, r2]);
+                    let m = allowed_slots(&rolls, rp);
+                    for slot in 0..ACTION_SLOTS {
+                        assert_eq!(m >> slot & 1 == 1, slot_action(&rolls, rp, slot).is_some(), "{n} {rp:?} {slot}");
+                    }
+                    assert_eq!(m >> ACTION_SLOTS, 0);
+                }
+            }
         }
     }
 

@@ -69,6 +69,10 @@ pub struct TrainingContext {
     /// Gram block): computed once here instead of in each of the cell's
     /// `K x combinations` fits.
     designs: Vec<CellDesign>,
+    /// `g_b` of each mesh point (mesh order): a state's stage cost depends
+    /// on the positions alone, so every task of a cell starts from the same
+    /// costs, whatever its step, roll pair or action.
+    point_cost: Vec<f64>,
 }
 
 impl TrainingContext {
@@ -84,6 +88,12 @@ impl TrainingContext {
                     .map_err(|e| TrainingError::Mesh(format!("cell {cell}: {e}")))
             })
             .collect::<Result<Vec<_>, _>>()?;
+        let rp0 = RollPair([0, 0]);
+        let point_cost = mesh
+            .points()
+            .iter()
+            .map(|p| kernel.cost(CostKind::Barrier, &state_at(p, rp0)))
+            .collect();
         Ok(TrainingContext {
             config: config.clone(),
             roll_library_hash: lib.content_hash(),
@@ -92,6 +102,7 @@ impl TrainingContext {
             layout,
             eval,
             designs,
+            point_cost,
         })
     }
 
@@ -188,7 +199,7 @@ impl TrainingContext {
         let rp = self.roll_pairs()[key.roll_pair];
         let action = slot_action(&self.eval.rolls, rp, key.slot).ok_or(TrainingError::BadTask(key))?;
         let range = self.layout.cell_range(key.cell);
-        let points = &self.mesh.points()[range];
+        let points = &self.mesh.points()[range.clone()];
         let n = points.len();
         let mut batch = StateBatch::with_capacity(n);
         for p in points {
@@ -196,9 +207,7 @@ impl TrainingContext {
         }
         let skey = self.task_stream(key);
         let mut streams: Vec<Stream> = (0..n as u64).map(|i| skey.stream(i)).collect();
-        let mut q: Vec<f64> = (0..n)
-            .map(|i| self.kernel.cost(CostKind::Barrier, &batch.get(i)))
-            .collect();
+        let mut q: Vec<f64> = self.point_cost[range].to_vec();
         let mut costs = vec![0.0; n];
         let mut actions = vec![action; n];
         self.step_all(&mut batch, &actions, &mut streams, &mut costs, &mut q)?;
