@@ -72,13 +72,9 @@ pub struct Symmetries {
 /// leaves those on the non-negative side, as [`quadrant`] reads them).
 #[inline(always)]
 fn sign_class(x: f64, y: f64) -> usize {
-    let yc = if y < 0.0 {
-        0
-    } else if y > 0.0 {
-        1
-    } else {
-        2
-    };
+    // Branch-free: the signs of successive states are unpredictable.
+    let (neg, pos) = ((y < 0.0) as usize, (y > 0.0) as usize);
+    let yc = (1 - neg) * (2 - pos);
     (x < 0.0) as usize * 3 + yc
 }
 
