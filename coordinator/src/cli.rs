@@ -243,9 +243,17 @@ pub struct EvalArgs {
     pub job: String,
     #[command(flatten)]
     pub store: StoreArg,
-    /// Job of the uncoordinated (single-UAV grid DP) baseline to include.
+    /// Job of an uncoordinated (single-UAV grid DP) baseline to include;
+    /// repeat for several (e.g. trained at K = 5, 10, 15): the summary
+    /// names the best of them the decoupled reference.
     #[arg(long, value_name = "JOB")]
-    pub uncoordinated: Option<String>,
+    pub uncoordinated: Vec<String>,
+    /// Also fly the rollout strategy (SPEC 7.1) on top of BASE: `coordinated`
+    /// (this job's policy) or one of the --uncoordinated jobs. Repeatable.
+    #[arg(long, value_name = "BASE")]
+    pub rollout: Vec<String>,
+    #[command(flatten)]
+    pub rollout_params: RolloutArgs,
     /// Steady-state runs [default: evaluation.runs of the job's config].
     #[arg(long, value_name = "N", value_parser = parse_at_least_one)]
     pub runs: Option<u64>,
@@ -270,6 +278,41 @@ pub struct EvalArgs {
     pub out: PathBuf,
 }
 
+/// Rollout parameters (SPEC 7.1).
+#[derive(Debug, Args, Clone)]
+pub struct RolloutArgs {
+    /// Rollout: futures per action (N, at least 2).
+    #[arg(long, value_name = "N", default_value_t = 32)]
+    pub rollout_futures: usize,
+    /// Rollout: periods per future (H, at least 1).
+    #[arg(long, value_name = "H", default_value_t = 10)]
+    pub rollout_horizon: usize,
+    /// Rollout: standard errors the gain over the base action must exceed.
+    #[arg(long, value_name = "C", default_value_t = 2.0)]
+    pub rollout_threshold: f64,
+}
+
+impl RolloutArgs {
+    /// The parameters, validated (a bad flag names itself).
+    pub fn params(&self, seed: u64) -> anyhow::Result<tandem::rollout::RolloutParams> {
+        let p = tandem::rollout::RolloutParams {
+            futures: self.rollout_futures,
+            horizon: self.rollout_horizon,
+            threshold: self.rollout_threshold,
+            seed,
+        };
+        p.validate().map_err(|e| {
+            let flag = match e {
+                tandem::rollout::RolloutError::Futures(_) => "--rollout-futures",
+                tandem::rollout::RolloutError::Horizon(_) => "--rollout-horizon",
+                tandem::rollout::RolloutError::Threshold(_) => "--rollout-threshold",
+            };
+            anyhow::anyhow!("{flag}: {e}")
+        })?;
+        Ok(p)
+    }
+}
+
 /// Strategies `tandem simulate` can fly.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum StrategyName {
@@ -279,6 +322,10 @@ pub enum StrategyName {
     Standoff,
     /// One-step lookahead on the fused cost.
     Greedy,
+    /// Each UAV's own single-UAV policy (needs --uncoordinated).
+    Uncoordinated,
+    /// Rollout (SPEC 7.1) on top of --rollout-base.
+    Rollout,
 }
 
 #[derive(Debug, Args)]
@@ -303,6 +350,24 @@ pub struct SimulateArgs {
     pub plot: Option<PathBuf>,
     #[arg(long, value_enum, default_value = "coordinated")]
     pub strategy: StrategyName,
+    /// Uncoordinated job (for --strategy uncoordinated, and as the rollout
+    /// base with --rollout-base uncoordinated).
+    #[arg(long, value_name = "JOB")]
+    pub uncoordinated: Option<String>,
+    /// Base policy of --strategy rollout.
+    #[arg(long, value_enum, default_value = "coordinated")]
+    pub rollout_base: RolloutBase,
+    #[command(flatten)]
+    pub rollout_params: RolloutArgs,
+}
+
+/// The base policy a rollout improves on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum RolloutBase {
+    /// The job's trained policy.
+    Coordinated,
+    /// The --uncoordinated job's per-UAV policies.
+    Uncoordinated,
 }
 
 /// Parses nine comma-separated finite numbers.

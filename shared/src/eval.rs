@@ -829,6 +829,27 @@ pub struct Summary {
     pub plan: EvalPlan,
     pub strategies: Vec<StrategySummary>,
     pub paired: Vec<PairedDifference>,
+    /// The decoupled reference: the best (lowest mean) of the strategies
+    /// [`Summary::set_reference`] was offered, e.g. uncoordinated baselines
+    /// trained at several horizons.
+    #[serde(default)]
+    pub reference: Option<String>,
+    /// `strategy - reference` for every other strategy.
+    #[serde(default)]
+    pub vs_reference: Vec<PairedDifference>,
+}
+
+/// `a - b` of the time-averaged cost, paired on run index.
+fn paired_difference(a: &StrategyResults, b: &StrategyResults) -> PairedDifference {
+    let d = a.runs.iter().zip(&b.runs).map(|(x, y)| x.mean_cost - y.mean_cost);
+    let (mean, std, n) = mean_std(d);
+    PairedDifference {
+        reference: a.name.clone(),
+        baseline: b.name.clone(),
+        runs: n,
+        mean,
+        se: std / (n as f64).sqrt(),
+    }
 }
 
 fn mean_std(x: impl Iterator<Item = f64> + Clone) -> (f64, f64, usize) {
@@ -865,24 +886,7 @@ impl Summary {
             })
             .collect();
         let paired = match r.strategies.split_first() {
-            Some((first, rest)) => rest
-                .iter()
-                .map(|b| {
-                    let d = first
-                        .runs
-                        .iter()
-                        .zip(&b.runs)
-                        .map(|(x, y)| x.mean_cost - y.mean_cost);
-                    let (mean, std, n) = mean_std(d);
-                    PairedDifference {
-                        reference: first.name.clone(),
-                        baseline: b.name.clone(),
-                        runs: n,
-                        mean,
-                        se: std / (n as f64).sqrt(),
-                    }
-                })
-                .collect(),
+            Some((first, rest)) => rest.iter().map(|b| paired_difference(first, b)).collect(),
             None => Vec::new(),
         };
         Summary {
@@ -890,7 +894,32 @@ impl Summary {
             plan: r.plan.clone(),
             strategies,
             paired,
+            reference: None,
+            vs_reference: Vec::new(),
         }
+    }
+
+    /// Makes the best (lowest mean time-averaged cost) of `candidates` the
+    /// reference and pairs every other strategy against it. Names that are
+    /// not strategies of `r` are ignored; no candidate, no reference.
+    pub fn set_reference(&mut self, r: &EvalResults, candidates: &[&str]) {
+        let best = self
+            .strategies
+            .iter()
+            .filter(|s| candidates.contains(&s.name.as_str()))
+            .min_by(|a, b| a.mean.total_cmp(&b.mean))
+            .map(|s| s.name.clone());
+        let Some(best) = best else { return };
+        let Some(refr) = r.strategies.iter().find(|s| s.name == best) else {
+            return;
+        };
+        self.vs_reference = r
+            .strategies
+            .iter()
+            .filter(|s| s.name != best)
+            .map(|s| paired_difference(s, refr))
+            .collect();
+        self.reference = Some(best);
     }
 }
 
@@ -1243,6 +1272,42 @@ mod tests {
                 .install(|| evaluate(&cfg, &k, &strategies, &plan, &|_| {}).unwrap())
         };
         assert_eq!(run(1), run(3));
+    }
+
+    #[test]
+    fn the_reference_is_the_best_candidate_and_pairs_recompute() {
+        let (cfg, k) = setup();
+        let plan = small_plan(&cfg);
+        let standoff = StandoffStrategy::new(&cfg);
+        let random = RandomStrategy {
+            rolls: k.uav.rolls.clone(),
+            seed: 5,
+        };
+        let greedy = GreedyStrategy {
+            kernel: &k,
+            samples: 2,
+            seed: 1,
+        };
+        let r = evaluate(&cfg, &k, &[&greedy, &standoff, &random], &plan, &|_| {}).unwrap();
+        let mut s = Summary::new(&r);
+        s.set_reference(&r, &["nothing"]);
+        assert_eq!(s.reference, None);
+        assert!(s.vs_reference.is_empty());
+        s.set_reference(&r, &["standoff", "random"]);
+        let mean = |n: &str| s.strategies.iter().find(|x| x.name == n).unwrap().mean;
+        let best = if mean("standoff") <= mean("random") {
+            "standoff"
+        } else {
+            "random"
+        };
+        assert_eq!(s.reference.as_deref(), Some(best));
+        assert_eq!(s.vs_reference.len(), 2);
+        for d in &s.vs_reference {
+            assert_eq!(d.baseline, best);
+            assert_ne!(d.reference, best);
+            // The mean paired difference is the difference of the means.
+            assert!((d.mean - (mean(&d.reference) - mean(best))).abs() < 1e-9);
+        }
     }
 
     #[test]

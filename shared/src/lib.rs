@@ -18,6 +18,7 @@ pub mod partition;
 pub mod policy;
 pub mod rng;
 pub mod roll;
+pub mod rollout;
 pub mod standoff;
 pub mod state;
 pub mod store;

@@ -700,7 +700,11 @@ mod tests {
                     let rp = RollPair([r1, r2]);
                     let m = allowed_slots(&rolls, rp);
                     for slot in 0..ACTION_SLOTS {
-                        assert_eq!(m >> slot & 1 == 1, slot_action(&rolls, rp, slot).is_some(), "{n} {rp:?} {slot}");
+                        assert_eq!(
+                            m >> slot & 1 == 1,
+                            slot_action(&rolls, rp, slot).is_some(),
+                            "{n} {rp:?} {slot}"
+                        );
                     }
                     assert_eq!(m >> ACTION_SLOTS, 0);
                 }

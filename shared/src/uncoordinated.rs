@@ -1279,6 +1279,7 @@ impl UncoordinatedPolicy {
 pub struct UncoordinatedStrategy {
     grid: GridSpec,
     actions: [Vec<u8>; 2],
+    name: String,
 }
 
 impl UncoordinatedStrategy {
@@ -1286,7 +1287,15 @@ impl UncoordinatedStrategy {
         UncoordinatedStrategy {
             grid: p.grid.clone(),
             actions: [p.altitudes[0].actions.clone(), p.altitudes[1].actions.clone()],
+            name: "uncoordinated".to_string(),
         }
+    }
+
+    /// The same strategy reported under `name` (several baselines in one
+    /// evaluation need distinct names).
+    pub fn named(mut self, name: String) -> Self {
+        self.name = name;
+        self
     }
 
     /// UAV `j`'s setpoint; holds the roll for a roll outside the grid's set.
@@ -1300,7 +1309,7 @@ impl UncoordinatedStrategy {
 
 impl crate::closed_loop::Strategy for UncoordinatedStrategy {
     fn name(&self) -> &str {
-        "uncoordinated"
+        &self.name
     }
 
     fn decide(&self, s: &State, _run: u64, _step: usize) -> JointAction {

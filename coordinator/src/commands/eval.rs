@@ -13,6 +13,7 @@ use std::time::Instant;
 use tandem::closed_loop::{GreedyStrategy, Strategy};
 use tandem::eval::{evaluate, EvalPlan, EvalResults, FigureData, Summary};
 use tandem::policy::Controller;
+use tandem::rollout::Rollout;
 use tandem::standoff::StandoffStrategy;
 use tandem::uncoordinated::UncoordinatedStrategy;
 use tandem::{Config, TransitionKernel};
@@ -27,7 +28,12 @@ const MODEL_FIELDS: &[&str] = &["uav.", "roll_library.", "timing.ts", "target.",
 /// job `job` of `store_url` (trained with `tandem train --baseline
 /// uncoordinated`), verified as every store read is, and refused if its
 /// model differs from `cfg`'s (the coordinated job's).
-fn uncoordinated_strategy(store_url: &str, job: &str, cfg: &Config) -> Result<Box<dyn Strategy>> {
+pub(crate) fn uncoordinated_strategy(
+    store_url: &str,
+    job: &str,
+    cfg: &Config,
+    name: String,
+) -> Result<Box<dyn Strategy>> {
     let (m, p) = super::policy::load_uncoordinated(store_url, job)
         .with_context(|| format!("--uncoordinated {job}"))?;
     let differ: Vec<String> = p
@@ -43,7 +49,7 @@ fn uncoordinated_strategy(store_url: &str, job: &str, cfg: &Config) -> Result<Bo
         );
     }
     tracing::info!(job = m.job, manifest = m.version, digest = ?m.policy_digest, "uncoordinated baseline loaded");
-    Ok(Box::new(UncoordinatedStrategy::new(&p)))
+    Ok(Box::new(UncoordinatedStrategy::new(&p).named(name)))
 }
 
 /// Creates `dir` if needed; an existing non-directory is an error naming the flag.
@@ -75,10 +81,38 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     plan.keep_steps = args.raw;
 
     // Built before the long run, so a bad --uncoordinated fails at once.
-    let uncoordinated = match &args.uncoordinated {
-        Some(job) => Some(uncoordinated_strategy(&args.store.store, job, cfg)?),
-        None => None,
-    };
+    // One baseline keeps the plain name; several are told apart by job.
+    let mut seen = std::collections::BTreeSet::new();
+    let uncoordinated: Vec<(String, Box<dyn Strategy>)> = args
+        .uncoordinated
+        .iter()
+        .map(|job| {
+            if !seen.insert(job.as_str()) {
+                bail!("--uncoordinated {job}: given twice");
+            }
+            let name = if args.uncoordinated.len() == 1 {
+                "uncoordinated".to_string()
+            } else {
+                format!("uncoordinated:{job}")
+            };
+            Ok((
+                job.clone(),
+                uncoordinated_strategy(&args.store.store, job, cfg, name)?,
+            ))
+        })
+        .collect::<Result<_>>()?;
+    let params = args.rollout_params.params(plan.seed)?;
+    let mut rollouts = Vec::new();
+    for base in &args.rollout {
+        let b: &dyn Strategy = if base == "coordinated" {
+            &controller
+        } else if let Some((_, u)) = uncoordinated.iter().find(|(job, _)| job == base) {
+            u.as_ref()
+        } else {
+            bail!("--rollout {base}: the base must be `coordinated` or one of the --uncoordinated jobs");
+        };
+        rollouts.push(Rollout::new(&kernel, b, params)?);
+    }
     let standoff = StandoffStrategy::new(cfg);
     let greedy = GreedyStrategy {
         kernel: &kernel,
@@ -87,7 +121,10 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     };
     // The first is the reference of the paired differences.
     let mut strategies: Vec<&dyn Strategy> = vec![&controller];
-    if let Some(u) = &uncoordinated {
+    for r in &rollouts {
+        strategies.push(r);
+    }
+    for (_, u) in &uncoordinated {
         strategies.push(u.as_ref());
     }
     strategies.push(&standoff);
@@ -115,6 +152,8 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     let secs = started.elapsed().as_secs_f64();
 
     let mut summary = Summary::new(&results);
+    let names: Vec<&str> = uncoordinated.iter().map(|(_, u)| u.name()).collect();
+    summary.set_reference(&results, &names);
     summary.labels.insert("job".into(), m.job.clone());
     summary
         .labels
@@ -122,8 +161,17 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     if let Some(d) = &m.policy_digest {
         summary.labels.insert("policy_digest".into(), d.clone());
     }
-    if let Some(u) = &args.uncoordinated {
-        summary.labels.insert("uncoordinated_job".into(), u.clone());
+    if !args.uncoordinated.is_empty() {
+        summary
+            .labels
+            .insert("uncoordinated_job".into(), args.uncoordinated.join(","));
+    }
+    if !rollouts.is_empty() {
+        let p = params;
+        summary.labels.insert(
+            "rollout".into(),
+            format!("N = {}, H = {}, c = {}", p.futures, p.horizon, p.threshold),
+        );
     }
     let fd = FigureData::new(&results);
     write_outputs(&args.out, &results, &summary, &fd)?;
@@ -257,13 +305,13 @@ fn table_text(s: &Summary) -> String {
     let mut out = String::new();
     let _ = writeln!(
         out,
-        "{:<14} {:>6} {:>10} {:>8} {:>7} {:>9} {:>9} {:>9}",
+        "{:<28} {:>6} {:>10} {:>8} {:>7} {:>9} {:>9} {:>9}",
         "strategy", "runs", "mean", "std", "se", "p50", "p98", "P(>thr)"
     );
     for x in &s.strategies {
         let _ = writeln!(
             out,
-            "{:<14} {:>6} {:>10.2} {:>8.2} {:>7.2} {:>9.1} {:>9.1} {:>9.4}",
+            "{:<28} {:>6} {:>10.2} {:>8.2} {:>7.2} {:>9.1} {:>9.1} {:>9.4}",
             x.name, x.runs, x.mean, x.std, x.se, x.p50_step, x.p98_step, x.over_threshold_freq
         );
     }
@@ -273,6 +321,24 @@ fn table_text(s: &Summary) -> String {
             "{} - {}: {:.2} +- {:.2} m^2 (paired SE)",
             d.reference, d.baseline, d.mean, d.se
         );
+    }
+    if let Some(r) = &s.reference {
+        let _ = writeln!(out, "decoupled reference (best uncoordinated): {r}");
+        for d in &s.vs_reference {
+            let _ = writeln!(
+                out,
+                "  {} - {}: {:.2} +- {:.2} m^2 ({:+.1}%)",
+                d.reference,
+                d.baseline,
+                d.mean,
+                d.se,
+                100.0 * d.mean
+                    / s.strategies
+                        .iter()
+                        .find(|x| &x.name == r)
+                        .map_or(f64::NAN, |x| x.mean)
+            );
+        }
     }
     out
 }
@@ -310,7 +376,8 @@ fn report_md(s: &Summary, figs: &[Figure]) -> String {
             o,
             "| difference | mean [m^2] | SE [m^2] | runs |\n|---|---|---|---|"
         );
-        for d in &s.paired {
+        // Against the first strategy, then against the decoupled reference.
+        for d in s.paired.iter().chain(&s.vs_reference) {
             let _ = writeln!(
                 o,
                 "| {} - {} | {:.2} | {:.2} | {} |",
@@ -366,7 +433,7 @@ fn report_html(s: &Summary, figs: &[Figure]) -> String {
     o.push_str("</table>\n");
     if !s.paired.is_empty() {
         o.push_str("<h2>Paired differences (same run index)</h2>\n<table><tr><th>difference</th><th>mean [m^2]</th><th>SE [m^2]</th><th>runs</th></tr>\n");
-        for d in &s.paired {
+        for d in s.paired.iter().chain(&s.vs_reference) {
             let _ = writeln!(
                 o,
                 "<tr><td>{} - {}</td><td>{:.2}</td><td>{:.2}</td><td>{}</td></tr>",

@@ -1,12 +1,13 @@
 //! `tandem simulate`: one closed-loop run, every vehicle's state per step.
 
-use crate::cli::{SimulateArgs, StrategyName};
+use crate::cli::{RolloutBase, SimulateArgs, StrategyName};
 use crate::output;
-use anyhow::Result;
+use anyhow::{anyhow, Result};
 use std::fmt::Write as _;
 use tandem::closed_loop::{GreedyStrategy, Strategy};
 use tandem::eval::{sample_run, SampleRun};
 use tandem::policy::Controller;
+use tandem::rollout::Rollout;
 use tandem::standoff::StandoffStrategy;
 use tandem::TransitionKernel;
 
@@ -19,14 +20,26 @@ pub fn run(args: &SimulateArgs) -> Result<()> {
     let (_, policy, lib) = super::policy::load_job(&args.store.store, &args.job)?;
     let cfg = &policy.config;
     let kernel = TransitionKernel::new(cfg, &lib);
-    let controller;
+    let controller = Controller::from_policy(&policy)?;
+    let uncoordinated = match &args.uncoordinated {
+        Some(job) => Some(super::eval::uncoordinated_strategy(
+            &args.store.store,
+            job,
+            cfg,
+            "uncoordinated".into(),
+        )?),
+        None => None,
+    };
+    let need_uncoordinated = || {
+        uncoordinated
+            .as_deref()
+            .ok_or_else(|| anyhow!("--strategy {:?} needs --uncoordinated JOB", args.strategy))
+    };
     let standoff;
     let greedy;
+    let rollout;
     let strategy: &dyn Strategy = match args.strategy {
-        StrategyName::Coordinated => {
-            controller = Controller::from_policy(&policy)?;
-            &controller
-        }
+        StrategyName::Coordinated => &controller,
         StrategyName::Standoff => {
             standoff = StandoffStrategy::new(cfg);
             &standoff
@@ -39,15 +52,28 @@ pub fn run(args: &SimulateArgs) -> Result<()> {
             };
             &greedy
         }
+        StrategyName::Uncoordinated => need_uncoordinated()?,
+        StrategyName::Rollout => {
+            let base: &dyn Strategy = match args.rollout_base {
+                RolloutBase::Coordinated => &controller,
+                RolloutBase::Uncoordinated => need_uncoordinated()?,
+            };
+            rollout = Rollout::new(&kernel, base, args.rollout_params.params(args.seed)?)?;
+            &rollout
+        }
     };
+    let started = std::time::Instant::now();
     let rec = sample_run(cfg, &kernel, strategy, args.seed, 0, args.steps as usize);
+    // The run is one thread; its time per step is the decision time plus
+    // one transition (microseconds), i.e. the controller's latency.
+    let per_step_ms = started.elapsed().as_secs_f64() * 1e3 / args.steps as f64;
     output::write_atomic(&args.out, csv(&rec).as_bytes())?;
     if let Some(p) = &args.plot {
         crate::figures::draw_simulation(p, &rec, cfg.timing.ts)?;
     }
     let n = rec.cost.len().saturating_sub(1).max(1) as f64;
     eprintln!(
-        "{} steps of {}: mean cost {:.2} m^2 (steps 1..={})",
+        "{} steps of {}: mean cost {:.2} m^2 (steps 1..={}); {per_step_ms:.3} ms per step on one thread",
         args.steps,
         rec.strategy,
         rec.cost.iter().skip(1).sum::<f64>() / n,

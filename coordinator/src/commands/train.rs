@@ -215,7 +215,9 @@ async fn show_progress(job: Arc<Job>, quiet: bool) {
                 eta
             );
             (step_wall, step_cpu, step_done) = (Instant::now(), super::cpu_seconds(), done);
-            if quiet {
+            // A hidden bar (--quiet, or stderr not a terminal: a log file)
+            // drops `println`, and the per-step line is what a log needs.
+            if quiet || bar.is_hidden() {
                 eprintln!("{line}");
             } else {
                 bar.println(line);
