@@ -69,7 +69,7 @@ pub async fn run(
     }
     let result = tokio::select! {
         r = job.drive(manifest) => r,
-        _ = tokio::signal::ctrl_c() => Err(anyhow!("interrupted; progress is checkpointed, continue with --resume")),
+        _ = tandem_worker::shutdown_signal() => Err(anyhow!("interrupted (SIGINT or SIGTERM); progress is checkpointed, continue with --resume")),
     };
     if result.is_ok() {
         job.linger(Duration::from_secs(5)).await;

@@ -259,6 +259,15 @@ impl Coordinator {
         let _ = self.child.wait();
     }
 
+    /// Sends `sig` (e.g. `TERM`) to the coordinator process.
+    pub fn signal(&self, sig: &str) {
+        let ok = Command::new("kill")
+            .args([&format!("-{sig}"), &self.child.id().to_string()])
+            .status()
+            .expect("kill");
+        assert!(ok.success(), "kill -{sig} failed");
+    }
+
     /// Waits for the job to end; returns the exit status and the digest.
     pub fn finish(mut self, timeout: Duration) -> (ExitStatus, Option<String>, String) {
         let t0 = Instant::now();

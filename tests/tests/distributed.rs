@@ -57,6 +57,46 @@ fn worker_killed_mid_step() {
 }
 
 #[test]
+fn sigterm_stops_the_coordinator_cleanly_and_resume_finishes() {
+    // Orchestrators stop a pod with SIGTERM: the coordinator must exit as
+    // on SIGINT (an error naming the interruption, progress checkpointed),
+    // not die by the signal, and the job must resume to the same digest.
+    let _g = serial();
+    let s = setup(19);
+    let c = Coordinator::start(&train_args(&s, "term"), "127.0.0.1:0", &[]);
+    let port = c.port;
+    let _a = WorkerProc::start(&c.url, &[], &[]);
+    c.wait_for("progress", LONG, |st| {
+        st.steps_done > 0 && st.policy_digest.is_empty()
+    });
+    c.signal("TERM");
+    let (st, _, log) = c.finish(LONG);
+    assert_eq!(
+        st.code(),
+        Some(1),
+        "exit by signal instead of a clean shutdown: {st:?}\n{log}"
+    );
+    assert!(log.contains("interrupted"), "{log}");
+    // Logs to a pipe carry no colour escapes.
+    assert!(
+        !log.contains('\u{1b}'),
+        "ANSI escapes in a non-terminal log:\n{log}"
+    );
+    let mut resume = train_args(&s, "term");
+    resume.push("--resume");
+    let digest = match Coordinator::start_or_complete(&resume, &format!("127.0.0.1:{port}"), &[]) {
+        Started::Listening(c2) => {
+            let _b = WorkerProc::start(&c2.url, &[], &[]);
+            let (st, digest, log) = c2.finish(LONG);
+            assert!(st.success(), "{log}");
+            digest
+        }
+        Started::Complete { digest } => Some(digest),
+    };
+    assert_eq!(digest.as_deref(), Some(s.reference.as_str()));
+}
+
+#[test]
 fn retryable_error_once_is_retried() {
     let _g = serial();
     let s = setup(13);

@@ -1026,11 +1026,41 @@ fn classify(e: TrainingError) -> (pb::FailureKind, String) {
 }
 
 /// Sets up tracing for a binary (plain or JSON lines, filter from RUST_LOG).
+/// Resolves on SIGINT or SIGTERM (orchestrators such as Kubernetes stop a
+/// pod with SIGTERM; without this the process dies with 143 and no clean
+/// shutdown).
+pub async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => {
+                tokio::select! {
+                    _ = term.recv() => {}
+                    _ = tokio::signal::ctrl_c() => {}
+                }
+            }
+            Err(_) => {
+                let _ = tokio::signal::ctrl_c().await;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}
+
 pub fn init_tracing(json: bool, default: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    // Colour only on a terminal: escape codes in a log file or a pod's log
+    // are noise (NO_COLOR is honoured too).
+    use std::io::IsTerminal;
+    let ansi = std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none();
     let b = tracing_subscriber::fmt()
         .with_env_filter(filter)
+        .with_ansi(ansi)
         .with_writer(std::io::stderr);
     // A second init (tests, local mode) keeps the first subscriber.
     let _ = if json { b.json().try_init() } else { b.try_init() };
