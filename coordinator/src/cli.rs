@@ -288,7 +288,7 @@ pub struct RolloutArgs {
     #[arg(long, value_name = "H", default_value_t = 10)]
     pub rollout_horizon: usize,
     /// Rollout: standard errors the gain over the base action must exceed.
-    #[arg(long, value_name = "C", default_value_t = 2.0)]
+    #[arg(long, value_name = "C", default_value_t = 2.0, allow_negative_numbers = true)]
     pub rollout_threshold: f64,
 }
 

@@ -528,4 +528,99 @@ fn eval_with_an_uncoordinated_job_from_the_store() {
         e.contains("--uncoordinated u_other") && e.contains("sensor.attitude_var_deg2"),
         "{e}"
     );
+
+    // Several decoupled baselines (another horizon) and rollout on top of
+    // one of them and of the job's policy: names, reference and pairs.
+    let u2cfg = tiny_uncoordinated_config(
+        dir.path(),
+        "unc2.toml",
+        &[("chunk_states = 1000", "chunk_states = 1000\nhorizon = 2")],
+    );
+    train_u(&u2cfg, "u2");
+    let out_r = dir.path().join("eval_r");
+    let stdout = ok(&[
+        "eval",
+        "--job",
+        "t",
+        "--store",
+        &store,
+        "--uncoordinated",
+        "u",
+        "--uncoordinated",
+        "u2",
+        "--rollout",
+        "u2",
+        "--rollout",
+        "coordinated",
+        "--rollout-futures",
+        "4",
+        "--rollout-horizon",
+        "2",
+        "--runs",
+        "3",
+        "--transient-runs",
+        "2",
+        "--quiet",
+        "--out",
+        p(&out_r),
+    ]);
+    assert!(stdout.contains("decoupled reference"), "{stdout}");
+    let summary: Value =
+        serde_json::from_str(&std::fs::read_to_string(out_r.join("summary.json")).unwrap()).unwrap();
+    let strategies = summary["strategies"].as_array().unwrap();
+    let names: Vec<&str> = strategies.iter().map(|s| s["name"].as_str().unwrap()).collect();
+    assert_eq!(
+        names,
+        [
+            "coordinated",
+            "rollout(uncoordinated:u2)",
+            "rollout(coordinated)",
+            "uncoordinated:u",
+            "uncoordinated:u2",
+            "standoff",
+            "greedy"
+        ]
+    );
+    let mean = |n: &str| {
+        strategies.iter().find(|s| s["name"] == n).unwrap()["mean"]
+            .as_f64()
+            .unwrap()
+    };
+    let best = if mean("uncoordinated:u") <= mean("uncoordinated:u2") {
+        "uncoordinated:u"
+    } else {
+        "uncoordinated:u2"
+    };
+    assert_eq!(summary["reference"], best);
+    let vs = summary["vs_reference"].as_array().unwrap();
+    assert_eq!(vs.len(), names.len() - 1);
+    assert!(vs.iter().all(|d| d["baseline"] == best));
+    assert_eq!(summary["labels"]["uncoordinated_job"], "u,u2");
+    assert!(summary["labels"]["rollout"].as_str().unwrap().contains("N = 4"));
+
+    // Bad rollout requests name the flag.
+    let eval_r = |extra: &[&str]| {
+        let mut a = vec![
+            "eval",
+            "--job",
+            "t",
+            "--store",
+            &store,
+            "--uncoordinated",
+            "u",
+            "--runs",
+            "1",
+        ];
+        a.extend_from_slice(extra);
+        a.extend_from_slice(&["--out", p(&out_r)]);
+        err(&a)
+    };
+    let e = eval_r(&["--rollout", "nope"]);
+    assert!(e.contains("--rollout nope") && e.contains("coordinated"), "{e}");
+    let e = eval_r(&["--rollout", "u", "--rollout-futures", "1"]);
+    assert!(e.contains("--rollout-futures"), "{e}");
+    let e = eval_r(&["--rollout", "u", "--rollout-threshold", "-1"]);
+    assert!(e.contains("--rollout-threshold"), "{e}");
+    let e = eval_r(&["--uncoordinated", "u"]);
+    assert!(e.contains("--uncoordinated u") && e.contains("twice"), "{e}");
 }
