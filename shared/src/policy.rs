@@ -23,8 +23,14 @@ use sha2::{Digest, Sha256};
 
 /// Version of the policy file schema; bump on any incompatible change
 /// (2: the config is embedded as TOML text, so new config fields stay
-/// readable).
-pub const POLICY_SCHEMA: u32 = 2;
+/// readable; 3: a SHA-256 of everything before it ends the file, so a
+/// flipped bit anywhere is refused on load, not flown).
+pub const POLICY_SCHEMA: u32 = 3;
+/// The last schema without the checksum trailer: still read (files and
+/// stores written before it), unchecked beyond decoding and validation.
+const LEGACY_SCHEMA: u32 = 2;
+/// Length of the SHA-256 trailer.
+const CHECKSUM_LEN: usize = 32;
 /// Joint action slots per roll pair: `(u1 - r1 + 1) * 3 + (u2 - r2 + 1)`.
 pub const ACTION_SLOTS: usize = 9;
 
@@ -210,6 +216,8 @@ pub enum PolicyError {
     Schema { found: u32 },
     #[error("policy file is truncated or corrupt: {0}")]
     Decode(String),
+    #[error("policy file is corrupt: its SHA-256 checksum does not match its content")]
+    Checksum,
     #[error("policy content is invalid: {0}")]
     Invalid(String),
 }
@@ -248,6 +256,8 @@ pub(crate) fn encode<T: Serialize>(magic: &[u8; 8], v: &T) -> Result<Vec<u8>, Po
     out.extend_from_slice(&POLICY_SCHEMA.to_le_bytes());
     let body = postcard::to_allocvec(v).map_err(|e| PolicyError::Decode(e.to_string()))?;
     out.extend_from_slice(&body);
+    let sum = Sha256::digest(&out);
+    out.extend_from_slice(&sum);
     Ok(out)
 }
 
@@ -256,15 +266,34 @@ pub(crate) fn decode<T: for<'de> Deserialize<'de>>(magic: &[u8; 8], bytes: &[u8]
         return Err(PolicyError::Magic);
     }
     let found = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
-    if found != POLICY_SCHEMA {
-        return Err(PolicyError::Schema { found });
-    }
-    let (v, rest) =
-        postcard::take_from_bytes(&bytes[12..]).map_err(|e| PolicyError::Decode(e.to_string()))?;
+    let body = match found {
+        POLICY_SCHEMA => {
+            if bytes.len() < 12 + CHECKSUM_LEN {
+                return Err(PolicyError::Decode(format!(
+                    "{} bytes, shorter than a header and its checksum",
+                    bytes.len()
+                )));
+            }
+            let (content, sum) = bytes.split_at(bytes.len() - CHECKSUM_LEN);
+            if Sha256::digest(content).as_slice() != sum {
+                return Err(PolicyError::Checksum);
+            }
+            &content[12..]
+        }
+        LEGACY_SCHEMA => &bytes[12..],
+        _ => return Err(PolicyError::Schema { found }),
+    };
+    let (v, rest) = postcard::take_from_bytes(body).map_err(|e| PolicyError::Decode(e.to_string()))?;
     if !rest.is_empty() {
         return Err(PolicyError::Decode(format!("{} trailing bytes", rest.len())));
     }
     Ok(v)
+}
+
+/// SHA-256 of a policy file's bytes, as `sha256sum` prints it: what
+/// `tandem policy export` reports, to check a copy on the aircraft.
+pub fn file_sha256(bytes: &[u8]) -> String {
+    hex::encode(Sha256::digest(bytes))
 }
 
 impl PolicyData {
@@ -757,11 +786,78 @@ mod tests {
             Err(PolicyError::Schema { found: 99 })
         ));
         bytes.truncate(8);
+        bytes.extend_from_slice(&LEGACY_SCHEMA.to_le_bytes());
+        bytes.extend_from_slice(&[1, 2, 3]);
+        assert!(matches!(
+            PolicyData::from_bytes(&bytes),
+            Err(PolicyError::Decode(_))
+        ));
+        bytes.truncate(8);
         bytes.extend_from_slice(&POLICY_SCHEMA.to_le_bytes());
         bytes.extend_from_slice(&[1, 2, 3]);
         assert!(matches!(
             PolicyData::from_bytes(&bytes),
             Err(PolicyError::Decode(_))
         ));
+    }
+
+    fn deployed() -> DeployedPolicy {
+        let (cfg, ev, q) = setup(crate::config::Symmetry::Paper);
+        DeployedPolicy {
+            provenance: Provenance {
+                config_hash: config_hash(&cfg),
+                roll_library_hash: "r".into(),
+                seed: cfg.seed,
+                crate_version: "t".into(),
+            },
+            policy_digest: "d".into(),
+            roll_set_deg: cfg.uav.roll_set_deg.clone(),
+            symmetry: cfg.regression.symmetry,
+            partition: ev.partition.spec(),
+            q0: q,
+        }
+    }
+
+    #[test]
+    fn bit_flips_anywhere_in_a_deployed_policy_are_refused() {
+        // Schema 2 files had no checksum: 30 of 30 flips in the Q region
+        // loaded and changed decisions. Every bit of the file is covered
+        // now (header flips fail the magic or schema check, the rest the
+        // checksum). The file is 1.5 MB, so: every bit of the first and
+        // last 64 bytes (header, trailer) and 1,500 bits spread over the
+        // rest, each a full load.
+        let bytes = deployed().to_bytes().unwrap();
+        assert!(DeployedPolicy::from_bytes(&bytes).is_ok());
+        let n = bytes.len() * 8;
+        let bits = (0..512)
+            .chain(n - 512..n)
+            .chain((512..n - 512).step_by((n - 1024) / 1500 + 1));
+        for bit in bits {
+            let mut b = bytes.clone();
+            b[bit / 8] ^= 1 << (bit % 8);
+            assert!(
+                DeployedPolicy::from_bytes(&b).is_err(),
+                "bit {bit} flipped and accepted"
+            );
+        }
+        // Truncation and appended bytes too.
+        assert!(DeployedPolicy::from_bytes(&bytes[..bytes.len() - 1]).is_err());
+        let mut longer = bytes.clone();
+        longer.push(0);
+        assert!(matches!(
+            DeployedPolicy::from_bytes(&longer),
+            Err(PolicyError::Checksum)
+        ));
+    }
+
+    #[test]
+    fn legacy_schema_2_files_still_load() {
+        // What schema 2 wrote: header and body, no trailer.
+        let d = deployed();
+        let mut old = MAGIC_DEPLOY.to_vec();
+        old.extend_from_slice(&LEGACY_SCHEMA.to_le_bytes());
+        old.extend_from_slice(&postcard::to_allocvec(&d).unwrap());
+        let back = DeployedPolicy::from_bytes(&old).unwrap();
+        assert_eq!(back.q0, d.q0);
     }
 }

@@ -225,8 +225,12 @@ pub fn export(job_ref: &str, store_url: &str, out: &Path) -> Result<()> {
     let rt = super::runtime()?;
     let (_, p) = load_policy(&store, &rt, job_ref)?;
     let d = p.export();
-    output::write_atomic(out, &d.to_bytes()?)?;
+    let bytes = d.to_bytes()?;
+    output::write_atomic(out, &bytes)?;
     println!("digest {}", d.policy_digest);
+    // The whole file's hash, as `sha256sum` prints it: check the copy on
+    // the aircraft against it (loading verifies the embedded checksum too).
+    println!("file_sha256 {}", tandem::policy::file_sha256(&bytes));
     Ok(())
 }
 
