@@ -262,3 +262,20 @@ fn corrupted_policy_blob_is_an_error_naming_it() {
     let e = err(&tandem(&["policy", "show", "c", "--store", s]));
     assert!(e.contains(&blob) && e.contains("corrupt"), "{e}");
 }
+
+#[test]
+fn read_only_commands_refuse_a_missing_store_and_create_nothing() {
+    // A mistyped --store used to be created, empty, by `policy list`.
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("no-such-store");
+    let m = missing.to_str().unwrap();
+    for args in [
+        vec!["policy", "list", "--store", m],
+        vec!["policy", "show", "j", "--store", m],
+        vec!["policy", "export", "j", "--store", m, "--out", "x.tdp"],
+    ] {
+        let e = err(&tandem(&args));
+        assert!(e.contains("does not exist") && e.contains(m), "{args:?}: {e}");
+        assert!(!missing.exists(), "{args:?} created the store directory");
+    }
+}

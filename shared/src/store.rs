@@ -150,7 +150,20 @@ impl PolicyStore {
     /// `AWS_ENDPOINT_URL` for S3-compatible servers, `AWS_ALLOW_HTTP=true`
     /// for plain http); requests are path-style unless
     /// `AWS_VIRTUAL_HOSTED_STYLE_REQUEST=true`.
+    /// Opens (for a local path: creating the directory) the store at
+    /// `location`: what a job that writes needs.
     pub fn open(location: &str) -> Result<Self, StoreError> {
+        Self::open_with(location, true)
+    }
+
+    /// Opens a store that must already exist: what read-only commands
+    /// need, so a mistyped local path is an error that says so instead of
+    /// a new, empty store directory.
+    pub fn open_existing(location: &str) -> Result<Self, StoreError> {
+        Self::open_with(location, false)
+    }
+
+    fn open_with(location: &str, create: bool) -> Result<Self, StoreError> {
         let err = |msg: String| StoreError::Open {
             url: location.to_string(),
             msg,
@@ -187,7 +200,14 @@ impl PolicyStore {
             } else {
                 std::path::PathBuf::from(location)
             };
-            std::fs::create_dir_all(&dir).map_err(|e| err(format!("cannot create directory: {e}")))?;
+            if create {
+                std::fs::create_dir_all(&dir).map_err(|e| err(format!("cannot create directory: {e}")))?;
+            } else if !dir.is_dir() {
+                return Err(err(
+                    "no store here: the directory does not exist (check --store; `tandem train` creates a store)"
+                        .into(),
+                ));
+            }
             Arc::new(LocalFileSystem::new_with_prefix(&dir).map_err(|e| err(e.to_string()))?)
         };
         Ok(PolicyStore {

@@ -112,7 +112,7 @@ fn load_uncoordinated_policy(
 
 /// An uncoordinated baseline job's policy from the store, verified.
 pub fn load_uncoordinated(store_url: &str, job_ref: &str) -> Result<(Manifest, UncoordinatedPolicy)> {
-    let store = PolicyStore::open(store_url)?;
+    let store = PolicyStore::open_existing(store_url)?;
     let rt = super::runtime()?;
     load_uncoordinated_policy(&store, &rt, job_ref)
 }
@@ -120,7 +120,7 @@ pub fn load_uncoordinated(store_url: &str, job_ref: &str) -> Result<(Manifest, U
 /// A trained job's policy and the roll library it was trained with (the
 /// closed-loop simulation of an evaluation needs the same UAV model).
 pub fn load_job(store_url: &str, job_ref: &str) -> Result<(Manifest, PolicyData, RollLibrary)> {
-    let store = PolicyStore::open(store_url)?;
+    let store = PolicyStore::open_existing(store_url)?;
     let rt = super::runtime()?;
     let (m, p) = load_policy(&store, &rt, job_ref)?;
     let bytes = rt.block_on(store.get_blob(&m.roll_library_blob))?;
@@ -137,7 +137,7 @@ pub fn load_job(store_url: &str, job_ref: &str) -> Result<(Manifest, PolicyData,
 }
 
 pub fn list(store_url: &str) -> Result<()> {
-    let store = PolicyStore::open(store_url)?;
+    let store = PolicyStore::open_existing(store_url)?;
     let rt = super::runtime()?;
     let jobs = rt.block_on(store.jobs())?;
     let mut out = String::new();
@@ -166,7 +166,7 @@ fn header(m: &Manifest, kind: &str, digest: &str, prov: &Provenance) -> String {
 }
 
 pub fn show(job_ref: &str, store_url: &str) -> Result<()> {
-    let store = PolicyStore::open(store_url)?;
+    let store = PolicyStore::open_existing(store_url)?;
     let rt = super::runtime()?;
     if manifest(&store, &rt, job_ref)?.kind == JobKind::Uncoordinated {
         return show_uncoordinated(&store, &rt, job_ref);
@@ -221,7 +221,7 @@ fn show_uncoordinated(store: &PolicyStore, rt: &tokio::runtime::Runtime, job_ref
 
 pub fn export(job_ref: &str, store_url: &str, out: &Path) -> Result<()> {
     output::check_parent_dir(out, "--out")?;
-    let store = PolicyStore::open(store_url)?;
+    let store = PolicyStore::open_existing(store_url)?;
     let rt = super::runtime()?;
     let (_, p) = load_policy(&store, &rt, job_ref)?;
     let d = p.export();
@@ -243,7 +243,7 @@ pub fn query(args: &QueryArgs) -> Result<()> {
             Controller::from_deployed(&d)?
         }
         (None, Some(job_ref)) => {
-            let store = PolicyStore::open(&args.store.store)?;
+            let store = PolicyStore::open_existing(&args.store.store)?;
             let rt = super::runtime()?;
             let (_, p) = load_policy(&store, &rt, job_ref)?;
             Controller::from_policy(&p)?
@@ -298,7 +298,7 @@ fn state_from_cli(z: &[f64; 9], rolls: &RollSet) -> Result<State> {
 /// `tandem policy diff A B`: what differs in the inputs, then per step the
 /// largest coefficient difference (0 everywhere means the same policy).
 pub fn diff(a_ref: &str, b_ref: &str, store_url: &str) -> Result<()> {
-    let store = PolicyStore::open(store_url)?;
+    let store = PolicyStore::open_existing(store_url)?;
     let rt = super::runtime()?;
     let (ma, a) = load_policy(&store, &rt, a_ref)?;
     let (mb, b) = load_policy(&store, &rt, b_ref)?;
