@@ -9,19 +9,13 @@
 //! Coefficients are random: timing does not depend on their values.
 //! Run: `cargo bench -p tandem-shared --bench policy`.
 
+mod common;
+
+use common::{random_q, random_states};
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use tandem::closed_loop::initial_condition;
 use tandem::policy::StepQ;
 use tandem::training::{TaskKey, TrainingContext};
 use tandem::{Config, Purpose, RollLibrary, Stream};
-
-fn random_q(k: usize, ctx: &TrainingContext, rng: &mut Stream) -> StepQ {
-    let mut q = StepQ::zeros(k, ctx.roll_pairs().len(), ctx.n_cells());
-    for c in q.coef.iter_mut() {
-        *c = rng.uniform_in(-1.0, 1.0);
-    }
-    q
-}
 
 fn bench(c: &mut Criterion) {
     let cfg = Config::preset("paper").expect("paper preset");
@@ -35,14 +29,7 @@ fn bench(c: &mut Criterion) {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(1024);
-    let states: Vec<_> = (0..n_states)
-        .map(|_| {
-            let mut s = initial_condition(&cfg, &ctx.eval.rolls, &mut rng);
-            s.uav[0].roll = rng.below(5) as u8;
-            s.uav[1].roll = rng.below(5) as u8;
-            s
-        })
-        .collect();
+    let states = random_states(&ctx, n_states, &mut rng);
 
     let mut g = c.benchmark_group("policy");
     g.throughput(Throughput::Elements(states.len() as u64));

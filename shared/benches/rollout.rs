@@ -5,9 +5,11 @@
 //! base decision). One decision simulates about `|U(r)| N H` transitions.
 //! Run: `cargo bench -p tandem-shared --bench rollout`.
 
+mod common;
+
+use common::{random_q, random_states};
 use criterion::{criterion_group, criterion_main, Criterion};
-use tandem::closed_loop::initial_condition;
-use tandem::policy::{Controller, StepQ};
+use tandem::policy::Controller;
 use tandem::rollout::{Rollout, RolloutParams};
 use tandem::training::TrainingContext;
 use tandem::{Config, Purpose, RollLibrary, Stream};
@@ -17,25 +19,12 @@ fn bench(c: &mut Criterion) {
     let lib = RollLibrary::synthesize(&cfg).expect("roll library");
     let ctx = TrainingContext::new(&cfg, &lib).expect("context");
     let mut rng = Stream::new(1, Purpose::Test, &[]);
-    let steps: Vec<StepQ> = (0..cfg.timing.horizon)
-        .map(|k| {
-            let mut q = StepQ::zeros(k, ctx.roll_pairs().len(), ctx.n_cells());
-            for c in q.coef.iter_mut() {
-                *c = rng.uniform_in(-1.0, 1.0);
-            }
-            q
-        })
+    let steps: Vec<_> = (0..cfg.timing.horizon)
+        .map(|k| random_q(k, &ctx, &mut rng))
         .collect();
     let policy = ctx.policy(steps, Vec::new());
     let base = Controller::from_policy(&policy).expect("controller");
-    let states: Vec<_> = (0..64)
-        .map(|_| {
-            let mut s = initial_condition(&cfg, &ctx.eval.rolls, &mut rng);
-            s.uav[0].roll = rng.below(5) as u8;
-            s.uav[1].roll = rng.below(5) as u8;
-            s
-        })
-        .collect();
+    let states = random_states(&ctx, 64, &mut rng);
     let mut g = c.benchmark_group("rollout_decision");
     g.sample_size(10);
     for (n, h) in [(32, 10), (16, 5), (64, 10)] {

@@ -1104,16 +1104,9 @@ mod tests {
     use super::*;
     use crate::closed_loop::{simulate_runs, GreedyStrategy, RandomStrategy};
     use crate::rng::{Purpose, Stream};
-    use crate::roll::RollLibrary;
     use crate::standoff::StandoffStrategy;
 
-    fn setup() -> (Config, TransitionKernel) {
-        let mut cfg = Config::preset("quick").unwrap();
-        cfg.roll_library.trajectories = 10;
-        let lib = RollLibrary::synthesize(&cfg).unwrap();
-        let k = TransitionKernel::new(&cfg, &lib);
-        (cfg, k)
-    }
+    use crate::kernel::quick_test_kernel as setup;
 
     fn small_plan(cfg: &Config) -> EvalPlan {
         let mut p = EvalPlan::from_config(cfg);

@@ -481,6 +481,17 @@ impl TransitionKernel {
     }
 }
 
+/// The quick preset and its kernel on a 10-trajectory roll library: the
+/// models every unit test above the kernel flies, built in milliseconds.
+#[cfg(test)]
+pub(crate) fn quick_test_kernel() -> (Config, TransitionKernel) {
+    let mut cfg = Config::preset("quick").unwrap();
+    cfg.roll_library.trajectories = 10;
+    let lib = RollLibrary::synthesize(&cfg).unwrap();
+    let k = TransitionKernel::new(&cfg, &lib);
+    (cfg, k)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -488,13 +499,7 @@ mod tests {
     use crate::target::TargetState;
     use crate::uav::UavPose;
 
-    fn kernel() -> (Config, TransitionKernel) {
-        let mut cfg = Config::preset("quick").unwrap();
-        cfg.roll_library.trajectories = 10;
-        let lib = RollLibrary::synthesize(&cfg).unwrap();
-        let k = TransitionKernel::new(&cfg, &lib);
-        (cfg, k)
-    }
+    use super::quick_test_kernel as kernel;
 
     fn states(n: usize) -> (StateBatch, Vec<JointAction>) {
         let mut rng = Stream::new(1, Purpose::Test, &[]);

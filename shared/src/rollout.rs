@@ -209,15 +209,8 @@ impl Strategy for Rollout<'_> {
 mod tests {
     use super::*;
     use crate::closed_loop::{initial_condition, simulate_runs, RandomStrategy};
-    use crate::roll::RollLibrary;
-    use crate::Config;
 
-    fn setup() -> (Config, TransitionKernel) {
-        let mut cfg = Config::preset("quick").unwrap();
-        cfg.roll_library.trajectories = 10;
-        let lib = RollLibrary::synthesize(&cfg).unwrap();
-        (cfg.clone(), TransitionKernel::new(&cfg, &lib))
-    }
+    use crate::kernel::quick_test_kernel as setup;
 
     /// Holds both rolls: a weak but valid base policy.
     struct Hold;

@@ -261,11 +261,7 @@ impl Coordinator {
 
     /// Sends `sig` (e.g. `TERM`) to the coordinator process.
     pub fn signal(&self, sig: &str) {
-        let ok = Command::new("kill")
-            .args([&format!("-{sig}"), &self.child.id().to_string()])
-            .status()
-            .expect("kill");
-        assert!(ok.success(), "kill -{sig} failed");
+        send_signal(&self.child, sig);
     }
 
     /// Waits for the job to end; returns the exit status and the digest.
@@ -301,6 +297,15 @@ impl Drop for Coordinator {
         let _ = self.child.kill();
         let _ = self.child.wait();
     }
+}
+
+/// `kill -SIG` of a child process (`TERM`, `STOP`, ...).
+fn send_signal(child: &Child, sig: &str) {
+    let ok = Command::new("kill")
+        .args([&format!("-{sig}"), &child.id().to_string()])
+        .status()
+        .expect("kill");
+    assert!(ok.success(), "kill -{sig} failed");
 }
 
 /// A `tandem-worker` process; killed when dropped.
@@ -342,11 +347,7 @@ impl WorkerProc {
     }
 
     pub fn signal(&self, sig: &str) {
-        let ok = Command::new("kill")
-            .args([&format!("-{sig}"), &self.child.id().to_string()])
-            .status()
-            .expect("kill");
-        assert!(ok.success(), "kill -{sig} failed");
+        send_signal(&self.child, sig);
     }
 
     /// Waits for exit; returns (status, stderr).

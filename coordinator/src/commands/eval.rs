@@ -324,6 +324,11 @@ fn table_text(s: &Summary) -> String {
     }
     if let Some(r) = &s.reference {
         let _ = writeln!(out, "decoupled reference (best uncoordinated): {r}");
+        let ref_mean = s
+            .strategies
+            .iter()
+            .find(|x| &x.name == r)
+            .map_or(f64::NAN, |x| x.mean);
         for d in &s.vs_reference {
             let _ = writeln!(
                 out,
@@ -332,11 +337,7 @@ fn table_text(s: &Summary) -> String {
                 d.baseline,
                 d.mean,
                 d.se,
-                100.0 * d.mean
-                    / s.strategies
-                        .iter()
-                        .find(|x| &x.name == r)
-                        .map_or(f64::NAN, |x| x.mean)
+                100.0 * d.mean / ref_mean
             );
         }
     }
