@@ -56,6 +56,21 @@ pub enum StoreError {
     Conflict { job: String, version: u64 },
 }
 
+impl StoreError {
+    /// An object that is corrupt or gone (not a store that cannot be
+    /// reached): what rebuilding it from the job's other objects repairs.
+    pub fn is_damage(&self) -> bool {
+        matches!(
+            self,
+            StoreError::Corrupt { .. }
+                | StoreError::Object {
+                    source: object_store::Error::NotFound { .. },
+                    ..
+                }
+        )
+    }
+}
+
 /// What a job trains. A coordinated job's steps are `StepQ` blobs and its
 /// policy a `PolicyData`; an uncoordinated job's (SPEC 7 baseline) steps are
 /// `uncoordinated::StepTables` index blobs naming one `ValueTable` blob per
@@ -228,6 +243,11 @@ impl PolicyStore {
     }
 
     /// Stores bytes under their hash; storing the same content twice is fine.
+    ///
+    /// An object already under the name is read back and verified: a
+    /// corrupt one (truncated, bit rot) is rewritten with these bytes,
+    /// since the name proves what belongs there. So re-opening a job heals
+    /// a damaged input blob instead of handing workers bytes they refuse.
     pub async fn put_blob(&self, bytes: &[u8]) -> Result<String, StoreError> {
         let hex = sha256_hex(bytes);
         let path = Path::from(format!("blobs/sha256/{hex}"));
@@ -235,12 +255,20 @@ impl PolicyStore {
             mode: PutMode::Create,
             ..Default::default()
         };
-        match self
-            .inner
-            .put_opts(&path, PutPayload::from(Bytes::copy_from_slice(bytes)), opts)
-            .await
-        {
-            Ok(_) | Err(object_store::Error::AlreadyExists { .. }) => Ok(hex),
+        let payload = || PutPayload::from(Bytes::copy_from_slice(bytes));
+        match self.inner.put_opts(&path, payload(), opts).await {
+            Ok(_) => Ok(hex),
+            Err(object_store::Error::AlreadyExists { .. }) => match self.get_blob(&hex).await {
+                Ok(_) => Ok(hex),
+                Err(StoreError::Corrupt { .. }) => {
+                    self.inner
+                        .put(&path, payload())
+                        .await
+                        .map_err(Self::obj_err(&path))?;
+                    Ok(hex)
+                }
+                Err(e) => Err(e),
+            },
             Err(e) => Err(Self::obj_err(&path)(e)),
         }
     }
@@ -283,7 +311,19 @@ impl PolicyStore {
             ..Default::default()
         };
         match self.inner.put_opts(&path, PutPayload::from(body), opts).await {
-            Ok(_) => Ok(()),
+            // The pointer is only a hint for `latest` (see there): a failed
+            // write costs a later listing, never correctness, so it does
+            // not fail the commit that already happened.
+            Ok(_) => {
+                let _ = self
+                    .inner
+                    .put(
+                        &Self::pointer_path(&m.job),
+                        PutPayload::from(m.version.to_string()),
+                    )
+                    .await;
+                Ok(())
+            }
             Err(object_store::Error::AlreadyExists { .. }) => Err(StoreError::Conflict {
                 job: m.job.clone(),
                 version: m.version,
@@ -353,11 +393,114 @@ impl PolicyStore {
     }
 
     /// The newest manifest of a job, if any.
+    ///
+    /// Starts from the job's `latest` pointer and probes forward, so the
+    /// cost does not grow with the job's history (checkpoints add a
+    /// manifest every few seconds: listing 10,000 of them on S3 is ten
+    /// list pages). The pointer is a hint written after each commit: a
+    /// stale one costs a probe per missed version, and a missing or
+    /// unusable one (older stores, a crash between commit and pointer)
+    /// falls back to listing. The manifest names stay the commit points.
     pub async fn latest(&self, job: &str) -> Result<Option<Manifest>, StoreError> {
+        check_job(job)?;
+        if let Some(mut v) = self.pointer(job).await {
+            match self.manifest(job, v).await {
+                Ok(mut m) => loop {
+                    match self.manifest(job, v + 1).await {
+                        Ok(next) => (v, m) = (v + 1, next),
+                        Err(StoreError::NoVersion { .. }) => return Ok(Some(m)),
+                        Err(e) => return Err(e),
+                    }
+                },
+                // Ahead of the log (damaged): list instead.
+                Err(StoreError::NoVersion { .. }) => {}
+                Err(e) => return Err(e),
+            }
+        }
+        self.latest_by_listing(job).await
+    }
+
+    /// [`latest`](Self::latest) by listing every manifest (no pointer).
+    pub async fn latest_by_listing(&self, job: &str) -> Result<Option<Manifest>, StoreError> {
         match self.versions(job).await?.last() {
             Some(&v) => Ok(Some(self.manifest(job, v).await?)),
             None => Ok(None),
         }
+    }
+
+    fn pointer_path(job: &str) -> Path {
+        Path::from(format!("jobs/{job}/latest"))
+    }
+
+    /// The version the job's pointer names; `None` if absent or unreadable.
+    async fn pointer(&self, job: &str) -> Option<u64> {
+        let bytes = self
+            .inner
+            .get(&Self::pointer_path(job))
+            .await
+            .ok()?
+            .bytes()
+            .await
+            .ok()?;
+        std::str::from_utf8(&bytes).ok()?.trim().parse().ok()
+    }
+
+    /// Reads an object that may be absent (job leases).
+    pub(crate) async fn get_optional(&self, path: &str) -> Result<Option<Bytes>, StoreError> {
+        let p = Path::from(path);
+        match self.inner.get(&p).await {
+            Ok(r) => Ok(Some(r.bytes().await.map_err(Self::obj_err(&p))?)),
+            Err(object_store::Error::NotFound { .. }) => Ok(None),
+            Err(e) => Err(Self::obj_err(&p)(e)),
+        }
+    }
+
+    /// Creates an object that must not exist yet; `false` if it did.
+    pub(crate) async fn create(&self, path: &str, bytes: Vec<u8>) -> Result<bool, StoreError> {
+        let p = Path::from(path);
+        let opts = PutOptions {
+            mode: PutMode::Create,
+            ..Default::default()
+        };
+        match self.inner.put_opts(&p, PutPayload::from(bytes), opts).await {
+            Ok(_) => Ok(true),
+            Err(object_store::Error::AlreadyExists { .. }) => Ok(false),
+            Err(e) => Err(Self::obj_err(&p)(e)),
+        }
+    }
+
+    /// Writes an object, replacing it if present.
+    pub(crate) async fn replace(&self, path: &str, bytes: Vec<u8>) -> Result<(), StoreError> {
+        let p = Path::from(path);
+        self.inner
+            .put(&p, PutPayload::from(bytes))
+            .await
+            .map_err(Self::obj_err(&p))?;
+        Ok(())
+    }
+
+    /// Deletes an object; an absent one is fine.
+    pub(crate) async fn remove(&self, path: &str) -> Result<(), StoreError> {
+        let p = Path::from(path);
+        match self.inner.delete(&p).await {
+            Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
+            Err(e) => Err(Self::obj_err(&p)(e)),
+        }
+    }
+
+    /// File names directly under `prefix`.
+    pub(crate) async fn list_names(&self, prefix: &str) -> Result<Vec<String>, StoreError> {
+        let p = Path::from(prefix);
+        let listed = self
+            .inner
+            .list_with_delimiter(Some(&p))
+            .await
+            .map_err(Self::obj_err(&p))?;
+        Ok(listed
+            .objects
+            .iter()
+            .filter_map(|o| o.location.filename().map(String::from))
+            .collect())
     }
 
     /// Job names with at least one manifest.
@@ -429,6 +572,43 @@ mod tests {
                 .unwrap();
             let e = s.get_blob(&h).await.unwrap_err().to_string();
             assert!(e.contains(&h) && e.contains("corrupt"), "{e}");
+        });
+    }
+
+    #[test]
+    fn storing_a_blob_again_repairs_a_corrupt_copy() {
+        let s = PolicyStore::open("memory://").unwrap();
+        rt().block_on(async {
+            let h = s.put_blob(b"roll library").await.unwrap();
+            let path = format!("blobs/sha256/{h}");
+            s.overwrite_raw(&path, b"roll lib".to_vec()).await.unwrap();
+            assert!(matches!(s.get_blob(&h).await, Err(StoreError::Corrupt { .. })));
+            assert_eq!(s.put_blob(b"roll library").await.unwrap(), h);
+            assert_eq!(s.get_blob(&h).await.unwrap(), b"roll library");
+        });
+    }
+
+    #[test]
+    fn latest_follows_the_pointer_and_survives_a_bad_one() {
+        let s = PolicyStore::open("memory://").unwrap();
+        rt().block_on(async {
+            for v in 1..=5 {
+                s.commit(&manifest(v)).await.unwrap();
+            }
+            assert_eq!(s.pointer("j1").await, Some(5));
+            // Stale (a crash between commit and pointer): probes forward.
+            s.overwrite_raw("jobs/j1/latest", b"2".to_vec()).await.unwrap();
+            assert_eq!(s.latest("j1").await.unwrap().unwrap().version, 5);
+            // Ahead of the log, garbage, or absent (older stores): lists.
+            for bad in [&b"9"[..], b"x", b""] {
+                s.overwrite_raw("jobs/j1/latest", bad.to_vec()).await.unwrap();
+                assert_eq!(s.latest("j1").await.unwrap().unwrap().version, 5);
+            }
+            s.remove("jobs/j1/latest").await.unwrap();
+            assert_eq!(s.latest("j1").await.unwrap().unwrap().version, 5);
+            assert_eq!(s.latest_by_listing("j1").await.unwrap().unwrap().version, 5);
+            // The pointer is not a manifest version.
+            assert_eq!(s.versions("j1").await.unwrap(), vec![1, 2, 3, 4, 5]);
         });
     }
 
