@@ -11,6 +11,7 @@ pub mod closed_loop;
 pub mod config;
 pub mod eval;
 pub mod gec;
+pub mod job_lease;
 pub mod kernel;
 pub mod lasso;
 pub mod mesh;
