@@ -3,12 +3,13 @@
 //! same protocol and code path as remote workers).
 
 use crate::job::Job;
-use crate::service::{bind, serve, TlsFiles};
+use crate::service::{bind, serve, server, TlsFiles};
 use anyhow::{anyhow, Result};
 use std::sync::Arc;
 use std::time::Duration;
 use tandem::store::Manifest;
 use tandem_worker::{Chaos, Exit, StoreChoice, Worker, WorkerOptions};
+use tokio::task::JoinSet;
 
 pub struct ServeOptions {
     /// `host:port`; port 0 picks a free one.
@@ -23,40 +24,56 @@ pub struct ServeOptions {
 
 /// Serves `job` until it ends and returns the policy digest. `on_listen`
 /// sees the bound URL (port-0 servers are announced this way).
+///
+/// A local worker or server task that dies fails the job with its error
+/// (a job nobody can finish must not wait forever); progress stays
+/// checkpointed for `--resume`.
 pub async fn run(
     job: Arc<Job>,
     manifest: Manifest,
     opts: ServeOptions,
     on_listen: impl FnOnce(&str),
 ) -> Result<String> {
+    // TLS material is checked before anything is announced.
+    let server_cfg = server(opts.tls.as_ref())?;
     let (listener, addr) = bind(&opts.listen).await?;
     let scheme = if opts.tls.is_some() { "https" } else { "http" };
-    on_listen(&format!("{scheme}://{addr}"));
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let server = {
-        let job = Arc::clone(&job);
-        let mut rx = stop_rx.clone();
-        let token = opts.token.clone();
-        let tls = opts.tls;
-        tokio::spawn(async move {
-            serve(job, listener, &token, tls, async move {
+    let mut servers = JoinSet::new();
+    let spawn_server = |servers: &mut JoinSet<Result<()>>, listener, cfg| {
+        let (job, token, mut rx) = (Arc::clone(&job), opts.token.clone(), stop_rx.clone());
+        servers.spawn(async move {
+            serve(job, listener, &token, cfg, async move {
                 let _ = rx.wait_for(|s| *s).await;
             })
             .await
-        })
+        });
     };
-    let host = if addr.ip().is_unspecified() {
+    spawn_server(&mut servers, listener, server_cfg);
+    // Local workers dial loopback. Behind TLS they get a plaintext listener
+    // of their own on 127.0.0.1 (same service, same token): the served
+    // certificate is for the cluster's name and CA, which a loopback dial
+    // cannot verify, and in-process traffic gains nothing from TLS.
+    let local_host = if opts.local_workers == 0 {
+        String::new()
+    } else if opts.tls.is_some() {
+        let (l, a) = bind("127.0.0.1:0").await?;
+        spawn_server(&mut servers, l, server(None)?);
+        a.to_string()
+    } else if addr.ip().is_unspecified() {
         format!("127.0.0.1:{}", addr.port())
     } else {
         addr.to_string()
     };
-    let mut workers = Vec::new();
+    on_listen(&format!("{scheme}://{addr}"));
+    let mut workers = JoinSet::new();
     for i in 0..opts.local_workers {
+        let name = format!("local-{i}");
         let w = WorkerOptions {
-            coordinator: format!("http://{host}"),
+            coordinator: format!("http://{local_host}"),
             token: opts.token.clone(),
             threads: opts.threads,
-            name: format!("local-{i}"),
+            name: name.clone(),
             store: StoreChoice::Handle(job.store.clone()),
             ca_cert: None,
             max_tasks: None,
@@ -65,25 +82,58 @@ pub async fn run(
             task_delay: Duration::ZERO,
         };
         let rx = stop_rx.clone();
-        workers.push(tokio::spawn(async move { Worker::new(w)?.run(rx).await }));
+        workers.spawn(async move { (name, async move { Worker::new(w)?.run(rx).await }.await) });
     }
-    let result = tokio::select! {
-        r = job.drive(manifest) => r,
-        _ = tandem_worker::shutdown_signal() => Err(anyhow!("interrupted (SIGINT or SIGTERM); progress is checkpointed, continue with --resume")),
+    let drive = job.drive(manifest);
+    tokio::pin!(drive);
+    let signal = tandem_worker::shutdown_signal();
+    tokio::pin!(signal);
+    let period = job.lease_period().await.unwrap_or(Duration::from_secs(3600));
+    let mut renew = tokio::time::interval_at(tokio::time::Instant::now() + period, period);
+    let result = loop {
+        tokio::select! {
+            _ = renew.tick() => if let Err(e) = job.renew_lease().await {
+                break Err(e);
+            },
+            r = &mut drive => break r,
+            _ = &mut signal => break Err(anyhow!("interrupted (SIGINT or SIGTERM); progress is checkpointed, continue with --resume")),
+            Some(r) = servers.join_next() => {
+                let why = match r {
+                    Ok(Ok(())) => "stopped".to_string(),
+                    Ok(Err(e)) => format!("failed: {e:#}"),
+                    Err(e) => format!("panicked: {e}"),
+                };
+                break Err(anyhow!("the coordinator's gRPC server {why}; progress is checkpointed, continue with --resume"));
+            }
+            Some(r) = workers.join_next(), if !workers.is_empty() => match r {
+                // The job ended (the driver reports it) or is ending.
+                Ok((_, Ok(Exit::Complete(_) | Exit::Shutdown | Exit::JobFailed(_)))) => {}
+                Ok((name, Err(e))) => break Err(anyhow!("local worker {name} stopped: {e:#}; progress is checkpointed, fix the cause and --resume")),
+                Err(e) => break Err(anyhow!("a local worker panicked: {e}; progress is checkpointed, continue with --resume")),
+            },
+        }
     };
-    if result.is_ok() {
-        job.linger(Duration::from_secs(5)).await;
+    match &result {
+        Ok(_) => job.linger(Duration::from_secs(5)).await,
+        // The driver may still be mid-step: mark the job over so remote
+        // workers are told, not left leasing from a job that will not end.
+        Err(e) => job.abort(&format!("{e:#}")),
     }
     let _ = stop_tx.send(true);
-    for w in workers {
-        match w.await {
-            Ok(Ok(Exit::Complete(_) | Exit::Shutdown | Exit::JobFailed(_))) => {}
-            Ok(Err(e)) => tracing::warn!(error = %format!("{e:#}"), "local worker ended with an error"),
+    while let Some(w) = workers.join_next().await {
+        match w {
+            Ok((_, Ok(Exit::Complete(_) | Exit::Shutdown | Exit::JobFailed(_)))) => {}
+            Ok((name, Err(e))) => {
+                tracing::warn!(worker = name, error = %format!("{e:#}"), "local worker ended with an error")
+            }
             Err(e) => tracing::warn!(error = %e, "local worker panicked"),
         }
     }
-    if let Ok(Err(e)) = server.await {
-        tracing::warn!(error = %format!("{e:#}"), "server ended with an error");
+    while let Some(r) = servers.join_next().await {
+        if let Ok(Err(e)) = r {
+            tracing::warn!(error = %format!("{e:#}"), "server ended with an error");
+        }
     }
+    job.release_lease().await;
     result
 }

@@ -344,12 +344,32 @@ pub struct TlsFiles {
     pub key: Vec<u8>,
 }
 
-/// Serves `job` on an already bound listener until `shutdown` resolves.
+/// The gRPC server, with TLS when given. Built before anything is
+/// announced: tonic parses the PEM pair here, so a bad certificate or key
+/// fails the command instead of a server task that dies after
+/// "listening".
+pub fn server(tls: Option<&TlsFiles>) -> anyhow::Result<Server> {
+    tandem_proto::install_crypto();
+    let builder = Server::builder();
+    match tls {
+        Some(t) => builder
+            .tls_config(ServerTlsConfig::new().identity(Identity::from_pem(&t.cert, &t.key)))
+            .map_err(|e| {
+                use std::error::Error;
+                let cause = e.source().map(|s| format!(": {s}")).unwrap_or_default();
+                anyhow::anyhow!("--tls-cert/--tls-key: not a usable PEM certificate and private key{cause}")
+            }),
+        None => Ok(builder),
+    }
+}
+
+/// Serves `job` with `server` (from [`server`]) on an already bound
+/// listener until `shutdown` resolves.
 pub async fn serve(
     job: Arc<Job>,
     listener: tokio::net::TcpListener,
     token: &str,
-    tls: Option<TlsFiles>,
+    mut server: Server,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     let svc = tonic::service::interceptor::InterceptedService::new(
@@ -358,13 +378,6 @@ pub async fn serve(
             .max_encoding_message_size(MAX_MESSAGE_BYTES),
         CheckToken::new(token),
     );
-    tandem_proto::install_crypto();
-    let mut builder = Server::builder();
-    if let Some(t) = tls {
-        builder = builder
-            .tls_config(ServerTlsConfig::new().identity(Identity::from_pem(t.cert, t.key)))
-            .map_err(|e| anyhow::anyhow!("TLS configuration: {e}"))?;
-    }
     // Without TCP_NODELAY, a reply that leaves in two segments waits for
     // the peer's delayed ACK (40 ms on Linux): measured, that turned every
     // lease of the horizon's first step (whose reply names the most later
@@ -376,7 +389,7 @@ pub async fn serve(
                 Ok(s)
             })
         });
-    builder
+    server
         .add_service(svc)
         .serve_with_incoming_shutdown(incoming, shutdown)
         .await?;

@@ -68,6 +68,9 @@ pub fn render(s: &pb::StatusReply) -> String {
         s.transitions_per_s
     ));
     o.push_str(&format!("workers {}\n", s.workers.len()));
+    if s.no_workers_s > 0 {
+        o.push_str(&format!("no live workers for {} s\n", s.no_workers_s));
+    }
     for w in &s.workers {
         o.push_str(&format!(
             "  #{} {} threads {} leases {} tasks done {} seen {} ms ago\n",
@@ -94,6 +97,7 @@ fn status_json(s: &pb::StatusReply) -> String {
         "tasks_leased": s.tasks_leased, "tasks_pending": s.tasks_pending,
         "transitions_per_s": s.transitions_per_s, "eta_s": s.eta_s,
         "policy_digest": s.policy_digest, "error": s.error, "retries": s.retries,
+        "no_workers_s": s.no_workers_s,
         "workers": workers,
     })
     .to_string()
