@@ -37,6 +37,9 @@ pub enum Command {
     Policy(PolicyCommand),
     /// Progress of a running training job.
     Status(StatusArgs),
+    /// Check the policy store.
+    #[command(subcommand)]
+    Store(StoreCommand),
     /// Benchmarks of the distributed job.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -167,6 +170,19 @@ pub struct StatusArgs {
     /// Print the raw status as JSON.
     #[arg(long)]
     pub json: bool,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum StoreCommand {
+    /// Read back every object the newest manifest of each job names and
+    /// check its content hash; exits 1 naming each damaged object.
+    Verify {
+        /// Only these jobs (default: every job in the store).
+        #[arg(long = "job", value_name = "JOB")]
+        jobs: Vec<String>,
+        #[command(flatten)]
+        store: StoreArg,
+    },
 }
 
 #[derive(Debug, Subcommand)]

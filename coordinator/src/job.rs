@@ -17,6 +17,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use std::collections::{BTreeMap, HashSet, VecDeque};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
+use tandem::job_lease::{JobLease, JobLeaseError};
 use tandem::lasso::CellFit;
 use tandem::policy::{config_hash, StepBlob, StepQ};
 use tandem::store::{JobKind, Manifest, PolicyStore, StepProgress, MANIFEST_SCHEMA};
@@ -192,7 +193,15 @@ pub struct OpenedJob {
     pub manifest: Manifest,
     pub config: Config,
     pub library: RollLibrary,
+    /// This coordinator's hold on the job; `None` when the job is complete
+    /// (nothing will be written).
+    pub lease: Option<JobLease>,
 }
+
+/// How long a coordinator's job lease lasts without renewal (renewed every
+/// third of it): a coordinator that dies on another host locks the job
+/// for at most this long.
+pub const JOB_LEASE_TTL: Duration = Duration::from_secs(30);
 
 /// Stores the job inputs and finds or creates the job's manifest.
 pub async fn open_job(
@@ -224,10 +233,33 @@ pub async fn open_job(
             a(kind)
         );
     }
+    // A complete job whose policy blob is damaged is rebuilt from its
+    // committed steps (bit-identical, so the digest is kept), not reported
+    // as complete while every command that reads the policy fails.
+    let mut rebuilding = false;
+    let latest = match latest {
+        Some(mut m) if m.policy_digest.is_some() => {
+            let hex = m.policy_blob.clone().unwrap_or_default();
+            match store.get_blob(&hex).await {
+                Ok(_) => Some(m),
+                Err(e) if e.is_damage() => {
+                    tracing::warn!(job, error = %e, "the policy blob is unreadable; rebuilding it from the committed steps");
+                    m.policy_blob = None;
+                    m.policy_digest = None;
+                    rebuilding = true;
+                    Some(m)
+                }
+                Err(e) => return Err(e.into()),
+            }
+        }
+        other => other,
+    };
     let manifest = match (latest, mode) {
         // Same inputs, already complete: nothing to do (re-running the
         // README's command is harmless).
         (Some(m), StartMode::New) if m.policy_digest.is_some() && same_inputs(&m) => m,
+        // A rebuild of a damaged policy (only its blob was cleared above).
+        (Some(m), StartMode::New) if rebuilding && same_inputs(&m) => m,
         (Some(m), StartMode::New) => bail!(
             "job `{job}` already exists in {} (manifest version {}, {}); pass --resume to continue it or choose another --job",
             store.url(),
@@ -253,10 +285,15 @@ pub async fn open_job(
             in_progress: None,
         },
     };
+    let lease = match manifest.policy_digest {
+        Some(_) => None,
+        None => Some(JobLease::acquire(store, job, JOB_LEASE_TTL).await?),
+    };
     Ok(OpenedJob {
         manifest,
         config: cfg.clone(),
         library: lib.clone(),
+        lease,
     })
 }
 
@@ -322,6 +359,9 @@ pub enum Phase {
     Failed { error: String },
 }
 
+/// How often a step without live workers is logged.
+const NO_WORKERS_WARN: Duration = Duration::from_secs(30);
+
 /// What the RPC handlers and the driver share.
 pub struct JobState {
     pub table: Table,
@@ -336,6 +376,10 @@ pub struct JobState {
     rate: VecDeque<(Instant, u64)>,
     /// Workers told that the job is over.
     pub told_over: HashSet<u64>,
+    /// Since when a running step has had no live worker (None: it has
+    /// one), so a job nobody works on says so instead of waiting mutely.
+    pub no_workers_since: Option<Instant>,
+    no_workers_warned: u32,
 }
 
 /// A job being served.
@@ -358,6 +402,8 @@ pub struct Job {
     transitions_total: u64,
     /// Work per task of each step.
     per_task: Vec<u64>,
+    /// This coordinator's hold on the job (None for a complete job).
+    lease: tokio::sync::Mutex<Option<JobLease>>,
 }
 
 impl Job {
@@ -397,8 +443,11 @@ impl Job {
                 transitions_done: done,
                 rate: VecDeque::new(),
                 told_over: HashSet::new(),
+                no_workers_since: None,
+                no_workers_warned: 0,
             }),
             opts,
+            lease: tokio::sync::Mutex::new(opened.lease.clone()),
             wake: tokio::sync::Notify::new(),
             leasable: tokio::sync::Notify::new(),
         })
@@ -452,6 +501,10 @@ impl Job {
                 last_seen_ms_ago: now.saturating_duration_since(w.last_seen).as_millis() as u64,
             })
             .collect::<Vec<_>>();
+        let no_workers_s = match (&st.phase, st.no_workers_since) {
+            (Phase::Running, Some(t)) if workers.is_empty() => now.saturating_duration_since(t).as_secs(),
+            _ => 0,
+        };
         let (state, digest, error) = match &st.phase {
             Phase::Starting => ("starting", String::new(), String::new()),
             Phase::Running if workers.is_empty() => ("waiting for workers", String::new(), String::new()),
@@ -476,6 +529,7 @@ impl Job {
             error,
             retries: st.table.retries(),
             kind: self.model.kind().to_string(),
+            no_workers_s,
         }
     }
 
@@ -593,11 +647,13 @@ impl Job {
             let _ = tokio::time::timeout(Duration::from_millis(200), self.wake.notified()).await;
             let (complete, unsaved, failure) = {
                 let mut st = self.lock();
-                let expired = st.table.expire(Instant::now());
+                let now = Instant::now();
+                let expired = st.table.expire(now);
                 if expired > 0 {
                     tracing::warn!(k, expired, "leases expired; tasks go back to pending");
                     self.kick_leasers();
                 }
+                self.watch_workers(&mut st, k, now);
                 let complete = st.table.is_step_complete();
                 let due = complete || last_checkpoint.elapsed() >= self.opts.checkpoint_interval;
                 let failure = st.table.failure().map(String::from);
@@ -624,6 +680,89 @@ impl Job {
                 self.checkpoint(manifest, k, u).await?;
                 last_checkpoint = Instant::now();
             }
+        }
+    }
+
+    /// Keeps `no_workers_since` and logs, every [`NO_WORKERS_WARN`], how
+    /// long the step has had no live worker.
+    fn watch_workers(&self, st: &mut JobState, k: usize, now: Instant) {
+        if !st.table.workers().is_empty() {
+            st.no_workers_since = None;
+            st.no_workers_warned = 0;
+            return;
+        }
+        let since = *st.no_workers_since.get_or_insert(now);
+        let idle = now.saturating_duration_since(since);
+        if idle >= NO_WORKERS_WARN * (st.no_workers_warned + 1) {
+            st.no_workers_warned += 1;
+            tracing::warn!(
+                k,
+                "no live workers for {} s: start workers with `tandem-worker --coordinator URL` (TANDEM_TOKEN set)",
+                idle.as_secs()
+            );
+        }
+    }
+
+    /// How often [`renew_lease`](Self::renew_lease) must run.
+    pub async fn lease_period(&self) -> Option<Duration> {
+        self.lease.lock().await.as_ref().map(|l| l.ttl() / 3)
+    }
+
+    /// Extends the job lease. Losing it to another coordinator is an
+    /// error; a store that does not answer is only logged (the next
+    /// renewal, or the next commit, finds out what happened).
+    pub async fn renew_lease(&self) -> Result<()> {
+        let mut guard = self.lease.lock().await;
+        let Some(l) = guard.as_mut() else {
+            return Ok(());
+        };
+        match l.renew().await {
+            Ok(()) => Ok(()),
+            Err(e @ JobLeaseError::Lost { .. }) => Err(e.into()),
+            Err(e) => {
+                tracing::warn!(error = %e, "could not renew the job lease; retrying");
+                Ok(())
+            }
+        }
+    }
+
+    /// Gives the job lease up so a later coordinator need not wait for it
+    /// to expire.
+    pub async fn release_lease(&self) {
+        if let Some(l) = self.lease.lock().await.take() {
+            if let Err(e) = l.release().await {
+                tracing::warn!(error = %e, "could not release the job lease; it expires by itself");
+            }
+        }
+    }
+
+    /// Ends the job as failed from outside the driver (a local worker or
+    /// the server task died): workers are told at their next call, and the
+    /// checkpointed progress stays for `--resume`.
+    pub fn abort(&self, error: &str) {
+        let mut st = self.lock();
+        if matches!(st.phase, Phase::Starting | Phase::Running) {
+            st.phase = Phase::Failed {
+                error: error.to_string(),
+            };
+        }
+        st.table.idle();
+        drop(st);
+        self.kick_leasers();
+    }
+
+    /// A committed step's blob, or `None` when it is damaged: the step is
+    /// then trained again from the later steps, which reproduces it bit
+    /// for bit under the same name (tasks are pure functions of the job
+    /// seed and their key), so the repair changes no digest.
+    async fn step_blob(&self, k: usize, hex: &str) -> Result<Option<Vec<u8>>> {
+        match self.store.get_blob(hex).await {
+            Ok(b) => Ok(Some(b)),
+            Err(e) if e.is_damage() => {
+                tracing::warn!(k, error = %e, "a committed step's blob is unreadable; training the step again");
+                Ok(None)
+            }
+            Err(e) => Err(e.into()),
         }
     }
 
@@ -678,7 +817,9 @@ impl Job {
         let (n_rp, n_cells) = (ctx.roll_pairs().len(), ctx.n_cells());
         let mut steps: BTreeMap<usize, StepBlob> = BTreeMap::new();
         for (&k, hex) in &manifest.steps {
-            let bytes = self.store.get_blob(hex).await?;
+            let Some(bytes) = self.step_blob(k, hex).await? else {
+                continue;
+            };
             let b = StepBlob::from_bytes(&bytes, k, n_rp, n_cells)
                 .with_context(|| format!("step {k} of job `{}` (blob {hex})", self.name))?;
             steps.insert(k, b);
@@ -775,10 +916,20 @@ impl Job {
                     self.name
                 );
             }
-            let bytes = self.store.get_blob(hex).await?;
+            let Some(bytes) = self.step_blob(k, hex).await? else {
+                continue;
+            };
             let s = StepTables::from_bytes(&bytes, k)
                 .with_context(|| format!("step {k} of job `{}` (blob {hex})", self.name))?;
-            index.insert(k, s);
+            // Workers fetch the tables; a damaged one is recomputed here
+            // rather than failing every worker that reads it.
+            let mut intact = true;
+            for t in &s.tables {
+                intact &= self.step_blob(k, t).await?.is_some();
+            }
+            if intact {
+                index.insert(k, s);
+            }
         }
         let mut v0: Option<[ValueTable; 2]> = None;
         for k in (0..horizon).rev() {

@@ -277,60 +277,7 @@ fn tls_coordinator_with_a_trusted_certificate() {
     let _g = serial();
     let s = setup(18);
     let dir = tempfile::tempdir().unwrap();
-    let p = |n: &str| dir.path().join(n).to_string_lossy().into_owned();
-    std::fs::write(p("ext.cnf"), "subjectAltName=IP:127.0.0.1,DNS:localhost\n").unwrap();
-    // A CA, and a server certificate it signs (webpki refuses a CA as leaf).
-    let steps: [Vec<String>; 3] = [
-        [
-            "req",
-            "-x509",
-            "-newkey",
-            "rsa:2048",
-            "-nodes",
-            "-days",
-            "1",
-            "-subj",
-            "/CN=tandem-test-ca",
-            "-keyout",
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .chain([p("ca.key"), "-out".into(), p("ca.pem")])
-        .collect(),
-        [
-            "req",
-            "-newkey",
-            "rsa:2048",
-            "-nodes",
-            "-subj",
-            "/CN=127.0.0.1",
-            "-keyout",
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .chain([p("key.pem"), "-out".into(), p("req.csr")])
-        .collect(),
-        ["x509", "-req", "-days", "1", "-CAcreateserial", "-in"]
-            .iter()
-            .map(|s| s.to_string())
-            .chain([
-                p("req.csr"),
-                "-CA".into(),
-                p("ca.pem"),
-                "-CAkey".into(),
-                p("ca.key"),
-            ])
-            .chain(["-out".into(), p("cert.pem"), "-extfile".into(), p("ext.cnf")])
-            .collect(),
-    ];
-    for args in steps {
-        let made = std::process::Command::new("openssl")
-            .args(&args)
-            .output()
-            .expect("run openssl");
-        assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
-    }
-    let (cert, key, ca) = (p("cert.pem"), p("key.pem"), p("ca.pem"));
+    let (cert, key, ca) = tls_files(dir.path());
     let mut args = train_args(&s, "tls");
     args.extend(["--tls-cert", cert.as_str(), "--tls-key", key.as_str()]);
     let c = Coordinator::start(&args, "127.0.0.1:0", &[]);

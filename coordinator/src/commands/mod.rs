@@ -10,10 +10,12 @@ pub mod roll_library;
 pub mod sample;
 pub mod simulate;
 pub mod status;
+pub mod store;
 pub mod train;
 
 use crate::cli::{
-    BenchCommand, Command, ConfigCommand, ConfigSource, PolicyCommand, SampleCommand, DEFAULT_PRESET,
+    BenchCommand, Command, ConfigCommand, ConfigSource, PolicyCommand, SampleCommand, StoreCommand,
+    DEFAULT_PRESET,
 };
 use anyhow::Result;
 use tandem::Config;
@@ -35,6 +37,7 @@ pub fn run(cmd: Command) -> Result<()> {
         }
         Command::Policy(PolicyCommand::Diff { a, b, store }) => policy::diff(&a, &b, &store.store),
         Command::Status(args) => status::run(&args),
+        Command::Store(StoreCommand::Verify { jobs, store }) => store::verify(&jobs, &store.store),
         Command::Bench(BenchCommand::Workers(args)) => bench::workers(&args),
         Command::Eval(args) => eval::run(&args),
         Command::Simulate(args) => simulate::run(&args),
