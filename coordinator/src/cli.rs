@@ -54,6 +54,21 @@ pub enum Command {
 pub enum BenchCommand {
     /// 1, 2, ... local workers (one thread each) vs the single-process pass.
     Workers(BenchWorkersArgs),
+    /// Time to find a job's newest manifest (what every resume and `policy`
+    /// command does first) with a long manifest history.
+    Store(BenchStoreArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchStoreArgs {
+    /// Manifests in the throwaway job's history.
+    #[arg(long, default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    pub manifests: u64,
+    /// Timed lookups of each kind (the median is reported).
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=1000))]
+    pub repeats: u32,
+    #[command(flatten)]
+    pub store: StoreArg,
 }
 
 #[derive(Debug, Args)]

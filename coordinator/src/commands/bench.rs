@@ -10,11 +10,11 @@
 //! 2-core machine busy), speedup and parallel efficiency, and checks every
 //! run gives the single-process digest.
 
-use crate::cli::BenchWorkersArgs;
+use crate::cli::{BenchStoreArgs, BenchWorkersArgs};
 use anyhow::{anyhow, bail, Context, Result};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use tandem::store::{JobKind, PolicyStore};
+use tandem::store::{JobKind, Manifest, PolicyStore, MANIFEST_SCHEMA};
 use tandem::training::TrainingContext;
 use tandem::RollLibrary;
 use tandem_coordinator::job::{open_job, Job, JobOptions, Model, StartMode};
@@ -216,5 +216,88 @@ fn horizon(args: &BenchWorkersArgs, h: u64, counts: &[u32]) -> Result<()> {
         );
     }
     println!("all digests equal the single-process digest {reference}");
+    Ok(())
+}
+
+/// `tandem bench store`: a throwaway job with `--manifests` versions (the
+/// history a long job's checkpoints leave), then the median time of
+/// `latest()` through the job's pointer against listing every manifest
+/// (what `latest()` did before the pointer). The job is left in the store
+/// under a `bench-store-*` name.
+pub fn store(args: &BenchStoreArgs) -> Result<()> {
+    let store = PolicyStore::open(&args.store.store)?;
+    let rt = super::server_runtime()?;
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos());
+    let job = format!("bench-store-{nanos}");
+    let blob = tandem::store::sha256_hex(b"bench");
+    let manifest = |version: u64| Manifest {
+        schema: MANIFEST_SCHEMA,
+        job: job.clone(),
+        version,
+        kind: JobKind::Coordinated,
+        config_blob: blob.clone(),
+        roll_library_blob: blob.clone(),
+        roll_library_hash: String::new(),
+        steps: Default::default(),
+        policy_blob: None,
+        policy_digest: None,
+        in_progress: None,
+    };
+    let n = args.manifests;
+    let t0 = Instant::now();
+    rt.block_on(async {
+        // Versions below the last go in parallel (their pointer writes
+        // race; the last commit, alone, leaves the pointer at n).
+        let mut set = tokio::task::JoinSet::new();
+        for v in 1..n {
+            if set.len() >= 32 {
+                if let Some(r) = set.join_next().await {
+                    r.context("commit task")??;
+                }
+            }
+            let (store, m) = (store.clone(), manifest(v));
+            set.spawn(async move { store.commit(&m).await });
+        }
+        while let Some(r) = set.join_next().await {
+            r.context("commit task")??;
+        }
+        store.commit(&manifest(n)).await?;
+        Ok::<_, anyhow::Error>(())
+    })?;
+    eprintln!(
+        "wrote {n} manifests of job {job} in {:.1} s",
+        t0.elapsed().as_secs_f64()
+    );
+    let median = |by_listing: bool| -> Result<f64> {
+        let mut t = Vec::with_capacity(args.repeats as usize);
+        for _ in 0..args.repeats {
+            let t0 = Instant::now();
+            let m = rt.block_on(async {
+                if by_listing {
+                    store.latest_by_listing(&job).await
+                } else {
+                    store.latest(&job).await
+                }
+            })?;
+            t.push(t0.elapsed().as_secs_f64());
+            if m.map(|m| m.version) != Some(n) {
+                bail!("latest() did not find version {n}");
+            }
+        }
+        t.sort_by(f64::total_cmp);
+        Ok(t[t.len() / 2])
+    };
+    let pointer = median(false)?;
+    let listing = median(true)?;
+    println!("| store | manifests | latest() via pointer | by listing (before) |");
+    println!("|---|---|---|---|");
+    println!(
+        "| {} | {n} | {:.1} ms | {:.1} ms |",
+        store.url(),
+        pointer * 1e3,
+        listing * 1e3
+    );
     Ok(())
 }

@@ -39,6 +39,7 @@ pub fn run(cmd: Command) -> Result<()> {
         Command::Status(args) => status::run(&args),
         Command::Store(StoreCommand::Verify { jobs, store }) => store::verify(&jobs, &store.store),
         Command::Bench(BenchCommand::Workers(args)) => bench::workers(&args),
+        Command::Bench(BenchCommand::Store(args)) => bench::store(&args),
         Command::Eval(args) => eval::run(&args),
         Command::Simulate(args) => simulate::run(&args),
     }
