@@ -161,6 +161,64 @@ pub const START_TOL_DEG: f64 = 0.01;
 /// Relative tolerance on the uniformity of a time grid.
 const GRID_TOL: f64 = 1e-6;
 
+/// Largest roll library file read, bytes (64 MiB): the paper's library is
+/// about 2 MB as CSV, so this leaves room for 30x more trajectories or a
+/// finer grid while a wrong path (a disk image, `/dev/zero`) fails at once.
+pub const MAX_CSV_BYTES: u64 = 64 << 20;
+
+/// Reads a UTF-8 text file of at most `limit` bytes: a regular file's size is
+/// checked before reading, anything else (a pipe, a device) is read only to
+/// `limit + 1` bytes.
+fn read_bounded(path: &str, limit: u64) -> Result<String, RollLibraryError> {
+    use std::io::Read as _;
+    let io = |e| RollLibraryError::Io {
+        origin: path.to_string(),
+        source: e,
+    };
+    let too_big = |size: String| RollLibraryError::Library {
+        origin: path.to_string(),
+        msg: format!(
+            "file is {size}, over the limit of {limit} bytes ({} MiB) for a roll library",
+            limit as f64 / (1u64 << 20) as f64
+        ),
+    };
+    let file = std::fs::File::open(path).map_err(io)?;
+    let meta = file.metadata().map_err(io)?;
+    if meta.is_file() && meta.len() > limit {
+        return Err(too_big(format!("{} bytes", meta.len())));
+    }
+    let mut bytes = Vec::new();
+    file.take(limit + 1).read_to_end(&mut bytes).map_err(io)?;
+    if bytes.len() as u64 > limit {
+        return Err(too_big(format!("more than {limit} bytes (not a regular file)")));
+    }
+    String::from_utf8(bytes).map_err(|e| RollLibraryError::Library {
+        origin: path.to_string(),
+        msg: format!(
+            "is not UTF-8 text (invalid byte at offset {})",
+            e.utf8_error().valid_up_to()
+        ),
+    })
+}
+
+/// Parses the `traj` column: a non-negative integer, with what is wrong otherwise.
+fn parse_traj(s: &str) -> Result<u64, String> {
+    if let Ok(id) = s.parse::<u64>() {
+        return Ok(id);
+    }
+    let digits = |t: &str| !t.is_empty() && t.bytes().all(|b| b.is_ascii_digit());
+    Err(if s.strip_prefix('-').is_some_and(digits) {
+        format!("traj `{s}` is negative; trajectory ids are non-negative integers")
+    } else if digits(s) {
+        format!(
+            "traj `{s}` is too large for a trajectory id (at most {})",
+            u64::MAX
+        )
+    } else {
+        format!("traj `{s}` is not an integer (a trajectory id like 0, 1, 2)")
+    })
+}
+
 impl RollLibrary {
     pub fn trajectories(&self, r: RollIndex, u: RollIndex) -> &[RollTrajectory] {
         &self.slots[RollSet::pair_slot(r, u)]
@@ -219,10 +277,7 @@ impl RollLibrary {
     pub fn for_config(cfg: &Config) -> Result<Self, RollLibraryError> {
         match &cfg.roll_library.file {
             Some(path) => {
-                let text = std::fs::read_to_string(path).map_err(|e| RollLibraryError::Io {
-                    origin: path.clone(),
-                    source: e,
-                })?;
+                let text = read_bounded(path, MAX_CSV_BYTES)?;
                 Self::from_csv(&text, path, cfg)
             }
             None => Self::synthesize(cfg),
@@ -311,9 +366,7 @@ impl RollLibrary {
             };
             let r_deg = num(0, "r_deg")?;
             let u_deg = num(1, "u_deg")?;
-            let traj: u64 = f[2]
-                .parse()
-                .map_err(|_| line_err(line, format!("traj `{}` is not a non-negative integer", f[2])))?;
+            let traj = parse_traj(f[2]).map_err(|m| line_err(line, m))?;
             let t = num(3, "t_s")?;
             let phi = num(4, "phi_deg")?;
             let r = rolls.index_of_deg(r_deg).ok_or_else(|| {
@@ -341,6 +394,22 @@ impl RollLibrary {
                 .entry((RollSet::pair_slot(r, u), traj))
                 .or_default()
                 .push((t, phi, line));
+        }
+        // A one-sample trajectory is almost always a mistyped id: report it on
+        // its own line before the grid checks blame the trajectory it left.
+        for ((slot, id), samples) in &trajs {
+            if let [(_, _, line)] = samples[..] {
+                let (r, u) = slot_pair(*slot);
+                let others = trajs.range((*slot, 0)..=(*slot, u64::MAX)).count() - 1;
+                return Err(line_err(
+                    line,
+                    format!(
+                        "traj {id}: this is the only sample of trajectory {id} of ({} -> {} deg), which needs at least 2 (the pair has {others} other trajectories; a mistyped id?)",
+                        rolls.deg(r),
+                        rolls.deg(u)
+                    ),
+                ));
+            }
         }
         let mut slots = vec![Vec::new(); 3 * rolls.len()];
         for ((slot, id), mut samples) in trajs {
@@ -682,5 +751,56 @@ mod tests {
             rows[7] = rows[7].rsplit_once(',').map(|(a, _)| format!("{a},95")).unwrap()
         }));
         assert!(e.contains("(-90, 90)"), "{e}");
+    }
+
+    #[test]
+    fn csv_bad_trajectory_id_is_reported_on_its_own_line() {
+        // Row 10 is a sample of trajectory 0 of (-30 -> -30); a mistyped id
+        // used to surface as "time grid is not uniform" on the next line.
+        for (id, what) in [
+            ("99999999999999999999", "too large"),
+            ("-1", "negative"),
+            ("1e9", "not an integer"),
+            ("1.5", "not an integer"),
+            ("1000000000", "only sample"),
+            ("7", "only sample"),
+        ] {
+            let e = bad(&edited(|rows| {
+                let f: Vec<&str> = rows[10].split(',').collect();
+                rows[10] = format!("{},{},{id},{},{}", f[0], f[1], f[3], f[4]);
+            }));
+            assert!(
+                e.contains("line 11") && e.contains("traj") && e.contains(what),
+                "{id}: {e}"
+            );
+        }
+    }
+
+    #[test]
+    fn oversized_library_files_are_refused_before_reading() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("huge.csv");
+        let f = std::fs::File::create(&path).unwrap();
+        f.set_len(MAX_CSV_BYTES + 1).unwrap(); // sparse: nothing is written
+        drop(f);
+        let mut cfg = quick();
+        let name = path.to_str().unwrap().to_string();
+        cfg.roll_library.file = Some(name.clone());
+        let e = RollLibrary::for_config(&cfg).unwrap_err().to_string();
+        assert!(
+            e.contains(&name) && e.contains(&(MAX_CSV_BYTES + 1).to_string()) && e.contains("64 MiB"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn reading_a_non_regular_file_is_bounded() {
+        // /dev/zero reports no size: the read itself must stop at the limit.
+        let e = read_bounded("/dev/zero", 1000).unwrap_err().to_string();
+        assert!(e.contains("/dev/zero") && e.contains("1000 bytes"), "{e}");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ok.csv");
+        std::fs::write(&path, "r_deg,u_deg,traj,t_s,phi_deg\n").unwrap();
+        assert!(read_bounded(path.to_str().unwrap(), 1000).is_ok());
     }
 }
