@@ -193,6 +193,151 @@ pub struct EvaluationConfig {
     pub greedy_samples: usize,
 }
 
+/// A field's plausible range: generous bounds that cover real small
+/// fixed-wing UAVs and ground vehicles, so a typo (`1e300` m of altitude)
+/// fails at load, naming the field, instead of training nonsense.
+#[derive(Debug, Clone, Copy)]
+pub struct Plausible {
+    /// TOML path; for an array, every element (`uav.altitudes[i]`).
+    pub field: &'static str,
+    pub lo: f64,
+    pub lo_open: bool,
+    pub hi: f64,
+    pub hi_open: bool,
+    pub unit: &'static str,
+}
+
+impl std::fmt::Display for Plausible {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let (l, r) = (
+            if self.lo_open { '(' } else { '[' },
+            if self.hi_open { ')' } else { ']' },
+        );
+        write!(f, "{l}{}, {}{r}", show(self.lo), show(self.hi))?;
+        if !self.unit.is_empty() {
+            write!(f, " {}", self.unit)?;
+        }
+        Ok(())
+    }
+}
+
+/// A number as a user would write it: `1e300`, not 301 digits.
+fn show(x: f64) -> String {
+    if x != 0.0 && !(1e-4..1e6).contains(&x.abs()) {
+        format!("{x:e}")
+    } else {
+        format!("{x}")
+    }
+}
+
+const fn open_closed(field: &'static str, lo: f64, hi: f64, unit: &'static str) -> Plausible {
+    Plausible {
+        field,
+        lo,
+        lo_open: true,
+        hi,
+        hi_open: false,
+        unit,
+    }
+}
+
+const fn closed(field: &'static str, lo: f64, hi: f64, unit: &'static str) -> Plausible {
+    Plausible {
+        field,
+        lo,
+        lo_open: false,
+        hi,
+        hi_open: false,
+        unit,
+    }
+}
+
+const fn open(field: &'static str, lo: f64, hi: f64, unit: &'static str) -> Plausible {
+    Plausible {
+        field,
+        lo,
+        lo_open: true,
+        hi,
+        hi_open: true,
+        unit,
+    }
+}
+
+/// The plausible range of every floating-point field (integer fields are
+/// sizes, bounded by the work they ask for). Checked first by
+/// [`Config::validate`]; the finer rules (support of the airspeed triangle,
+/// grids dividing `Ts`, `v_min < v_max`, ...) follow.
+pub const PLAUSIBLE: &[Plausible] = &[
+    // A control period up to a minute.
+    open_closed("timing.ts", 0.0, 60.0, "s"),
+    // Earth is 9.81; anything from the Moon to 3 g.
+    closed("uav.gravity", 1.0, 30.0, "m/s^2"),
+    // Small fixed-wing UAVs cruise at 10-40 m/s.
+    open_closed("uav.airspeed_mean", 0.0, 100.0, "m/s"),
+    closed("uav.airspeed_std", 0.0, 20.0, "m/s"),
+    open("uav.roll_set_deg", -90.0, 90.0, "deg"),
+    open("uav.roll_step_deg", 0.0, 90.0, "deg"),
+    open_closed("uav.altitudes", 0.0, 5000.0, "m"),
+    // Roll-loop bandwidth and damping of a small airframe: 2-20 rad/s, 0.3-2.
+    open_closed("roll_library.wn", 0.0, 100.0, "rad/s"),
+    open_closed("roll_library.zeta", 0.0, 10.0, ""),
+    open_closed("roll_library.gust_tau", 0.0, 100.0, "s"),
+    closed("roll_library.gust_std_deg", 0.0, 1000.0, "deg/s^2"),
+    // Finer steps only cost synthesis time: Ts / 1e-4 s steps per trajectory.
+    closed("roll_library.integration_dt", 1e-4, 0.05, "s"),
+    closed("roll_library.grid_dt", 1e-3, 0.05, "s"),
+    open_closed("roll_library.settle_tol_deg", 0.0, 90.0, "deg"),
+    // Ground vehicles: up to 2 g of acceleration and 250 km/h.
+    open_closed("target.accel_max", 0.0, 20.0, "m/s^2"),
+    open_closed("target.v_min", 0.0, 70.0, "m/s"),
+    open_closed("target.v_max", 0.0, 70.0, "m/s"),
+    open_closed("target.turn_radius_min", 0.0, 1000.0, "m"),
+    open_closed("target.turn_rate_max", 0.0, 10.0, "rad/s"),
+    // A camera attitude error of up to 30 deg (1 sigma).
+    open_closed("sensor.attitude_var_deg2", 0.0, 900.0, "deg^2"),
+    open_closed("mesh.rho_mean", 0.0, 5000.0, "m"),
+    open_closed("mesh.rho_std", 0.0, 5000.0, "m"),
+    open_closed("mesh.truncation", 0.0, 10.0, "sigma"),
+    closed("mesh.barrier_sigmas", 0.0, 10.0, "sigma"),
+    closed("regression.lambda", 0.0, 1e6, ""),
+    open_closed("evaluation.cost_threshold", 0.0, 1e9, "m^2"),
+    // Transient start (x1, y1, psir1, r1, x2, y2, psir2, r2, v): within 10 km.
+    closed("evaluation.transient_z0[0]", -1e4, 1e4, "m"),
+    closed("evaluation.transient_z0[1]", -1e4, 1e4, "m"),
+    closed("evaluation.transient_z0[2]", -360.0, 360.0, "deg"),
+    open("evaluation.transient_z0[3]", -90.0, 90.0, "deg"),
+    closed("evaluation.transient_z0[4]", -1e4, 1e4, "m"),
+    closed("evaluation.transient_z0[5]", -1e4, 1e4, "m"),
+    closed("evaluation.transient_z0[6]", -360.0, 360.0, "deg"),
+    open("evaluation.transient_z0[7]", -90.0, 90.0, "deg"),
+    open_closed("evaluation.transient_z0[8]", 0.0, 70.0, "m/s"),
+    open_closed("uncoordinated.position_max", 0.0, 1e4, "m"),
+    open_closed("uncoordinated.position_step", 0.0, 1e4, "m"),
+    open_closed("uncoordinated.heading_step_deg", 0.0, 360.0, "deg"),
+    open_closed("uncoordinated.speed_step", 0.0, 70.0, "m/s"),
+    open_closed("standoff.radius", 0.0, 1e4, "m"),
+    closed("standoff.phase_gain", 0.0, 100.0, ""),
+    closed("standoff.max_radius_change", 0.0, 10.0, ""),
+    open_closed("standoff.heading_gain", 0.0, 100.0, "1/s"),
+];
+
+impl Plausible {
+    fn contains(&self, x: f64) -> bool {
+        let above = if self.lo_open { x > self.lo } else { x >= self.lo };
+        let below = if self.hi_open { x < self.hi } else { x <= self.hi };
+        above && below
+    }
+
+    /// The entry for a path as errors name it (`uav.altitudes[1]`).
+    pub fn of(path: &str) -> Option<&'static Plausible> {
+        let base = path.split('[').next().unwrap_or(path);
+        PLAUSIBLE
+            .iter()
+            .find(|p| p.field == path)
+            .or_else(|| PLAUSIBLE.iter().find(|p| p.field == base))
+    }
+}
+
 const PAPER_TOML: &str = include_str!("../presets/paper.toml");
 const QUICK_TOML: &str = include_str!("../presets/quick.toml");
 
@@ -254,8 +399,84 @@ impl Config {
         toml::to_string_pretty(self).unwrap_or_else(|e| format!("# cannot serialise config: {e}\n"))
     }
 
+    /// Every floating-point field with its TOML path (arrays element-wise).
+    fn float_fields(&self) -> Vec<(String, f64)> {
+        let mut v: Vec<(String, f64)> = Vec::new();
+        let mut one = |name: &str, x: f64| v.push((name.to_string(), x));
+        one("timing.ts", self.timing.ts);
+        let u = &self.uav;
+        one("uav.gravity", u.gravity);
+        one("uav.airspeed_mean", u.airspeed_mean);
+        one("uav.airspeed_std", u.airspeed_std);
+        one("uav.roll_step_deg", u.roll_step_deg);
+        let r = &self.roll_library;
+        one("roll_library.gust_tau", r.gust_tau);
+        one("roll_library.gust_std_deg", r.gust_std_deg);
+        one("roll_library.integration_dt", r.integration_dt);
+        one("roll_library.grid_dt", r.grid_dt);
+        one("roll_library.settle_tol_deg", r.settle_tol_deg);
+        let g = &self.target;
+        one("target.accel_max", g.accel_max);
+        one("target.v_min", g.v_min);
+        one("target.v_max", g.v_max);
+        one("target.turn_radius_min", g.turn_radius_min);
+        one("target.turn_rate_max", g.turn_rate_max);
+        one("sensor.attitude_var_deg2", self.sensor.attitude_var_deg2);
+        let m = &self.mesh;
+        one("mesh.rho_mean", m.rho_mean);
+        one("mesh.rho_std", m.rho_std);
+        one("mesh.truncation", m.truncation);
+        one("mesh.barrier_sigmas", m.barrier_sigmas);
+        one("regression.lambda", self.regression.lambda);
+        one("evaluation.cost_threshold", self.evaluation.cost_threshold);
+        let n = &self.uncoordinated;
+        one("uncoordinated.position_max", n.position_max);
+        one("uncoordinated.position_step", n.position_step);
+        one("uncoordinated.heading_step_deg", n.heading_step_deg);
+        one("uncoordinated.speed_step", n.speed_step);
+        let st = &self.standoff;
+        if let Some(x) = st.radius {
+            one("standoff.radius", x);
+        }
+        one("standoff.phase_gain", st.phase_gain);
+        one("standoff.max_radius_change", st.max_radius_change);
+        one("standoff.heading_gain", st.heading_gain);
+        let arrays: [(&str, &[f64]); 5] = [
+            ("uav.roll_set_deg", &u.roll_set_deg),
+            ("uav.altitudes", &u.altitudes),
+            ("roll_library.wn", &r.wn),
+            ("roll_library.zeta", &r.zeta),
+            ("evaluation.transient_z0", &self.evaluation.transient_z0),
+        ];
+        for (name, xs) in arrays {
+            for (i, &x) in xs.iter().enumerate() {
+                v.push((format!("{name}[{i}]"), x));
+            }
+        }
+        v
+    }
+
+    /// Every floating-point field inside its [`PLAUSIBLE`] range.
+    fn check_plausible(&self) -> Result<(), ConfigError> {
+        for (field, x) in self.float_fields() {
+            finite(&field, x)?;
+            let Some(p) = Plausible::of(&field) else {
+                // Unreachable: a test ties the table to every float field.
+                continue;
+            };
+            if !p.contains(x) {
+                return Err(invalid(
+                    &field,
+                    format!("{} is outside the plausible range {p}", show(x)),
+                ));
+            }
+        }
+        Ok(())
+    }
+
     /// Checks every rule SPEC implies; the first violation is returned.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        self.check_plausible()?;
         let t = &self.timing;
         positive("timing.ts", t.ts)?;
         if t.horizon == 0 {
@@ -867,5 +1088,111 @@ mod tests {
         let text = paper().to_toml().replace("seed =", "sede = 1\nseed =");
         let err = Config::from_toml_str(&text, "x.toml").unwrap_err().to_string();
         assert!(err.contains("sede"), "{err}");
+    }
+
+    fn rule_of(cfg: &Config, field: &str) -> String {
+        match cfg.validate() {
+            Err(ConfigError::Invalid { field: f, rule }) if f == field => rule,
+            other => panic!("expected error on {field}, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn absurd_finite_values_are_refused_with_field_value_and_range() {
+        // Each of these trained (or failed late, inside a task) before.
+        let cases: Vec<(&str, fn(&mut Config))> = vec![
+            ("uav.altitudes[0]", |c| c.uav.altitudes[0] = 1e300),
+            ("uav.airspeed_mean", |c| c.uav.airspeed_mean = 1e308),
+            ("uav.gravity", |c| c.uav.gravity = 1e6),
+            ("timing.ts", |c| c.timing.ts = 1e9),
+            ("roll_library.wn[1]", |c| c.roll_library.wn[1] = 1e12),
+            ("roll_library.gust_tau", |c| c.roll_library.gust_tau = 1e30),
+            ("target.v_max", |c| c.target.v_max = 1e200),
+            ("target.turn_radius_min", |c| c.target.turn_radius_min = 1e20),
+            ("sensor.attitude_var_deg2", |c| c.sensor.attitude_var_deg2 = 1e100),
+            ("mesh.rho_mean", |c| c.mesh.rho_mean = 1e250),
+            ("evaluation.transient_z0[4]", |c| {
+                c.evaluation.transient_z0[4] = -1e300
+            }),
+            ("uncoordinated.position_max", |c| {
+                c.uncoordinated.position_max = 1e300;
+                c.uncoordinated.position_step = 1e298;
+            }),
+            ("standoff.radius", |c| c.standoff.radius = Some(1e300)),
+        ];
+        for (field, edit) in cases {
+            let mut c = paper();
+            edit(&mut c);
+            let rule = rule_of(&c, field);
+            let range = PLAUSIBLE
+                .iter()
+                .find(|p| field.starts_with(p.field))
+                .expect("a range for the field")
+                .to_string();
+            assert!(
+                rule.contains("outside the plausible range") && rule.contains(&range),
+                "{field}: {rule}"
+            );
+        }
+        // Through TOML, as a user writes it: the message names the path and value.
+        let text = paper()
+            .to_toml()
+            .replace("altitudes = [\n    40.0,", "altitudes = [\n    1e300,");
+        assert!(text.contains("1e300"), "{text}");
+        let e = Config::from_toml_str(&text, "x.toml").unwrap_err().to_string();
+        assert!(
+            e.contains("uav.altitudes[0]") && e.contains("1e300") && e.contains("(0, 5000] m"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn every_float_field_has_a_plausible_range() {
+        // Integer fields are sizes (counts of steps, cells, runs): bounded
+        // by the work they ask for, not by physics.
+        fn floats(prefix: &str, v: &toml::Value, out: &mut Vec<String>) {
+            match v {
+                toml::Value::Table(t) => {
+                    for (k, v) in t {
+                        let key = if prefix.is_empty() {
+                            k.clone()
+                        } else {
+                            format!("{prefix}.{k}")
+                        };
+                        floats(&key, v, out);
+                    }
+                }
+                toml::Value::Array(a) => a.iter().for_each(|v| floats(prefix, v, out)),
+                toml::Value::Float(_) => out.push(prefix.to_string()),
+                _ => {}
+            }
+        }
+        let mut c = paper();
+        c.standoff.radius = Some(100.0); // optional fields present too
+        let mut fields = Vec::new();
+        floats("", &toml::Value::try_from(&c).unwrap(), &mut fields);
+        for f in fields {
+            assert!(
+                PLAUSIBLE
+                    .iter()
+                    .any(|p| p.field == f || p.field.starts_with(&format!("{f}["))),
+                "no plausible range for {f}"
+            );
+        }
+        // And every entry names a field the check visits.
+        let visited: Vec<String> = c.float_fields().into_iter().map(|(f, _)| f).collect();
+        for p in PLAUSIBLE {
+            assert!(
+                visited
+                    .iter()
+                    .any(|f| Plausible::of(f).is_some_and(|q| q.field == p.field)),
+                "{} is never checked",
+                p.field
+            );
+        }
+        // And every preset lies inside them.
+        for name in PRESETS {
+            Config::preset(name).unwrap();
+        }
     }
 }
