@@ -203,6 +203,8 @@ pub async fn open_job(
     kind: JobKind,
     mode: StartMode,
 ) -> Result<OpenedJob> {
+    // The stored config names an imported library by content, not path.
+    let cfg = &cfg.with_library_content(&lib.content_hash());
     // Inputs first, so a manifest never names a blob that is not there.
     let config_blob = store.put_blob(cfg.to_toml().as_bytes()).await?;
     let roll_library_blob = store.put_blob(lib.to_csv().as_bytes()).await?;

@@ -279,3 +279,118 @@ fn read_only_commands_refuse_a_missing_store_and_create_nothing() {
         assert!(!missing.exists(), "{args:?} created the store directory");
     }
 }
+
+/// `tandem train` with its working directory set.
+fn tandem_in(cwd: &Path, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_tandem"))
+        .current_dir(cwd)
+        .args(args)
+        .output()
+        .expect("run tandem")
+}
+
+#[test]
+fn roll_library_file_is_resolved_from_the_config_directory_and_hashed_by_content() {
+    let dir = tempfile::tempdir().unwrap();
+    let tiny = tiny_config(dir.path(), 7);
+    let text = std::fs::read_to_string(&tiny)
+        .unwrap()
+        .replace("horizon = 3", "horizon = 1");
+    std::fs::create_dir_all(dir.path().join("lib")).unwrap();
+    let csv = dir.path().join("lib").join("rolls.csv");
+    let printed = ok(&tandem(&[
+        "roll-library",
+        "--config",
+        &tiny,
+        "--out",
+        csv.to_str().unwrap(),
+    ]));
+    let lib_hash = printed
+        .trim()
+        .strip_prefix("sha256 ")
+        .expect("`sha256 <hex>`")
+        .to_string();
+    // One library, two configs in different directories naming it by
+    // different relative paths; the working directory is neither.
+    let write = |sub: &str, rel: &str| {
+        let d = dir.path().join(sub);
+        std::fs::create_dir_all(&d).unwrap();
+        let path = d.join("job.toml");
+        let t = text.replace("[roll_library]\n", &format!("[roll_library]\nfile = \"{rel}\"\n"));
+        assert!(t.contains(rel), "{t}");
+        std::fs::write(&path, t).unwrap();
+        path.to_str().unwrap().to_string()
+    };
+    let a = write("a", "../lib/rolls.csv");
+    let b = write("b/c", "../../lib/rolls.csv");
+    let cwd = dir.path().join("x").join("y");
+    std::fs::create_dir_all(&cwd).unwrap();
+    let store = dir.path().join("store");
+    let train = |cfg: &str, job: &str| {
+        digest(&ok(&tandem_in(
+            &cwd,
+            &[
+                "train",
+                "--config",
+                cfg,
+                "--job",
+                job,
+                "--store",
+                store.to_str().unwrap(),
+                "--threads",
+                "1",
+                "--quiet",
+            ],
+        )))
+    };
+    let da = train(&a, "a");
+    let db = train(&b, "b");
+    assert_eq!(
+        da, db,
+        "the same library content must give the same policy digest"
+    );
+    // The stored config (and the policy's) names the library by content, not
+    // by path: job `a` from config `b` is the same, complete job.
+    let again = ok(&tandem_in(
+        &cwd,
+        &[
+            "train",
+            "--config",
+            &b,
+            "--job",
+            "a",
+            "--store",
+            store.to_str().unwrap(),
+            "--quiet",
+        ],
+    ));
+    assert!(again.contains("is complete") && again.contains(&da), "{again}");
+    let marker = format!("file = \"sha256:{lib_hash}\"");
+    let (mut named, mut by_content) = (false, false);
+    for e in std::fs::read_dir(store.join("blobs").join("sha256")).unwrap() {
+        let bytes = std::fs::read(e.unwrap().path()).unwrap();
+        let text = String::from_utf8_lossy(&bytes);
+        named |= text.contains("rolls.csv");
+        by_content |= text.contains(&marker);
+    }
+    assert!(!named && by_content, "blobs must name the library as {marker}");
+    // A missing relative file is reported by its resolved path.
+    let missing = write("m", "nope.csv");
+    let e = err(&tandem_in(
+        &cwd,
+        &[
+            "train",
+            "--config",
+            &missing,
+            "--job",
+            "m",
+            "--store",
+            store.to_str().unwrap(),
+            "--quiet",
+        ],
+    ));
+    assert!(
+        e.contains(&dir.path().join("m").join("nope.csv").display().to_string()),
+        "{e}"
+    );
+}

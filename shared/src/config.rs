@@ -89,8 +89,10 @@ pub struct UavConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RollLibraryConfig {
-    /// CSV file (`r_deg,u_deg,traj,t_s,phi_deg`) to import; when absent the
-    /// default library is synthesised from the reduced roll-loop model below.
+    /// CSV file (`r_deg,u_deg,traj,t_s,phi_deg`) to import, relative to the
+    /// config file's directory; when absent the default library is
+    /// synthesised from the reduced roll-loop model below. A job's stored
+    /// config has `sha256:<content hash>` here instead of the path.
     /// (No `skip_serializing_if`: binary formats need every field; TOML
     /// simply omits a `None`.)
     #[serde(default)]
@@ -341,6 +343,10 @@ impl Plausible {
 const PAPER_TOML: &str = include_str!("../presets/paper.toml");
 const QUICK_TOML: &str = include_str!("../presets/quick.toml");
 
+/// How a job's stored config names an imported roll library: by content
+/// (`roll_library.file = "sha256:<hex>"`, see [`Config::with_library_content`]).
+pub const LIBRARY_CONTENT_PREFIX: &str = "sha256:";
+
 /// Names of the embedded presets.
 pub const PRESETS: [&str; 2] = ["paper", "quick"];
 
@@ -383,13 +389,42 @@ impl Config {
         Ok(cfg)
     }
 
-    /// Reads, parses and validates a TOML file.
+    /// Reads, parses and validates a TOML file. A relative
+    /// `roll_library.file` is resolved against the file's directory (not
+    /// the working directory) and stored as an absolute path.
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Io {
+        let io = |e| ConfigError::Io {
             path: path.display().to_string(),
             source: e,
-        })?;
-        Self::from_toml_str(&text, &path.display().to_string())
+        };
+        let text = std::fs::read_to_string(path).map_err(io)?;
+        let mut cfg = Self::from_toml_str(&text, &path.display().to_string())?;
+        if let Some(file) = &cfg.roll_library.file {
+            if Path::new(file).is_relative() && !file.starts_with(LIBRARY_CONTENT_PREFIX) {
+                let dir = path.parent().unwrap_or(Path::new(""));
+                let resolved = std::path::absolute(dir.join(file)).map_err(io)?;
+                let resolved = resolved.to_str().ok_or_else(|| {
+                    invalid(
+                        "roll_library.file",
+                        format!("`{file}` resolved against the config's directory is not UTF-8"),
+                    )
+                })?;
+                cfg.roll_library.file = Some(resolved.to_string());
+            }
+        }
+        Ok(cfg)
+    }
+
+    /// The config as a job stores, hashes and digests it: an imported roll
+    /// library is named by its content hash (`sha256:<hex>`) instead of the
+    /// path it was read from, so one library behind two paths is one job.
+    /// A config without `roll_library.file` is returned unchanged.
+    pub fn with_library_content(&self, content_hash: &str) -> Config {
+        let mut c = self.clone();
+        if c.roll_library.file.is_some() {
+            c.roll_library.file = Some(format!("{LIBRARY_CONTENT_PREFIX}{content_hash}"));
+        }
+        c
     }
 
     /// The resolved configuration as TOML (round-trips through `from_toml_str`).
@@ -1194,5 +1229,33 @@ mod tests {
         for name in PRESETS {
             Config::preset(name).unwrap();
         }
+    }
+
+    #[test]
+    fn relative_roll_library_file_resolves_from_the_config_directory() {
+        let dir = tempfile::tempdir().unwrap();
+        let sub = dir.path().join("sub");
+        std::fs::create_dir(&sub).unwrap();
+        let write = |name: &str, file: &str| {
+            let text = paper().to_toml().replace(
+                "[roll_library]\n",
+                &format!("[roll_library]\nfile = \"{file}\"\n"),
+            );
+            let path = sub.join(name);
+            std::fs::write(&path, text).unwrap();
+            Config::from_file(&path).unwrap().roll_library.file.unwrap()
+        };
+        let want = std::path::absolute(sub.join("../lib/r.csv")).unwrap();
+        assert_eq!(write("a.toml", "../lib/r.csv"), want.to_str().unwrap());
+        assert_eq!(write("b.toml", "/abs/r.csv"), "/abs/r.csv");
+        let marker = format!("{LIBRARY_CONTENT_PREFIX}00ff");
+        assert_eq!(write("c.toml", &marker), marker);
+        // The stored form names the library by content, whatever the path.
+        let mut c = paper();
+        c.roll_library.file = Some("x/y.csv".into());
+        let mut d = paper();
+        d.roll_library.file = Some("/elsewhere/y.csv".into());
+        assert_eq!(c.with_library_content("ab"), d.with_library_content("ab"));
+        assert_eq!(paper().with_library_content("ab"), paper());
     }
 }

@@ -680,6 +680,26 @@ mod tests {
     use crate::mesh::test_support::cfg;
     use crate::rng::{Purpose, Stream};
 
+    #[test]
+    fn preset_config_hashes_are_pinned() {
+        // Every digest covers the config's TOML: a preset's bytes must not
+        // change (a config without roll_library.file is stored as written).
+        for (name, want) in [
+            (
+                "paper",
+                "ff1cdead4fadff726cac601d9416b016fb2d83cb654fe72acd1b2537eb01eb67",
+            ),
+            (
+                "quick",
+                "4b440e424ba71b328eb261ff935df9144104dcf54d695e518e064501de89ff5d",
+            ),
+        ] {
+            let c = Config::preset(name).unwrap();
+            assert_eq!(config_hash(&c.with_library_content("ab")), config_hash(&c));
+            assert_eq!(config_hash(&c), want, "{name}");
+        }
+    }
+
     fn setup(mode: crate::config::Symmetry) -> (Config, QEvaluator, StepQ) {
         let c = cfg([2, 2, 2, 2, 2, 2, 1], 100, mode);
         let (_, part) = Partition::build(&c).unwrap();

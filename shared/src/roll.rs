@@ -2,7 +2,7 @@
 //! `Phi(r, u)` (SPEC 2.1): synthesis from the reduced roll-loop model, CSV
 //! import with full validation, CSV export, and a content hash.
 
-use crate::config::Config;
+use crate::config::{Config, LIBRARY_CONTENT_PREFIX};
 use crate::rng::{Purpose, StreamKey};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
@@ -276,6 +276,10 @@ impl RollLibrary {
     /// The library a job uses: the configured CSV file, or the synthetic one.
     pub fn for_config(cfg: &Config) -> Result<Self, RollLibraryError> {
         match &cfg.roll_library.file {
+            Some(path) if path.starts_with(LIBRARY_CONTENT_PREFIX) => Err(RollLibraryError::Library {
+                origin: path.clone(),
+                msg: "roll_library.file names a library by content hash (a job's stored config); set it to the CSV file's path".into(),
+            }),
             Some(path) => {
                 let text = read_bounded(path, MAX_CSV_BYTES)?;
                 Self::from_csv(&text, path, cfg)
@@ -791,6 +795,14 @@ mod tests {
             e.contains(&name) && e.contains(&(MAX_CSV_BYTES + 1).to_string()) && e.contains("64 MiB"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn a_stored_content_reference_is_not_read_as_a_path() {
+        let mut cfg = quick();
+        cfg.roll_library.file = Some(format!("{LIBRARY_CONTENT_PREFIX}00ff"));
+        let e = RollLibrary::for_config(&cfg).unwrap_err().to_string();
+        assert!(e.contains("content hash") && e.contains("path"), "{e}");
     }
 
     #[test]

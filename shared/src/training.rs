@@ -95,7 +95,8 @@ impl TrainingContext {
             .map(|p| kernel.cost(CostKind::Barrier, &state_at(p, rp0)))
             .collect();
         Ok(TrainingContext {
-            config: config.clone(),
+            // Path-free: the policy's config and digest name the library by content.
+            config: config.with_library_content(&lib.content_hash()),
             roll_library_hash: lib.content_hash(),
             kernel,
             mesh,

@@ -648,7 +648,8 @@ impl UncoordinatedContext {
                 .collect()
         });
         Ok(UncoordinatedContext {
-            config: cfg.clone(),
+            // Path-free: the policy's config and digest name the library by content.
+            config: cfg.with_library_content(&lib.content_hash()),
             roll_library_hash: lib.content_hash(),
             horizon: cfg.uncoordinated_horizon(),
             samples: cfg.uncoordinated.samples,
