@@ -1135,7 +1135,8 @@ mod tests {
     #[test]
     fn absurd_finite_values_are_refused_with_field_value_and_range() {
         // Each of these trained (or failed late, inside a task) before.
-        let cases: Vec<(&str, fn(&mut Config))> = vec![
+        type Edit = fn(&mut Config);
+        let cases: Vec<(&str, Edit)> = vec![
             ("uav.altitudes[0]", |c| c.uav.altitudes[0] = 1e300),
             ("uav.airspeed_mean", |c| c.uav.airspeed_mean = 1e308),
             ("uav.gravity", |c| c.uav.gravity = 1e6),

@@ -399,11 +399,29 @@ impl RollLibrary {
                 .or_default()
                 .push((t, phi, line));
         }
-        // A one-sample trajectory is almost always a mistyped id: report it on
-        // its own line before the grid checks blame the trajectory it left.
+        // A one-sample trajectory or a repeated time is almost always a
+        // mistyped id: report it on its own line(s) before the grid checks
+        // blame the trajectory the line was taken from.
+        for samples in trajs.values_mut() {
+            samples.sort_by(|a, b| a.0.total_cmp(&b.0));
+        }
         for ((slot, id), samples) in &trajs {
+            let (r, u) = slot_pair(*slot);
+            for w in samples.windows(2) {
+                if w[0].0 == w[1].0 {
+                    return Err(line_err(
+                        w[1].2,
+                        format!(
+                            "trajectory {id} of ({} -> {} deg): duplicate time t_s = {} (also on line {}; a mistyped traj id?)",
+                            rolls.deg(r),
+                            rolls.deg(u),
+                            w[1].0,
+                            w[0].2
+                        ),
+                    ));
+                }
+            }
             if let [(_, _, line)] = samples[..] {
-                let (r, u) = slot_pair(*slot);
                 let others = trajs.range((*slot, 0)..=(*slot, u64::MAX)).count() - 1;
                 return Err(line_err(
                     line,
@@ -416,23 +434,14 @@ impl RollLibrary {
             }
         }
         let mut slots = vec![Vec::new(); 3 * rolls.len()];
-        for ((slot, id), mut samples) in trajs {
+        for ((slot, id), samples) in trajs {
             let (r, u) = slot_pair(slot);
             let what = format!("trajectory {id} of ({} -> {} deg)", rolls.deg(r), rolls.deg(u));
-            samples.sort_by(|a, b| a.0.total_cmp(&b.0));
             if samples.len() < 2 {
                 return Err(lib_err(format!(
                     "{what} has {} sample(s); need at least 2",
                     samples.len()
                 )));
-            }
-            for w in samples.windows(2) {
-                if w[0].0 == w[1].0 {
-                    return Err(line_err(
-                        w[1].2,
-                        format!("{what}: duplicate time t_s = {}", w[1].0),
-                    ));
-                }
             }
             let (t0, phi0, line0) = samples[0];
             if t0.abs() > GRID_TOL * ts {
@@ -768,6 +777,8 @@ mod tests {
             ("1.5", "not an integer"),
             ("1000000000", "only sample"),
             ("7", "only sample"),
+            // An existing id: its trajectory gets a second sample at this time.
+            ("3", "line 11"),
         ] {
             let e = bad(&edited(|rows| {
                 let f: Vec<&str> = rows[10].split(',').collect();
