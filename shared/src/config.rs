@@ -274,8 +274,8 @@ pub const PLAUSIBLE: &[Plausible] = &[
     open_closed("timing.ts", 0.0, 60.0, "s"),
     // Earth is 9.81; anything from the Moon to 3 g.
     closed("uav.gravity", 1.0, 30.0, "m/s^2"),
-    // Small fixed-wing UAVs cruise at 10-40 m/s.
-    open_closed("uav.airspeed_mean", 0.0, 100.0, "m/s"),
+    // Small fixed-wing UAVs cruise at 10-40 m/s; near zero, g/s blows up.
+    closed("uav.airspeed_mean", 1.0, 100.0, "m/s"),
     closed("uav.airspeed_std", 0.0, 20.0, "m/s"),
     open("uav.roll_set_deg", -90.0, 90.0, "deg"),
     open("uav.roll_step_deg", 0.0, 90.0, "deg"),
