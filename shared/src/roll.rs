@@ -2,7 +2,7 @@
 //! `Phi(r, u)` (SPEC 2.1): synthesis from the reduced roll-loop model, CSV
 //! import with full validation, CSV export, and a content hash.
 
-use crate::config::Config;
+use crate::config::{Config, LIBRARY_CONTENT_PREFIX};
 use crate::rng::{Purpose, StreamKey};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
@@ -161,6 +161,64 @@ pub const START_TOL_DEG: f64 = 0.01;
 /// Relative tolerance on the uniformity of a time grid.
 const GRID_TOL: f64 = 1e-6;
 
+/// Largest roll library file read, bytes (64 MiB): the paper's library is
+/// about 2 MB as CSV, so this leaves room for 30x more trajectories or a
+/// finer grid while a wrong path (a disk image, `/dev/zero`) fails at once.
+pub const MAX_CSV_BYTES: u64 = 64 << 20;
+
+/// Reads a UTF-8 text file of at most `limit` bytes: a regular file's size is
+/// checked before reading, anything else (a pipe, a device) is read only to
+/// `limit + 1` bytes.
+fn read_bounded(path: &str, limit: u64) -> Result<String, RollLibraryError> {
+    use std::io::Read as _;
+    let io = |e| RollLibraryError::Io {
+        origin: path.to_string(),
+        source: e,
+    };
+    let too_big = |size: String| RollLibraryError::Library {
+        origin: path.to_string(),
+        msg: format!(
+            "file is {size}, over the limit of {limit} bytes ({} MiB) for a roll library",
+            limit as f64 / (1u64 << 20) as f64
+        ),
+    };
+    let file = std::fs::File::open(path).map_err(io)?;
+    let meta = file.metadata().map_err(io)?;
+    if meta.is_file() && meta.len() > limit {
+        return Err(too_big(format!("{} bytes", meta.len())));
+    }
+    let mut bytes = Vec::new();
+    file.take(limit + 1).read_to_end(&mut bytes).map_err(io)?;
+    if bytes.len() as u64 > limit {
+        return Err(too_big(format!("more than {limit} bytes (not a regular file)")));
+    }
+    String::from_utf8(bytes).map_err(|e| RollLibraryError::Library {
+        origin: path.to_string(),
+        msg: format!(
+            "is not UTF-8 text (invalid byte at offset {})",
+            e.utf8_error().valid_up_to()
+        ),
+    })
+}
+
+/// Parses the `traj` column: a non-negative integer, with what is wrong otherwise.
+fn parse_traj(s: &str) -> Result<u64, String> {
+    if let Ok(id) = s.parse::<u64>() {
+        return Ok(id);
+    }
+    let digits = |t: &str| !t.is_empty() && t.bytes().all(|b| b.is_ascii_digit());
+    Err(if s.strip_prefix('-').is_some_and(digits) {
+        format!("traj `{s}` is negative; trajectory ids are non-negative integers")
+    } else if digits(s) {
+        format!(
+            "traj `{s}` is too large for a trajectory id (at most {})",
+            u64::MAX
+        )
+    } else {
+        format!("traj `{s}` is not an integer (a trajectory id like 0, 1, 2)")
+    })
+}
+
 impl RollLibrary {
     pub fn trajectories(&self, r: RollIndex, u: RollIndex) -> &[RollTrajectory] {
         &self.slots[RollSet::pair_slot(r, u)]
@@ -218,11 +276,12 @@ impl RollLibrary {
     /// The library a job uses: the configured CSV file, or the synthetic one.
     pub fn for_config(cfg: &Config) -> Result<Self, RollLibraryError> {
         match &cfg.roll_library.file {
+            Some(path) if path.starts_with(LIBRARY_CONTENT_PREFIX) => Err(RollLibraryError::Library {
+                origin: path.clone(),
+                msg: "roll_library.file names a library by content hash (a job's stored config); set it to the CSV file's path".into(),
+            }),
             Some(path) => {
-                let text = std::fs::read_to_string(path).map_err(|e| RollLibraryError::Io {
-                    origin: path.clone(),
-                    source: e,
-                })?;
+                let text = read_bounded(path, MAX_CSV_BYTES)?;
                 Self::from_csv(&text, path, cfg)
             }
             None => Self::synthesize(cfg),
@@ -311,9 +370,7 @@ impl RollLibrary {
             };
             let r_deg = num(0, "r_deg")?;
             let u_deg = num(1, "u_deg")?;
-            let traj: u64 = f[2]
-                .parse()
-                .map_err(|_| line_err(line, format!("traj `{}` is not a non-negative integer", f[2])))?;
+            let traj = parse_traj(f[2]).map_err(|m| line_err(line, m))?;
             let t = num(3, "t_s")?;
             let phi = num(4, "phi_deg")?;
             let r = rolls.index_of_deg(r_deg).ok_or_else(|| {
@@ -342,24 +399,49 @@ impl RollLibrary {
                 .or_default()
                 .push((t, phi, line));
         }
+        // A one-sample trajectory or a repeated time is almost always a
+        // mistyped id: report it on its own line(s) before the grid checks
+        // blame the trajectory the line was taken from.
+        for samples in trajs.values_mut() {
+            samples.sort_by(|a, b| a.0.total_cmp(&b.0));
+        }
+        for ((slot, id), samples) in &trajs {
+            let (r, u) = slot_pair(*slot);
+            for w in samples.windows(2) {
+                if w[0].0 == w[1].0 {
+                    return Err(line_err(
+                        w[1].2,
+                        format!(
+                            "trajectory {id} of ({} -> {} deg): duplicate time t_s = {} (also on line {}; a mistyped traj id?)",
+                            rolls.deg(r),
+                            rolls.deg(u),
+                            w[1].0,
+                            w[0].2
+                        ),
+                    ));
+                }
+            }
+            if let [(_, _, line)] = samples[..] {
+                let others = trajs.range((*slot, 0)..=(*slot, u64::MAX)).count() - 1;
+                return Err(line_err(
+                    line,
+                    format!(
+                        "traj {id}: this is the only sample of trajectory {id} of ({} -> {} deg), which needs at least 2 (the pair has {others} other trajectories; a mistyped id?)",
+                        rolls.deg(r),
+                        rolls.deg(u)
+                    ),
+                ));
+            }
+        }
         let mut slots = vec![Vec::new(); 3 * rolls.len()];
-        for ((slot, id), mut samples) in trajs {
+        for ((slot, id), samples) in trajs {
             let (r, u) = slot_pair(slot);
             let what = format!("trajectory {id} of ({} -> {} deg)", rolls.deg(r), rolls.deg(u));
-            samples.sort_by(|a, b| a.0.total_cmp(&b.0));
             if samples.len() < 2 {
                 return Err(lib_err(format!(
                     "{what} has {} sample(s); need at least 2",
                     samples.len()
                 )));
-            }
-            for w in samples.windows(2) {
-                if w[0].0 == w[1].0 {
-                    return Err(line_err(
-                        w[1].2,
-                        format!("{what}: duplicate time t_s = {}", w[1].0),
-                    ));
-                }
             }
             let (t0, phi0, line0) = samples[0];
             if t0.abs() > GRID_TOL * ts {
@@ -682,5 +764,66 @@ mod tests {
             rows[7] = rows[7].rsplit_once(',').map(|(a, _)| format!("{a},95")).unwrap()
         }));
         assert!(e.contains("(-90, 90)"), "{e}");
+    }
+
+    #[test]
+    fn csv_bad_trajectory_id_is_reported_on_its_own_line() {
+        // Row 10 is a sample of trajectory 0 of (-30 -> -30); a mistyped id
+        // used to surface as "time grid is not uniform" on the next line.
+        for (id, what) in [
+            ("99999999999999999999", "too large"),
+            ("-1", "negative"),
+            ("1e9", "not an integer"),
+            ("1.5", "not an integer"),
+            ("1000000000", "only sample"),
+            ("7", "only sample"),
+            // An existing id: its trajectory gets a second sample at this time.
+            ("3", "line 11"),
+        ] {
+            let e = bad(&edited(|rows| {
+                let f: Vec<&str> = rows[10].split(',').collect();
+                rows[10] = format!("{},{},{id},{},{}", f[0], f[1], f[3], f[4]);
+            }));
+            assert!(
+                e.contains("line 11") && e.contains("traj") && e.contains(what),
+                "{id}: {e}"
+            );
+        }
+    }
+
+    #[test]
+    fn oversized_library_files_are_refused_before_reading() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("huge.csv");
+        let f = std::fs::File::create(&path).unwrap();
+        f.set_len(MAX_CSV_BYTES + 1).unwrap(); // sparse: nothing is written
+        drop(f);
+        let mut cfg = quick();
+        let name = path.to_str().unwrap().to_string();
+        cfg.roll_library.file = Some(name.clone());
+        let e = RollLibrary::for_config(&cfg).unwrap_err().to_string();
+        assert!(
+            e.contains(&name) && e.contains(&(MAX_CSV_BYTES + 1).to_string()) && e.contains("64 MiB"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_stored_content_reference_is_not_read_as_a_path() {
+        let mut cfg = quick();
+        cfg.roll_library.file = Some(format!("{LIBRARY_CONTENT_PREFIX}00ff"));
+        let e = RollLibrary::for_config(&cfg).unwrap_err().to_string();
+        assert!(e.contains("content hash") && e.contains("path"), "{e}");
+    }
+
+    #[test]
+    fn reading_a_non_regular_file_is_bounded() {
+        // /dev/zero reports no size: the read itself must stop at the limit.
+        let e = read_bounded("/dev/zero", 1000).unwrap_err().to_string();
+        assert!(e.contains("/dev/zero") && e.contains("1000 bytes"), "{e}");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ok.csv");
+        std::fs::write(&path, "r_deg,u_deg,traj,t_s,phi_deg\n").unwrap();
+        assert!(read_bounded(path.to_str().unwrap(), 1000).is_ok());
     }
 }
