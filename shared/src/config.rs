@@ -8,6 +8,9 @@ use serde::{Deserialize, Serialize};
 use std::path::Path;
 
 /// A configuration problem, always naming the field (dotted TOML path).
+/// Largest config file read (1 MiB).
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("config field `{field}`: {rule}")]
@@ -397,7 +400,24 @@ impl Config {
             path: path.display().to_string(),
             source: e,
         };
-        let text = std::fs::read_to_string(path).map_err(io)?;
+        // Bounded, so a wrong path (`/dev/zero`, a disk image) fails at once.
+        let mut bytes = Vec::new();
+        std::io::Read::read_to_end(
+            &mut std::io::Read::take(std::fs::File::open(path).map_err(io)?, MAX_CONFIG_BYTES + 1),
+            &mut bytes,
+        )
+        .map_err(io)?;
+        if bytes.len() as u64 > MAX_CONFIG_BYTES {
+            return Err(io(std::io::Error::other(format!(
+                "larger than {MAX_CONFIG_BYTES} bytes: not a Tandem config (they are a few KB)"
+            ))));
+        }
+        let text = String::from_utf8(bytes).map_err(|e| {
+            io(std::io::Error::new(
+                std::io::ErrorKind::InvalidData,
+                format!("not UTF-8 text: {e}"),
+            ))
+        })?;
         let mut cfg = Self::from_toml_str(&text, &path.display().to_string())?;
         if let Some(file) = &cfg.roll_library.file {
             if Path::new(file).is_relative() && !file.starts_with(LIBRARY_CONTENT_PREFIX) {
@@ -1230,6 +1250,18 @@ mod tests {
         for name in PRESETS {
             Config::preset(name).unwrap();
         }
+    }
+
+    #[test]
+    fn config_files_are_read_bounded() {
+        // Used to read `/dev/zero` forever.
+        let e = Config::from_file(Path::new("/dev/zero")).unwrap_err().to_string();
+        assert!(e.contains("/dev/zero") && e.contains("larger than"), "{e}");
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("bin.toml");
+        std::fs::write(&p, [0xff, 0xfe, b'\n']).unwrap();
+        let e = Config::from_file(&p).unwrap_err().to_string();
+        assert!(e.contains("bin.toml") && e.contains("UTF-8"), "{e}");
     }
 
     #[test]
