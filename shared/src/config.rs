@@ -176,6 +176,13 @@ pub struct RegressionConfig {
     /// Square-root lasso penalty; 0 means plain least squares.
     pub lambda: f64,
     pub symmetry: Symmetry,
+    /// SPEC 6.1: common random numbers across the actions of one mesh
+    /// point (the task stream is keyed without the action), so the fitted
+    /// Q of two actions share their simulation noise and the argmin sees
+    /// the contrast with less variance. Off in the paper; left out of the
+    /// TOML when off, so existing configs and digests are unchanged.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub common_random_numbers: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -146,9 +146,14 @@ impl TrainingContext {
     /// task keeps its draws, so `exact` trains bit-identically to the part
     /// of `none` it keeps, and differences between modes come only from
     /// the states a reduction maps.
-    fn task_stream(&self, key: TaskKey) -> StreamKey {
+    pub fn task_stream(&self, key: TaskKey) -> StreamKey {
         let rp = self.roll_pairs()[key.roll_pair];
-        let a = slot_action(&self.eval.rolls, rp, key.slot).map_or([u8::MAX; 2], |a| a.0);
+        // Under common random numbers every action of a point replays one
+        // stream (u8::MAX is never a roll index).
+        let a = match self.config.regression.common_random_numbers {
+            true => [u8::MAX; 2],
+            false => slot_action(&self.eval.rolls, rp, key.slot).map_or([u8::MAX; 2], |a| a.0),
+        };
         let part = self.partition();
         let per = part.cells_per_combo() as u64;
         let (c1, c2) = part.cell_pair(key.cell);

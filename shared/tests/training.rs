@@ -244,3 +244,34 @@ fn exact_and_none_agree_up_to_monte_carlo_noise() {
     );
     assert!(rate >= 0.95, "agreement {rate}");
 }
+
+#[test]
+fn common_random_numbers_replay_one_stream_for_every_action_of_a_point() {
+    // SPEC 6.1: with the option, the tasks of one (k, roll pair, cell)
+    // differ only in their action, so they must draw from one stream;
+    // without it (the paper), each action has its own.
+    let mut cfg = tiny(Symmetry::Paper, 2, 100);
+    let lib = RollLibrary::synthesize(&cfg).unwrap();
+    let keys = |ctx: &TrainingContext| {
+        let tasks: Vec<TaskKey> = ctx
+            .tasks(0)
+            .into_iter()
+            .filter(|t| t.roll_pair == 0 && t.cell == 0)
+            .collect();
+        assert!(tasks.len() > 1, "several actions per point");
+        tasks.iter().map(|&t| ctx.task_stream(t)).collect::<Vec<_>>()
+    };
+    let independent = keys(&TrainingContext::new(&cfg, &lib).unwrap());
+    assert!(independent.windows(2).all(|w| w[0] != w[1]));
+    cfg.regression.common_random_numbers = true;
+    let crn_ctx = TrainingContext::new(&cfg, &lib).unwrap();
+    let common = keys(&crn_ctx);
+    assert!(common.windows(2).all(|w| w[0] == w[1]));
+    // Another cell or step is another stream.
+    let other = crn_ctx.tasks(0).into_iter().find(|t| t.cell == 1).unwrap();
+    assert_ne!(crn_ctx.task_stream(other), common[0]);
+    // The option is left out of the TOML when off (preset digests stay).
+    assert!(cfg.to_toml().contains("common_random_numbers = true"));
+    cfg.regression.common_random_numbers = false;
+    assert!(!cfg.to_toml().contains("common_random_numbers"));
+}
