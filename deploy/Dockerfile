@@ -20,7 +20,7 @@ COPY . .
 RUN --mount=type=cache,target=/usr/local/cargo/registry,sharing=locked \
     --mount=type=cache,target=/usr/local/cargo/git,sharing=locked \
     --mount=type=cache,target=/src/target,sharing=locked \
-    cargo build --release --locked -p tandem-coordinator -p tandem-worker \
+    cargo build --release --locked -p tandem-cli -p tandem-worker \
  && install -D -m 0755 -t /out target/release/tandem target/release/tandem-worker
 
 FROM debian:bookworm-slim AS runtime

@@ -37,7 +37,7 @@ kubernetes_validate.utils.schema_contents = functools.lru_cache(maxsize=None)(
 
 K8S_VERSIONS = ("1.30.0", "1.37.0")
 
-# The binaries' flags (keep in step with coordinator/src/cli.rs and the
+# The binaries' flags (keep in step with coordinator/cli/src/cli.rs and the
 # worker's CLI). Values: None = takes no value.
 TRAIN_FLAGS = {
     "--preset": "value", "--config": "value", "--job": "value", "--store": "value",

@@ -3,7 +3,7 @@
 # worker per node (the first node included), the store on a shared
 # filesystem.
 #
-#   cargo build --release -p tandem-coordinator -p tandem-worker
+#   cargo build --release -p tandem-cli -p tandem-worker
 #   sbatch deploy/slurm/tandem.sbatch                      # from the repo root
 #   sbatch --nodes=8 --export=ALL,TANDEM_PRESET=quick,TANDEM_JOB=quick deploy/slurm/tandem.sbatch
 #

@@ -11,6 +11,7 @@
 //! run gives the single-process digest.
 
 use crate::cli::{BenchStoreArgs, BenchWorkersArgs};
+use crate::local::{self, ServeOptions};
 use anyhow::{anyhow, bail, Context, Result};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -18,7 +19,6 @@ use tandem::store::{JobKind, Manifest, PolicyStore, MANIFEST_SCHEMA};
 use tandem::training::TrainingContext;
 use tandem::RollLibrary;
 use tandem_coordinator::job::{open_job, Job, JobOptions, Model, StartMode};
-use tandem_coordinator::local::{self, ServeOptions};
 
 /// Wall and CPU seconds of `f`.
 fn timed<T>(f: impl FnOnce() -> Result<T>) -> Result<(T, f64, f64)> {

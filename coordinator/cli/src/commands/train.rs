@@ -6,6 +6,7 @@
 //! through the same leases, checkpoints and commits.
 
 use crate::cli::{Baseline, TrainArgs};
+use crate::local::{self, ServeOptions};
 use anyhow::{anyhow, bail, Context, Result};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::sync::Arc;
@@ -16,7 +17,6 @@ use tandem::uncoordinated::UncoordinatedContext;
 use tandem::RollLibrary;
 use tandem_coordinator::job::{open_job, Job, JobOptions, Model, Phase, StartMode};
 use tandem_coordinator::lease::LeaseConfig;
-use tandem_coordinator::local::{self, ServeOptions};
 use tandem_coordinator::service::TlsFiles;
 
 pub fn run(args: &TrainArgs) -> Result<()> {

@@ -6,6 +6,7 @@
 mod cli;
 mod commands;
 mod figures;
+mod local;
 mod output;
 mod plot;
 
