@@ -254,13 +254,7 @@ fn encode(r: &LeaseRecord) -> Vec<u8> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn rt() -> tokio::runtime::Runtime {
-        tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-            .unwrap()
-    }
+    use crate::store::test_runtime as rt;
 
     async fn plant(s: &PolicyStore, job: &str, g: u64, rec: &LeaseRecord) {
         s.replace(&path(job, g), encode(rec)).await.unwrap();

@@ -523,25 +523,23 @@ impl PolicyStore {
     /// Writes raw bytes at a path (tests use this to corrupt objects).
     #[doc(hidden)]
     pub async fn overwrite_raw(&self, path: &str, bytes: Vec<u8>) -> Result<(), StoreError> {
-        let p = Path::from(path);
-        self.inner
-            .put(&p, PutPayload::from(bytes))
-            .await
-            .map_err(Self::obj_err(&p))?;
-        Ok(())
+        self.replace(path, bytes).await
     }
+}
+
+/// A one-thread runtime for the store's async API in unit tests.
+#[cfg(test)]
+pub(crate) fn test_runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
 }
 
 #[cfg(test)]
 mod tests {
+    use super::test_runtime as rt;
     use super::*;
-
-    fn rt() -> tokio::runtime::Runtime {
-        tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-            .unwrap()
-    }
 
     fn manifest(version: u64) -> Manifest {
         Manifest {
