@@ -49,18 +49,34 @@ pub fn worker_bin() -> PathBuf {
 /// starts are paced ([`TASK_DELAY_MS`]) to keep steps long enough for the
 /// fault scenarios to act mid-step.
 pub fn tiny_config(seed: u64) -> Config {
-    let mut c = Config::preset("quick").expect("quick preset");
-    c.seed = seed;
-    c.timing.horizon = 3;
+    let mut c = small_quick(seed);
     c.uav.roll_set_deg = vec![-15.0, 0.0, 15.0];
-    c.partition.cells = [2, 2, 1, 2, 2, 1, 1];
     c.partition.points_per_cell = 120;
-    c.roll_library.trajectories = 10;
     // The transient start's rolls must be in the smaller roll set.
     c.evaluation.transient_z0[3] = 0.0;
     c.evaluation.transient_z0[7] = 0.0;
     c.validate().expect("tiny config is valid");
     c
+}
+
+/// The quick preset shrunk to seconds, for CLI tests: 3 steps, 16 cells
+/// of 150 points, 10 roll trajectories, quick's full roll set.
+pub fn small_quick(seed: u64) -> Config {
+    let mut c = Config::preset("quick").expect("quick preset");
+    c.seed = seed;
+    c.timing.horizon = 3;
+    c.partition.cells = [2, 2, 1, 2, 2, 1, 1];
+    c.partition.points_per_cell = 150;
+    c.roll_library.trajectories = 10;
+    c.validate().expect("small quick config is valid");
+    c
+}
+
+/// [`small_quick`] written to `dir/NAME`; its path.
+pub fn write_small_quick(dir: &Path, name: &str, seed: u64) -> String {
+    let p = dir.join(name);
+    std::fs::write(&p, small_quick(seed).to_toml()).expect("write config");
+    p.to_string_lossy().into_owned()
 }
 
 /// `tiny_config` with a small uncoordinated grid (25 x 25 positions, 8

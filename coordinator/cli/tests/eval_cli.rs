@@ -40,16 +40,7 @@ fn p(path: &Path) -> &str {
 /// The quick preset shrunk to seconds (as in train_cli.rs): 3 steps, 16
 /// cells of 150 points.
 fn tiny_config(dir: &Path) -> String {
-    let out = ok(&["config", "show", "--preset", "quick"]);
-    let text = out
-        .replace("horizon = 10", "horizon = 3")
-        .replace("cells = [2, 2, 2, 2, 2, 2, 1]", "cells = [2, 2, 1, 2, 2, 1, 1]")
-        .replace("points_per_cell = 4000", "points_per_cell = 150")
-        .replace("trajectories = 100", "trajectories = 10");
-    assert!(text.contains("horizon = 3") && text.contains("points_per_cell = 150"));
-    let path = dir.join("tiny.toml");
-    std::fs::write(&path, text).unwrap();
-    path.to_string_lossy().into_owned()
+    tandem_e2e::write_small_quick(dir, "tiny.toml", 20240601)
 }
 
 /// Trains the tiny job `t` into `dir/store`.

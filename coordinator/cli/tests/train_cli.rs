@@ -50,20 +50,7 @@ fn digest(stdout: &str) -> String {
 
 /// The quick preset shrunk to seconds: 3 steps, 16 cells of 150 points.
 fn tiny_config(dir: &Path, seed: u64) -> String {
-    let out = ok(&tandem(&["config", "show", "--preset", "quick"]));
-    let text = out
-        .replace("horizon = 10", "horizon = 3")
-        .replace("cells = [2, 2, 2, 2, 2, 2, 1]", "cells = [2, 2, 1, 2, 2, 1, 1]")
-        .replace("points_per_cell = 4000", "points_per_cell = 150")
-        .replace("trajectories = 100", "trajectories = 10")
-        .replace("seed = 20240601", &format!("seed = {seed}"));
-    assert!(
-        text.contains("horizon = 3") && text.contains("points_per_cell = 150"),
-        "{text}"
-    );
-    let path = dir.join(format!("tiny{seed}.toml"));
-    std::fs::write(&path, text).unwrap();
-    path.to_string_lossy().into_owned()
+    tandem_e2e::write_small_quick(dir, &format!("tiny{seed}.toml"), seed)
 }
 
 #[test]
