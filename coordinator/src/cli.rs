@@ -233,6 +233,10 @@ pub struct QueryArgs {
     /// expected barrier-augmented cost to go), lowest first.
     #[arg(long)]
     pub values: bool,
+    /// Refuse a state outside the policy's domain instead of warning and
+    /// clamping it into the nearest cell.
+    #[arg(long)]
+    pub strict: bool,
 }
 
 #[derive(Debug, Args)]

@@ -279,3 +279,58 @@ fn read_only_commands_refuse_a_missing_store_and_create_nothing() {
         assert!(!missing.exists(), "{args:?} created the store directory");
     }
 }
+
+#[test]
+fn query_warns_about_or_refuses_states_outside_the_policy_domain() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(dir.path(), 3);
+    let store = dir.path().join("store");
+    let store = store.to_str().unwrap();
+    ok(&tandem(&[
+        "train", "--config", &cfg, "--job", "d", "--store", store, "--quiet",
+    ]));
+    let query = |state: &str, strict: bool| {
+        let mut a = vec![
+            "policy", "query", "--job", "d", "--store", store, "--state", state,
+        ];
+        if strict {
+            a.push("--strict");
+        }
+        tandem(&a)
+    };
+
+    // Inside the domain: no warning, and --strict answers the same.
+    let inside = "60,10,-90,0,-20,70,45,15,8.5";
+    let o = query(inside, false);
+    let q = ok(&o);
+    assert!(o.stderr.is_empty(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(ok(&query(inside, true)), q);
+
+    // Far outside: a decision, with one warning per clamped field naming
+    // it, its value and the domain; --strict refuses with the same words.
+    let far = "1e300,10,-90,0,-20,70,45,15,100";
+    let o = query(far, false);
+    ok(&o);
+    let warn = String::from_utf8_lossy(&o.stderr).into_owned();
+    let lines: Vec<&str> = warn.lines().collect();
+    assert_eq!(lines.len(), 2, "{warn}");
+    assert!(
+        lines[0].starts_with("warning: --state x1 = 1e300 m is outside the policy's domain = ["),
+        "{warn}"
+    );
+    assert!(
+        lines[1].starts_with("warning: --state v = 100 m/s is outside the policy's domain = ["),
+        "{warn}"
+    );
+    let e = err(&query(far, true));
+    assert!(
+        e.contains("--state x1 = 1e300 m is outside") && e.contains("--state v = 100 m/s is outside"),
+        "{e}"
+    );
+
+    // Non-finite values are refused with or without --strict.
+    for bad in ["nan,10,-90,0,-20,70,45,15,8.5", "60,10,-90,0,-20,1e999,45,15,8.5"] {
+        let e = err(&query(bad, false));
+        assert!(e.contains("not finite"), "{e}");
+    }
+}

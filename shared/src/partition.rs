@@ -419,6 +419,23 @@ impl Partition {
         &self.boxes
     }
 
+    /// The smallest box holding every cell's domain: the policy's domain
+    /// along each coordinate of canonical `chi` (where its fits are data,
+    /// not extrapolation).
+    pub fn hull(&self) -> CellBox {
+        let mut h = CellBox {
+            lo: [f64::INFINITY; 7],
+            hi: [f64::NEG_INFINITY; 7],
+        };
+        for b in &self.boxes {
+            for j in 0..7 {
+                h.lo[j] = h.lo[j].min(b.lo[j]);
+                h.hi[j] = h.hi[j].max(b.hi[j]);
+            }
+        }
+        h
+    }
+
     /// `chi` clamped into cell `id`'s domain (nearest point of the box).
     #[inline]
     pub fn clamp(&self, id: CellId, chi: &[f64; 7]) -> [f64; 7] {

@@ -671,6 +671,79 @@ impl Controller {
     pub fn decide(&self, s: &State) -> JointAction {
         self.ev.decide(&self.q0, s).0
     }
+
+    /// The coordinates of `s` outside the policy's domain (the hull of its
+    /// cells' boxes), in the caller's frame: `decide` clamps them. Headings
+    /// are not checked: they wrap, and the mesh covers the whole circle.
+    pub fn out_of_domain(&self, s: &State) -> Vec<OutOfDomain> {
+        self.ev.out_of_domain(s)
+    }
+}
+
+/// A state coordinate outside the policy's domain (see
+/// [`Controller::out_of_domain`]), in the frame of the state given.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OutOfDomain {
+    /// `x1`, `y1`, `x2`, `y2` or `v` (the order of `x1,y1,psi1,r1,x2,y2,psi2,r2,v`).
+    pub field: &'static str,
+    pub value: f64,
+    /// The domain along this coordinate.
+    pub lo: f64,
+    pub hi: f64,
+    /// What the policy evaluates instead (the clamp into the state's cell).
+    pub clamped: f64,
+}
+
+impl QEvaluator {
+    fn out_of_domain(&self, s: &State) -> Vec<OutOfDomain> {
+        use crate::symmetry::SymmetryMap;
+        let Some(l) = self.locate(s) else {
+            return Vec::new();
+        };
+        let (reflect, relabel) = match l.map {
+            SymmetryMap::Identity => (false, false),
+            SymmetryMap::Reflect => (true, false),
+            SymmetryMap::Relabel => (false, true),
+            SymmetryMap::ReflectRelabel => (true, true),
+        };
+        let (c, _) = self.sym.canonicalize(s);
+        let chi = c.chi();
+        let hull = self.partition.hull();
+        let names = [["x1", "y1"], ["x2", "y2"]];
+        let mut out = Vec::new();
+        for j in [0, 1, 3, 4, 6] {
+            let (v, lo, hi) = (chi[j], hull.lo[j], hull.hi[j]);
+            if v >= lo && v <= hi {
+                continue;
+            }
+            let (field, neg) = match j {
+                6 => ("v", false),
+                _ => {
+                    // Canonical UAV i is the caller's UAV i, or the other
+                    // one when relabelled; reflection negates y.
+                    let i = usize::from(j >= 3) ^ usize::from(relabel);
+                    let is_y = j == 1 || j == 4;
+                    (names[i][usize::from(is_y)], is_y && reflect)
+                }
+            };
+            let (value, lo, hi, clamped) = if neg {
+                (-v, -hi, -lo, -l.x[j])
+            } else {
+                (v, lo, hi, l.x[j])
+            };
+            out.push(OutOfDomain {
+                field,
+                value,
+                lo,
+                hi,
+                clamped,
+            });
+        }
+        // The caller's field order, whatever the relabelling did.
+        let order = ["x1", "y1", "x2", "y2", "v"];
+        out.sort_by_key(|o| order.iter().position(|&f| f == o.field));
+        out
+    }
 }
 
 #[cfg(test)]
@@ -770,6 +843,30 @@ mod tests {
                 );
             assert_eq!(a, best.0);
             assert!((v - best.1).abs() <= 1e-9 * v.abs().max(1.0));
+        }
+    }
+
+    #[test]
+    fn out_of_domain_names_the_callers_fields_in_every_symmetry_mode() {
+        use crate::config::Symmetry;
+        for mode in [Symmetry::None, Symmetry::Exact, Symmetry::Paper] {
+            let (c, ev, q) = setup(mode);
+            let ctl = Controller { ev, q0: q };
+            let mut rng = Stream::new(6, Purpose::Test, &[]);
+            for _ in 0..200 {
+                let mut s = initial_condition(&c, &ctl.ev.rolls, &mut rng);
+                s.uav[0].x = 1e300;
+                s.uav[1].y = -1e6 * s.uav[1].y.signum();
+                s.v = 100.0;
+                let o = ctl.out_of_domain(&s);
+                let fields: Vec<_> = o.iter().map(|o| o.field).collect();
+                assert_eq!(fields, ["x1", "y2", "v"], "{mode:?} {s:?} {o:?}");
+                assert_eq!((o[0].value, o[1].value, o[2].value), (1e300, s.uav[1].y, 100.0));
+                for d in &o {
+                    assert!(d.lo <= d.hi && d.clamped >= d.lo && d.clamped <= d.hi, "{d:?}");
+                    assert!(d.value < d.lo || d.value > d.hi, "{d:?}");
+                }
+            }
         }
     }
 

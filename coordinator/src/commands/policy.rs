@@ -251,6 +251,22 @@ pub fn query(args: &QueryArgs) -> Result<()> {
         (None, None) => bail!("give --job or --policy"),
     };
     let state = state_from_cli(&args.state, controller.rolls())?;
+    let clamps: Vec<String> = controller
+        .out_of_domain(&state)
+        .iter()
+        .filter_map(|d| {
+            let unit = if d.field == "v" { "m/s" } else { "m" };
+            let what = format!("--state {} = {} {unit}", d.field, num(d.value));
+            let e = super::sample::outside(&what, d.value, "the policy's domain", round(d.lo), round(d.hi))?;
+            Some(format!("{e} (clamped to {} {unit})", round(d.clamped)))
+        })
+        .collect();
+    if args.strict && !clamps.is_empty() {
+        bail!("{} (--strict)", clamps.join("; "));
+    }
+    for c in &clamps {
+        eprintln!("warning: {c}");
+    }
     let a = controller.decide(&state);
     let rolls = controller.rolls();
     let mut out = format!("u1 {}\nu2 {}\n", rolls.deg(a.0[0]), rolls.deg(a.0[1]));
@@ -263,6 +279,20 @@ pub fn query(args: &QueryArgs) -> Result<()> {
         }
     }
     output::emit(None, &out)
+}
+
+/// Shortest form that reads back to `x`, in exponent form when long.
+fn num(x: f64) -> String {
+    if x != 0.0 && !(1e-4..1e9).contains(&x.abs()) {
+        format!("{x:e}")
+    } else {
+        x.to_string()
+    }
+}
+
+/// Domain edges to the millimetre: enough to act on, short to read.
+fn round(x: f64) -> f64 {
+    (x * 1000.0).round() / 1000.0
 }
 
 /// `x1,y1,psi1,r1,x2,y2,psi2,r2,v` with angles in degrees.

@@ -91,12 +91,23 @@ pub fn uav_inputs(cfg: &Config, roll: f64, setpoint: f64) -> Result<(RollIndex, 
     Ok((r, u))
 }
 
+/// `None` if `lo <= v <= hi` (NaN is outside), else the message naming
+/// the input (`what`, e.g. `--speed 100 m/s`) and the domain.
+pub fn outside(what: &str, v: f64, domain: &str, lo: f64, hi: f64) -> Option<String> {
+    (!(v >= lo && v <= hi)).then(|| format!("{what} is outside {domain} = [{lo}, {hi}]"))
+}
+
 /// Validates the initial target speed against the config's bounds.
 pub fn target_speed(cfg: &Config, v: f64) -> Result<f64> {
     let (lo, hi) = (cfg.target.v_min, cfg.target.v_max);
-    // Written so that NaN fails too.
-    if !(v >= lo && v <= hi) {
-        bail!("--speed {v} m/s is outside [target.v_min, target.v_max] = [{lo}, {hi}]");
+    if let Some(e) = outside(
+        &format!("--speed {v} m/s"),
+        v,
+        "[target.v_min, target.v_max]",
+        lo,
+        hi,
+    ) {
+        bail!("{e}");
     }
     Ok(v)
 }
