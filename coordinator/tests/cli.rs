@@ -366,3 +366,55 @@ fn plots_are_png_or_svg() {
     // Only the two plots: no temporaries left behind.
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 2);
 }
+
+/// `tandem policy list --store s3://…` with only `vars` in the environment
+/// and the endpoint at a closed loopback port: no request leaves the host.
+fn s3_list(vars: &[(&str, &str)]) -> Output {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("a free loopback port")
+        .port();
+    Command::new(env!("CARGO_BIN_EXE_tandem"))
+        .args(["policy", "list", "--store", "s3://bucket/prefix"])
+        .env_clear()
+        .env("AWS_ENDPOINT_URL", format!("http://127.0.0.1:{port}"))
+        .env("AWS_ALLOW_HTTP", "true")
+        .envs(vars.iter().copied())
+        .output()
+        .expect("the tandem binary runs")
+}
+
+#[test]
+fn s3_without_credentials_names_the_missing_variables() {
+    let o = s3_list(&[]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(
+        e.contains("store s3://bucket/prefix: no S3 credentials: AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY are not set; set AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY"),
+        "{e}"
+    );
+    assert!(
+        !e.contains("api/token") && !e.contains("Generic S3 error"),
+        "no metadata request: {e}"
+    );
+
+    let o = s3_list(&[("AWS_ACCESS_KEY_ID", "k")]);
+    let e = stderr(&o);
+    assert!(!o.status.success());
+    assert!(
+        e.contains("AWS_ACCESS_KEY_ID is set but AWS_SECRET_ACCESS_KEY is not"),
+        "{e}"
+    );
+    let o = s3_list(&[("AWS_WEB_IDENTITY_TOKEN_FILE", "/tmp/token")]);
+    let e = stderr(&o);
+    assert!(
+        e.contains("AWS_WEB_IDENTITY_TOKEN_FILE is set but AWS_ROLE_ARN is not"),
+        "{e}"
+    );
+
+    // With credentials the store opens and the request itself fails.
+    let o = s3_list(&[("AWS_ACCESS_KEY_ID", "k"), ("AWS_SECRET_ACCESS_KEY", "s")]);
+    let e = stderr(&o);
+    assert!(!o.status.success());
+    assert!(!e.contains("no S3 credentials") && e.contains("127.0.0.1"), "{e}");
+}

@@ -141,6 +141,60 @@ fn check_job(job: &str) -> Result<(), StoreError> {
     }
 }
 
+/// Why `b` has no credentials, or `None` if it has a source: the ones
+/// `AmazonS3Builder::build` tries, in its order. Without any it falls back
+/// to the EC2 instance metadata endpoint and, off EC2, the first request
+/// fails with that endpoint's raw error; so the fallback is used only when
+/// asked for with `AWS_METADATA_ENDPOINT`.
+fn s3_credentials_missing(b: &object_store::aws::AmazonS3Builder) -> Option<String> {
+    use object_store::aws::AmazonS3ConfigKey as K;
+    let set = |k: K| b.get_config_value(&k).is_some_and(|v| !v.is_empty());
+    let skip = b.get_config_value(&K::SkipSignature).is_some_and(|v| v == "true");
+    let fix = "set AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY (plus AWS_SESSION_TOKEN for temporary \
+               credentials), or AWS_WEB_IDENTITY_TOKEN_FILE with AWS_ROLE_ARN, or \
+               AWS_CONTAINER_CREDENTIALS_RELATIVE_URI, or AWS_CONTAINER_CREDENTIALS_FULL_URI with \
+               AWS_CONTAINER_AUTHORIZATION_TOKEN_FILE; on EC2 with an instance role set \
+               AWS_METADATA_ENDPOINT=http://169.254.169.254; for a public bucket AWS_SKIP_SIGNATURE=true";
+    let pair = |a: K, an: &str, b: K, bn: &str| match (set(a), set(b)) {
+        (true, false) => Some(format!("{an} is set but {bn} is not")),
+        (false, true) => Some(format!("{bn} is set but {an} is not")),
+        _ => None,
+    };
+    let half = pair(
+        K::AccessKeyId,
+        "AWS_ACCESS_KEY_ID",
+        K::SecretAccessKey,
+        "AWS_SECRET_ACCESS_KEY",
+    )
+    .or_else(|| {
+        pair(
+            K::WebIdentityTokenFile,
+            "AWS_WEB_IDENTITY_TOKEN_FILE",
+            K::RoleArn,
+            "AWS_ROLE_ARN",
+        )
+    })
+    .or_else(|| {
+        pair(
+            K::ContainerCredentialsFullUri,
+            "AWS_CONTAINER_CREDENTIALS_FULL_URI",
+            K::ContainerAuthorizationTokenFile,
+            "AWS_CONTAINER_AUTHORIZATION_TOKEN_FILE",
+        )
+    });
+    let any = skip
+        || (set(K::AccessKeyId) && set(K::SecretAccessKey))
+        || (set(K::WebIdentityTokenFile) && set(K::RoleArn))
+        || set(K::ContainerCredentialsRelativeUri)
+        || (set(K::ContainerCredentialsFullUri) && set(K::ContainerAuthorizationTokenFile))
+        || set(K::MetadataEndpoint);
+    if any {
+        return None;
+    }
+    let why = half.unwrap_or_else(|| "AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY are not set".into());
+    Some(format!("no S3 credentials: {why}; {fix}"))
+}
+
 impl PolicyStore {
     /// Opens `file:///abs/dir`, `memory://`, `s3://bucket[/prefix]`, or a
     /// plain directory path (created if absent).
@@ -176,6 +230,9 @@ impl PolicyStore {
                 return Err(err("s3:// URLs need a bucket (s3://bucket/prefix)".into()));
             }
             let mut b = object_store::aws::AmazonS3Builder::from_env().with_bucket_name(bucket);
+            if let Some(missing) = s3_credentials_missing(&b) {
+                return Err(err(missing));
+            }
             // Local S3-compatible servers (MinIO, moto) often lack a region.
             if std::env::var_os("AWS_REGION").is_none() && std::env::var_os("AWS_DEFAULT_REGION").is_none() {
                 b = b.with_region("us-east-1");
