@@ -23,7 +23,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tandem::lasso::LassoWorkspace;
 use tandem::policy::{StepBlob, StepQ};
-use tandem::store::{JobKind, PolicyStore};
+use tandem::store::{JobKind, PolicyStore, StoreError};
 use tandem::training::{FitRecord, TaskKey, TrainingContext, TrainingError};
 use tandem::uncoordinated::{run_chunk, ChunkResult, UncoordinatedContext, UncoordinatedTask, ValueTable};
 use tandem::{Config, RollLibrary};
@@ -231,9 +231,60 @@ impl Worker {
                 if url == "memory://" {
                     bail!("the coordinator's store is memory://, which a separate worker process cannot reach; give the workers a shared store (--store)");
                 }
-                Ok(PolicyStore::open(&url)?)
+                // Read-only: a mistyped directory must not become a new,
+                // empty store.
+                PolicyStore::open_existing(&url).map_err(|e| match e {
+                    StoreError::Open { msg, .. } => anyhow!("{}: {msg}", self.store_name(&url)),
+                    e => anyhow!("{}: {e}", self.store_name(&url)),
+                })
             }
         }
+    }
+
+    /// How errors name the store: the `--store` override, or the
+    /// coordinator's URL as this worker opened it.
+    fn store_name(&self, url: &str) -> String {
+        match &self.opts.store {
+            StoreChoice::Url(Some(_)) => format!("the worker's --store {url}"),
+            _ => format!("the coordinator's store {url}"),
+        }
+    }
+
+    /// A job input blob, with one sentence for the errors a wrong store
+    /// gives (the blob is absent): its hash, what it is, which store.
+    async fn input_blob(
+        &self,
+        store: &PolicyStore,
+        inputs: &pb::JobInputs,
+        hex: &str,
+        what: &str,
+    ) -> Result<Vec<u8>> {
+        let url = store.url();
+        store.get_blob(hex).await.map_err(|e| match &e {
+            StoreError::Object {
+                source: object_store::Error::NotFound { .. },
+                ..
+            } => {
+                let hint = match &self.opts.store {
+                    StoreChoice::Url(Some(_)) => format!(
+                        "the worker's store is not the coordinator's ({})",
+                        inputs.store_url
+                    ),
+                    _ => "this worker does not see the coordinator's store there; give it the \
+                          same store as it reaches it with --store"
+                        .to_string(),
+                };
+                anyhow!(
+                    "{} has no blob {hex} (the job's {what}): {hint}",
+                    self.store_name(url)
+                )
+            }
+            // StoreError's Display already holds its cause: no chain.
+            _ => anyhow!(
+                "{}: reading the job's {what} (blob {hex}): {e}",
+                self.store_name(url)
+            ),
+        })
     }
 
     /// The job context for these inputs, built once.
@@ -245,8 +296,12 @@ impl Worker {
                 return Ok(c.model.clone());
             }
         }
-        let cfg_bytes = store.get_blob(&inputs.config_blob).await?;
-        let lib_bytes = store.get_blob(&inputs.roll_library_blob).await?;
+        let cfg_bytes = self
+            .input_blob(store, inputs, &inputs.config_blob, "config")
+            .await?;
+        let lib_bytes = self
+            .input_blob(store, inputs, &inputs.roll_library_blob, "roll library")
+            .await?;
         let cfg = Config::from_toml_str(
             &String::from_utf8(cfg_bytes).context("job config blob is not UTF-8")?,
             &format!("config blob {}", inputs.config_blob),
