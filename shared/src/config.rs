@@ -667,7 +667,11 @@ impl UncoordinatedConfig {
             return Err(invalid("uncoordinated.chunk_states", "must be at least 1"));
         }
         let (side, headings, speeds) = self.grid_sizes(target);
-        let states = (side * side) as u64 * headings as u64 * speeds as u64 * rolls as u64;
+        // Saturating: absurd steps or speed ranges must fail the check
+        // below, not overflow.
+        let states = [side, side, headings, speeds, rolls]
+            .iter()
+            .fold(1u64, |a, &n| a.saturating_mul(n as u64));
         if states > UNCOORDINATED_MAX_STATES {
             return Err(invalid(
                 "uncoordinated.position_step",

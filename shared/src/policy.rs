@@ -234,6 +234,18 @@ pub struct PolicyData {
     pub fit_summary: Vec<StepFitSummary>,
 }
 
+/// [`PolicyData`] as encoded, its config still TOML text: parsed apart,
+/// the config's error names its field (postcard reduces an error raised
+/// inside a `deserialize_with` to "Serde Deserialization Error").
+#[derive(Deserialize)]
+struct PolicyDataWire {
+    provenance: Provenance,
+    config: String,
+    partition: PartitionSpec,
+    steps: Vec<StepQ>,
+    fit_summary: Vec<StepFitSummary>,
+}
+
 /// `Q_0` alone, for deployment.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DeployedPolicy {
@@ -320,7 +332,15 @@ impl PolicyData {
 
     /// Decodes and validates (dimensions, finiteness, partition spec).
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, PolicyError> {
-        let p: PolicyData = decode(MAGIC_FULL, bytes)?;
+        let w: PolicyDataWire = decode(MAGIC_FULL, bytes)?;
+        let p = PolicyData {
+            config: Config::from_toml_str(&w.config, "embedded config")
+                .map_err(|e| PolicyError::Invalid(e.to_string()))?,
+            provenance: w.provenance,
+            partition: w.partition,
+            steps: w.steps,
+            fit_summary: w.fit_summary,
+        };
         p.config
             .validate()
             .map_err(|e| PolicyError::Invalid(e.to_string()))?;

@@ -1148,6 +1148,17 @@ pub fn solve(
     Ok(UncoordinatedPolicy::new(ctx, [a, b]))
 }
 
+/// [`UncoordinatedPolicy`] as encoded, its config still TOML text (see
+/// `policy::PolicyDataWire`: the config's error keeps its field).
+#[derive(Deserialize)]
+struct UncoordinatedPolicyWire {
+    provenance: Provenance,
+    config: String,
+    grid: GridSpec,
+    horizon: usize,
+    altitudes: [AltitudePolicy; 2],
+}
+
 /// The uncoordinated baseline: `pi_0` (and `V_0`) per altitude on the grid.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct UncoordinatedPolicy {
@@ -1213,7 +1224,7 @@ impl UncoordinatedPolicy {
         if found != UNCOORDINATED_SCHEMA {
             return Err(UncoordinatedError::Schema { found });
         }
-        let (p, rest): (UncoordinatedPolicy, _) =
+        let (w, rest): (UncoordinatedPolicyWire, _) =
             postcard::take_from_bytes(&bytes[12..]).map_err(|e| UncoordinatedError::Decode(e.to_string()))?;
         if !rest.is_empty() {
             return Err(UncoordinatedError::Decode(format!(
@@ -1221,6 +1232,14 @@ impl UncoordinatedPolicy {
                 rest.len()
             )));
         }
+        let p = UncoordinatedPolicy {
+            config: Config::from_toml_str(&w.config, "embedded config")
+                .map_err(|e| UncoordinatedError::Invalid(e.to_string()))?,
+            provenance: w.provenance,
+            grid: w.grid,
+            horizon: w.horizon,
+            altitudes: w.altitudes,
+        };
         p.validate()?;
         Ok(p)
     }

@@ -85,7 +85,10 @@ fn check<T, E: std::fmt::Display>(what: &str, f: impl FnOnce() -> Result<T, E>) 
     assert!(peak <= ALLOC_LIMIT, "{what}: allocated {peak} bytes at once");
     assert!(dt < Duration::from_secs(5), "{what}: took {dt:?}");
     if let Err(e) = r {
-        assert!(e.to_string().len() > 5, "{what}: error without words: `{e}`");
+        let m = e.to_string();
+        assert!(m.len() > 5, "{what}: error without words: `{m}`");
+        // postcard's stand-in for a custom error's lost message.
+        assert!(!m.contains("Serde Deserialization Error"), "{what}: `{m}`");
     }
 }
 
@@ -324,20 +327,16 @@ fn mutated_text(seed: &'static str) -> impl Strategy<Value = String> {
 /// The quick preset shrunk: 16 cells of 100 points, 3 steps, a 5 x 5
 /// uncoordinated grid with 4 headings and 3 speeds.
 fn tiny_toml() -> String {
-    let text = Config::preset("quick").expect("quick preset").to_toml();
-    let mut t = text
-        .replace("horizon = 10", "horizon = 3")
-        .replace("cells = [2, 2, 2, 2, 2, 2, 1]", "cells = [2, 2, 1, 2, 2, 1, 1]")
-        .replace("points_per_cell = 4000", "points_per_cell = 100")
-        .replace("trajectories = 100", "trajectories = 4")
-        .replace("position_max = 225.0", "position_max = 20.0")
-        .replace("position_step = 15.0", "position_step = 10.0")
-        .replace("heading_step_deg = 15.0", "heading_step_deg = 90.0")
-        .replace("speed_step = 1.0", "speed_step = 4.0");
-    if !t.ends_with('\n') {
-        t.push('\n');
-    }
-    t
+    let mut c = Config::preset("quick").expect("quick preset");
+    c.timing.horizon = 3;
+    c.partition.cells = [2, 2, 1, 2, 2, 1, 1];
+    c.partition.points_per_cell = 100;
+    c.roll_library.trajectories = 4;
+    c.uncoordinated.position_max = 20.0;
+    c.uncoordinated.position_step = 10.0;
+    c.uncoordinated.heading_step_deg = 90.0;
+    c.uncoordinated.speed_step = 4.0;
+    c.to_toml()
 }
 
 struct Seeds {
@@ -638,6 +637,55 @@ fn decode_manifest(b: &[u8]) -> Result<Manifest, tandem::store::StoreError> {
         assert_eq!(m.is_ok(), l.is_ok());
         m
     })
+}
+
+// --- Cases the fuzzer found, kept as regression tests.
+
+/// Found by `policy_file_fields`: an embedded config with a bad field was
+/// refused as "Serde Deserialization Error" (postcard drops the message of
+/// an error raised inside `deserialize_with`); now the field is named.
+#[test]
+fn found_embedded_config_error_names_the_field() {
+    let bad = seeds().toml.replace("horizon = 3\n", "horizon = 0\n");
+    assert_ne!(bad, seeds().toml);
+    let e = PolicyData::from_bytes(&raw_policy(&bad, &[]))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("timing.horizon"), "{e}");
+
+    #[derive(Serialize)]
+    struct RawUncoordinated<'a> {
+        provenance: &'a Provenance,
+        config: String,
+        grid: &'a tandem::uncoordinated::GridSpec,
+        horizon: usize,
+        altitudes: &'a [AltitudePolicy; 2],
+    }
+    let u = UncoordinatedPolicy::from_bytes(seeds().uncoordinated).expect("seed");
+    let raw = RawUncoordinated {
+        provenance: &u.provenance,
+        config: bad,
+        grid: &u.grid,
+        horizon: u.horizon,
+        altitudes: &u.altitudes,
+    };
+    let mut b = seeds().uncoordinated[..12].to_vec();
+    b.extend(postcard::to_allocvec(&raw).expect("encode"));
+    let e = UncoordinatedPolicy::from_bytes(&b).unwrap_err().to_string();
+    assert!(e.contains("timing.horizon"), "{e}");
+}
+
+/// Found by `config_toml`: `target.v_max = 147573952589676400` made the
+/// uncoordinated grid's state count overflow u64 (a panic in debug builds)
+/// instead of failing its size check.
+#[test]
+fn found_huge_speed_range_is_an_error_not_an_overflow() {
+    let t = seeds()
+        .toml
+        .replace("v_max = 12.5\n", "v_max = 147573952589676400\n");
+    assert_ne!(t, seeds().toml);
+    let e = Config::from_toml_str(&t, "fuzz").unwrap_err().to_string();
+    assert!(e.contains("uncoordinated"), "{e}");
 }
 
 proptest! {
