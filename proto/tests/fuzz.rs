@@ -3,8 +3,8 @@
 //! types (`to_record`, `to_result`, `required_key`, `required_chunk`,
 //! `job_kind`). Property: no panic; `Ok` or an error naming the field.
 //!
-//! `PROPTEST_CASES=200000 cargo test --release -p tandem-proto --test fuzz`
-//! runs longer.
+//! `PROPTEST_CASES=200000 cargo test -p tandem-proto --test fuzz` runs
+//! longer.
 
 use proptest::prelude::*;
 use prost::Message;

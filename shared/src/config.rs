@@ -616,9 +616,13 @@ impl UncoordinatedConfig {
     /// Grid points per axis: `(position_side, headings, speeds)`, for a
     /// section that passed validation.
     pub fn grid_sizes(&self, target: &TargetConfig) -> (usize, usize, usize) {
-        let side = 2 * (self.position_max / self.position_step).round() as usize + 1;
+        // Saturating (the casts saturate too): `validate` calls this on
+        // unchecked steps and refuses the sizes after.
+        let side = ((self.position_max / self.position_step).round() as usize)
+            .saturating_mul(2)
+            .saturating_add(1);
         let headings = (360.0 / self.heading_step_deg).round() as usize;
-        let speeds = ((target.v_max - target.v_min) / self.speed_step).round() as usize + 1;
+        let speeds = (((target.v_max - target.v_min) / self.speed_step).round() as usize).saturating_add(1);
         (side, headings, speeds)
     }
 

@@ -295,11 +295,23 @@ pub(crate) fn decode<T: for<'de> Deserialize<'de>>(magic: &[u8; 8], bytes: &[u8]
         LEGACY_SCHEMA => &bytes[12..],
         _ => return Err(PolicyError::Schema { found }),
     };
-    let (v, rest) = postcard::take_from_bytes(body).map_err(|e| PolicyError::Decode(e.to_string()))?;
+    let (v, rest) = postcard::take_from_bytes(body).map_err(|e| PolicyError::Decode(postcard_msg(e)))?;
     if !rest.is_empty() {
         return Err(PolicyError::Decode(format!("{} trailing bytes", rest.len())));
     }
     Ok(v)
+}
+
+/// A postcard error in words: its "Serde Deserialization Error" stands for
+/// a value serde refused (the message is dropped), in these files an
+/// unknown enum variant.
+pub(crate) fn postcard_msg(e: postcard::Error) -> String {
+    match e {
+        postcard::Error::SerdeDeCustom => {
+            "a field holds a value this build does not know (an unknown enum variant such as the symmetry mode)".into()
+        }
+        e => e.to_string(),
+    }
 }
 
 /// SHA-256 of a policy file's bytes, as `sha256sum` prints it: what

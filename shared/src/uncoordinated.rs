@@ -1224,8 +1224,8 @@ impl UncoordinatedPolicy {
         if found != UNCOORDINATED_SCHEMA {
             return Err(UncoordinatedError::Schema { found });
         }
-        let (w, rest): (UncoordinatedPolicyWire, _) =
-            postcard::take_from_bytes(&bytes[12..]).map_err(|e| UncoordinatedError::Decode(e.to_string()))?;
+        let (w, rest): (UncoordinatedPolicyWire, _) = postcard::take_from_bytes(&bytes[12..])
+            .map_err(|e| UncoordinatedError::Decode(crate::policy::postcard_msg(e)))?;
         if !rest.is_empty() {
             return Err(UncoordinatedError::Decode(format!(
                 "{} trailing bytes",
@@ -1361,8 +1361,8 @@ fn decode_blob<T: for<'de> Deserialize<'de>>(magic: &[u8; 8], bytes: &[u8]) -> R
     if found != UNCOORDINATED_SCHEMA {
         return Err(UncoordinatedError::Schema { found });
     }
-    let (v, rest) =
-        postcard::take_from_bytes(&bytes[12..]).map_err(|e| UncoordinatedError::Decode(e.to_string()))?;
+    let (v, rest) = postcard::take_from_bytes(&bytes[12..])
+        .map_err(|e| UncoordinatedError::Decode(crate::policy::postcard_msg(e)))?;
     if !rest.is_empty() {
         return Err(UncoordinatedError::Decode(format!(
             "{} trailing bytes",

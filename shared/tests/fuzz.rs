@@ -6,8 +6,9 @@
 //! random values for config fields). Property: no panic, no hang, no
 //! absurd allocation; the answer is `Ok` or an error that says something.
 //!
-//! `PROPTEST_CASES=200000 cargo test --release -p tandem-shared --test fuzz`
-//! runs longer (the default 256 cases a decoder keep CI cheap).
+//! `PROPTEST_CASES=200000 cargo test -p tandem-shared --test fuzz` runs
+//! longer (the default 256 cases a decoder keep CI cheap); the dev profile
+//! is optimised and keeps the overflow checks `--release` drops.
 
 use proptest::prelude::*;
 use serde::Serialize;
@@ -686,6 +687,48 @@ fn found_huge_speed_range_is_an_error_not_an_overflow() {
     assert_ne!(t, seeds().toml);
     let e = Config::from_toml_str(&t, "fuzz").unwrap_err().to_string();
     assert!(e.contains("uncoordinated"), "{e}");
+}
+
+/// Found by `config_toml` (30000 cases): `uncoordinated.speed_step =
+/// 2.39e-67` saturated the speed count to `usize::MAX`, and its `+ 1`
+/// overflowed (a panic in debug builds) before the grid size check.
+#[test]
+fn found_tiny_speed_step_is_an_error_not_an_overflow() {
+    let t = seeds()
+        .toml
+        .replace("speed_step = 4.0\n", "speed_step = 2.390882621892536e-67\n");
+    assert_ne!(t, seeds().toml);
+    let e = Config::from_toml_str(&t, "fuzz").unwrap_err().to_string();
+    assert!(e.contains("uncoordinated"), "{e}");
+}
+
+/// Found by `policy_file_bytes` (30000 cases): a symmetry mode outside the
+/// enum was still refused as "Serde Deserialization Error".
+#[test]
+fn found_unknown_symmetry_mode_is_named() {
+    #[derive(Serialize)]
+    struct RawDeployed<'a> {
+        provenance: &'a Provenance,
+        policy_digest: &'a str,
+        roll_set_deg: &'a [f64],
+        symmetry: u32,
+        partition: &'a PartitionSpec,
+        q0: &'a StepQ,
+    }
+    let d = DeployedPolicy::from_bytes(seeds().deployed).expect("seed");
+    let raw = RawDeployed {
+        provenance: &d.provenance,
+        policy_digest: &d.policy_digest,
+        roll_set_deg: &d.roll_set_deg,
+        symmetry: 7,
+        partition: &d.partition,
+        q0: &d.q0,
+    };
+    let mut b = seeds().deployed[..12].to_vec();
+    b.extend(postcard::to_allocvec(&raw).expect("encode"));
+    b.extend([0; 32]);
+    let e = DeployedPolicy::from_bytes(&reseal(b)).unwrap_err().to_string();
+    assert!(e.contains("unknown enum variant"), "{e}");
 }
 
 proptest! {
