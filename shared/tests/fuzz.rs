@@ -678,7 +678,8 @@ fn found_embedded_config_error_names_the_field() {
 
 /// Found by `config_toml`: `target.v_max = 147573952589676400` made the
 /// uncoordinated grid's state count overflow u64 (a panic in debug builds)
-/// instead of failing its size check.
+/// instead of failing its size check. The plausible ranges now refuse the
+/// field itself first (the grid's count saturates as well).
 #[test]
 fn found_huge_speed_range_is_an_error_not_an_overflow() {
     let t = seeds()
@@ -686,7 +687,7 @@ fn found_huge_speed_range_is_an_error_not_an_overflow() {
         .replace("v_max = 12.5\n", "v_max = 147573952589676400\n");
     assert_ne!(t, seeds().toml);
     let e = Config::from_toml_str(&t, "fuzz").unwrap_err().to_string();
-    assert!(e.contains("uncoordinated"), "{e}");
+    assert!(e.contains("target.v_max") && e.contains("plausible range"), "{e}");
 }
 
 /// Found by `config_toml` (30000 cases): `uncoordinated.speed_step =
