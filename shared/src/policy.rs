@@ -796,7 +796,7 @@ mod tests {
             ),
             (
                 "quick",
-                "4b440e424ba71b328eb261ff935df9144104dcf54d695e518e064501de89ff5d",
+                "adc3af38a8c9eb5ba4ce1645a89425a59fda6f5963d53df139fb96b30bdcc662",
             ),
         ] {
             let c = Config::preset(name).unwrap();
