@@ -251,6 +251,8 @@ fn common_random_numbers_replay_one_stream_for_every_action_of_a_point() {
     // differ only in their action, so they must draw from one stream;
     // without it (the paper), each action has its own.
     let mut cfg = tiny(Symmetry::Paper, 2, 100);
+    // quick has the option on; the paper's independent streams first.
+    cfg.regression.common_random_numbers = false;
     let lib = RollLibrary::synthesize(&cfg).unwrap();
     let keys = |ctx: &TrainingContext| {
         let tasks: Vec<TaskKey> = ctx
