@@ -12,7 +12,7 @@ use tandem::lasso::CellFit;
 use tandem::training::TaskKey;
 use tandem::uncoordinated::{ChunkResult, UncoordinatedTask};
 use tandem_proto::pb::coordinator_server::{Coordinator, CoordinatorServer};
-use tandem_proto::{pb, CheckToken, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
+use tandem_proto::{pb, CheckToken, TaskId, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use tonic::transport::{Identity, Server, ServerTlsConfig};
 use tonic::{Request, Response, Status};
 
@@ -73,10 +73,7 @@ impl CoordinatorService {
                             blob: blob.clone(),
                         })
                         .collect(),
-                    ..wire_lease(&g, ttl_ms, |key| pb::Task {
-                        key: Some(key.into()),
-                        ..pb::Task::default()
-                    })
+                    ..wire_lease(&g, ttl_ms, TaskId::Cell)
                 }),
                 LeaseOutcome::Wait => None,
             },
@@ -98,10 +95,7 @@ impl CoordinatorService {
                                 blob: blob.clone(),
                             })
                             .collect(),
-                        ..wire_lease(&g, ttl_ms, |key| pb::Task {
-                            chunk: Some(key.into()),
-                            ..pb::Task::default()
-                        })
+                        ..wire_lease(&g, ttl_ms, TaskId::Chunk)
                     })
                 }
                 LeaseOutcome::Wait => None,
@@ -256,7 +250,7 @@ impl Coordinator for CoordinatorService {
 }
 
 /// A granted lease on the wire, without the kind-specific fields.
-fn wire_lease<K: Copy>(g: &Grant<K>, ttl_ms: u32, task: impl Fn(K) -> pb::Task) -> pb::Lease {
+fn wire_lease<K: Copy>(g: &Grant<K>, ttl_ms: u32, id: impl Fn(K) -> TaskId) -> pb::Lease {
     pb::Lease {
         lease_id: g.lease_id,
         ttl_ms,
@@ -264,7 +258,7 @@ fn wire_lease<K: Copy>(g: &Grant<K>, ttl_ms: u32, task: impl Fn(K) -> pb::Task) 
         tasks: g
             .tasks
             .iter()
-            .map(|&(key, attempt)| pb::Task { attempt, ..task(key) })
+            .map(|&(key, attempt)| pb::Task::new(id(key), attempt))
             .collect(),
         ..pb::Lease::default()
     }
@@ -310,7 +304,7 @@ fn validate(job: &Job, k: usize, r: &pb::SubmitRequest) -> Result<Validated, Sta
             }
             let mut failures = Vec::with_capacity(r.failures.len());
             for f in &r.failures {
-                let key = tandem_proto::required_key(f.key, "failures.key")?;
+                let key = TaskId::cell(f.task_id(), "failures.id")?;
                 failures.push((key, f.attempt, failure_kind(f.kind)?, message(f)));
             }
             Ok(Validated::Cells(fits, failures))
@@ -330,7 +324,7 @@ fn validate(job: &Job, k: usize, r: &pb::SubmitRequest) -> Result<Validated, Sta
             }
             let mut failures = Vec::with_capacity(r.failures.len());
             for f in &r.failures {
-                let key = tandem_proto::required_chunk(f.chunk, "failures.chunk")?;
+                let key = TaskId::chunk(f.task_id(), "failures.id")?;
                 failures.push((key, f.attempt, failure_kind(f.kind)?, message(f)));
             }
             Ok(Validated::Chunks(chunks, failures))

@@ -248,6 +248,95 @@ pub fn required_chunk(
         .ok_or_else(|| ConvertError::new(field, "missing chunk key"))
 }
 
+/// What a task is, on either side of the wire's `id` oneofs (`Task.id`,
+/// `TaskFailure.id`): one type, so the kind is matched where a message is
+/// read, not field by field.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TaskId {
+    Cell(TaskKey),
+    Chunk(UncoordinatedTask),
+}
+
+impl TaskId {
+    /// The cell task a coordinated job's message must name.
+    pub fn cell(id: Option<TaskId>, field: &'static str) -> Result<TaskKey, ConvertError> {
+        match id {
+            Some(TaskId::Cell(k)) => Ok(k),
+            Some(TaskId::Chunk(_)) => Err(ConvertError::new(
+                field,
+                "a grid chunk where a cell task is expected",
+            )),
+            None => Err(ConvertError::new(field, "missing task key")),
+        }
+    }
+
+    /// The grid chunk an uncoordinated job's message must name.
+    pub fn chunk(id: Option<TaskId>, field: &'static str) -> Result<UncoordinatedTask, ConvertError> {
+        match id {
+            Some(TaskId::Chunk(c)) => Ok(c),
+            Some(TaskId::Cell(_)) => Err(ConvertError::new(
+                field,
+                "a cell task where a grid chunk is expected",
+            )),
+            None => Err(ConvertError::new(field, "missing chunk key")),
+        }
+    }
+}
+
+/// The generated `id` oneof of a message (`pb::task::Id`,
+/// `pb::task_failure::Id`) to and from [`TaskId`].
+macro_rules! wire_task_id {
+    ($msg:ident) => {
+        impl From<TaskId> for pb::$msg::Id {
+            fn from(t: TaskId) -> Self {
+                match t {
+                    TaskId::Cell(k) => pb::$msg::Id::Key(k.into()),
+                    TaskId::Chunk(c) => pb::$msg::Id::Chunk(c.into()),
+                }
+            }
+        }
+
+        impl From<pb::$msg::Id> for TaskId {
+            fn from(w: pb::$msg::Id) -> Self {
+                match w {
+                    pb::$msg::Id::Key(k) => TaskId::Cell(k.into()),
+                    pb::$msg::Id::Chunk(c) => TaskId::Chunk(c.into()),
+                }
+            }
+        }
+    };
+}
+wire_task_id!(task);
+wire_task_id!(task_failure);
+
+impl pb::Task {
+    pub fn new(id: TaskId, attempt: u32) -> Self {
+        pb::Task {
+            id: Some(id.into()),
+            attempt,
+        }
+    }
+
+    pub fn task_id(&self) -> Option<TaskId> {
+        self.id.map(TaskId::from)
+    }
+}
+
+impl pb::TaskFailure {
+    pub fn new(id: TaskId, attempt: u32, kind: pb::FailureKind, message: String) -> Self {
+        pb::TaskFailure {
+            id: Some(id.into()),
+            attempt,
+            kind: kind as i32,
+            message,
+        }
+    }
+
+    pub fn task_id(&self) -> Option<TaskId> {
+        self.id.map(TaskId::from)
+    }
+}
+
 impl pb::ChunkResult {
     pub fn from_result(r: &ChunkResult, attempt: u32) -> Self {
         pb::ChunkResult {

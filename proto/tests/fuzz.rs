@@ -1,6 +1,6 @@
 //! Fuzzing of the RPC messages a peer sends: prost decoding of arbitrary
 //! bytes and of mutated valid encodings, then the conversions to shared
-//! types (`to_record`, `to_result`, `required_key`, `required_chunk`,
+//! types (`to_record`, `to_result`, `TaskId::cell`, `TaskId::chunk`,
 //! `job_kind`). Property: no panic; `Ok` or an error naming the field.
 //!
 //! `PROPTEST_CASES=200000 cargo test -p tandem-proto --test fuzz` runs
@@ -10,7 +10,7 @@ use proptest::prelude::*;
 use prost::Message;
 use std::sync::LazyLock;
 use tandem_proto::pb;
-use tandem_proto::{required_chunk, required_key};
+use tandem_proto::TaskId;
 
 fn key() -> pb::TaskKey {
     pb::TaskKey {
@@ -42,13 +42,20 @@ static SUBMIT: LazyLock<Vec<u8>> = LazyLock::new(|| {
             resid_sd: 1.0,
             iterations: 3,
         }],
-        failures: vec![pb::TaskFailure {
-            key: Some(key()),
-            attempt: 1,
-            kind: 1,
-            message: "boom".into(),
-            chunk: Some(chunk()),
-        }],
+        failures: vec![
+            pb::TaskFailure {
+                id: Some(pb::task_failure::Id::Key(key())),
+                attempt: 1,
+                kind: 1,
+                message: "boom".into(),
+            },
+            pb::TaskFailure {
+                id: Some(pb::task_failure::Id::Chunk(chunk())),
+                attempt: 1,
+                kind: 1,
+                message: "boom".into(),
+            },
+        ],
         release: false,
         chunks: vec![pb::ChunkResult {
             key: Some(chunk()),
@@ -72,14 +79,12 @@ static LEASE: LazyLock<Vec<u8>> = LazyLock::new(|| {
             }],
             tasks: vec![
                 pb::Task {
-                    key: Some(key()),
+                    id: Some(pb::task::Id::Key(key())),
                     attempt: 1,
-                    chunk: None,
                 },
                 pb::Task {
-                    key: None,
+                    id: Some(pb::task::Id::Chunk(chunk())),
                     attempt: 1,
-                    chunk: Some(chunk()),
                 },
             ],
             next_tables: vec![pb::ValueTableRef {
@@ -173,8 +178,8 @@ proptest! {
                 let _ = c.payload_bytes();
             }
             for f in &m.failures {
-                named(required_key(f.key, "failures.key"));
-                named(required_chunk(f.chunk, "failures.chunk"));
+                named(TaskId::cell(f.task_id(), "failures.id"));
+                named(TaskId::chunk(f.task_id(), "failures.id"));
                 let _ = pb::FailureKind::try_from(f.kind);
             }
         }
@@ -186,8 +191,8 @@ proptest! {
             pb::LeaseReply::decode(b.as_slice())
         {
             for t in &l.tasks {
-                named(required_key(t.key, "tasks.key"));
-                named(required_chunk(t.chunk, "tasks.chunk"));
+                named(TaskId::cell(t.task_id(), "tasks.id"));
+                named(TaskId::chunk(t.task_id(), "tasks.id"));
             }
         }
     }

@@ -206,8 +206,11 @@ fn bad_peers_are_refused() {
         let b = cl.register(reg("b")).await.unwrap().into_inner().worker_id;
         let lease = lease_granted(&mut cl, a, 2).await;
         let task = lease.tasks[0];
+        let Some(pb::task::Id::Key(task_key)) = task.id else {
+            panic!("a coordinated job leases cell tasks: {task:?}");
+        };
         let fit = |n: usize, x: f64| pb::CellFit {
-            key: task.key,
+            key: Some(task_key),
             attempt: task.attempt,
             coefficients: vec![x; n],
             r2: 0.5,

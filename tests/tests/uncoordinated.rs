@@ -98,11 +98,13 @@ fn malformed_chunk_results_are_rejected() {
         let w = reg.worker_id;
         let lease = lease_granted(&mut cl, w, 2).await;
         let task = lease.tasks[0];
-        assert!(task.chunk.is_some() && task.key.is_none(), "{task:?}");
+        let Some(pb::task::Id::Chunk(task_chunk)) = task.id else {
+            panic!("an uncoordinated job leases grid chunks: {task:?}");
+        };
         // The first step is k = K-1: V_K is computed, no table is named.
         assert!(lease.next_tables.is_empty());
         let chunk = |values: usize, actions: usize, v: f32| pb::ChunkResult {
-            key: task.chunk,
+            key: Some(task_chunk),
             attempt: task.attempt,
             values: (0..values).flat_map(|_| v.to_le_bytes()).collect(),
             actions: vec![1; actions],

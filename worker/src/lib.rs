@@ -27,7 +27,7 @@ use tandem::store::{JobKind, PolicyStore, StoreError};
 use tandem::training::{FitRecord, TaskKey, TrainingContext, TrainingError};
 use tandem::uncoordinated::{run_chunk, ChunkResult, UncoordinatedContext, UncoordinatedTask, ValueTable};
 use tandem::{Config, RollLibrary};
-use tandem_proto::{pb, Client, MAX_RESULT_BYTES, PROTOCOL_VERSION};
+use tandem_proto::{pb, Client, TaskId, MAX_RESULT_BYTES, PROTOCOL_VERSION};
 use tokio::sync::watch;
 use tonic::transport::Endpoint;
 use tonic::Code;
@@ -635,7 +635,7 @@ impl Worker {
         let tasks: Vec<(TaskKey, u32)> = lease
             .tasks
             .iter()
-            .map(|t| Ok((tandem_proto::required_key(t.key, "tasks.key")?, t.attempt)))
+            .map(|t| Ok((TaskId::cell(t.task_id(), "tasks.id")?, t.attempt)))
             .collect::<Result<_, tandem_proto::ConvertError>>()?;
         let results: Vec<Outcome<TaskKey, FitRecord>> = match self.later(store, lease).await {
             // The store being unreachable is transient: hand the tasks back.
@@ -679,7 +679,7 @@ impl Worker {
                 Chaos::None
             };
             match (r, chaos) {
-                (Ok(_), Chaos::FailOnce) => req.failures.push(chaos_failure(Some(t.into()), None, a)),
+                (Ok(_), Chaos::FailOnce) => req.failures.push(chaos_failure(TaskId::Cell(t), a)),
                 (Ok(mut rec), c) => {
                     if c == Chaos::Malformed {
                         tracing::warn!("chaos: sending a malformed result");
@@ -687,13 +687,10 @@ impl Worker {
                     }
                     req.fits.push(pb::CellFit::from_record(&rec, a));
                 }
-                (Err((kind, message)), _) => req.failures.push(pb::TaskFailure {
-                    key: Some(t.into()),
-                    attempt: a,
-                    kind: kind as i32,
-                    message,
-                    chunk: None,
-                }),
+                (Err((kind, message)), _) => {
+                    req.failures
+                        .push(pb::TaskFailure::new(TaskId::Cell(t), a, kind, message))
+                }
             }
         }
         Ok(vec![req])
@@ -712,7 +709,7 @@ impl Worker {
         let tasks: Vec<(UncoordinatedTask, u32)> = lease
             .tasks
             .iter()
-            .map(|t| Ok((tandem_proto::required_chunk(t.chunk, "tasks.chunk")?, t.attempt)))
+            .map(|t| Ok((TaskId::chunk(t.task_id(), "tasks.id")?, t.attempt)))
             .collect::<Result<_, tandem_proto::ConvertError>>()?;
         let mut altitudes: Vec<usize> = tasks.iter().map(|(t, _)| t.altitude).collect();
         altitudes.sort_unstable();
@@ -765,7 +762,7 @@ impl Worker {
                 Chaos::None
             };
             let item = match (r, chaos) {
-                (Ok(_), Chaos::FailOnce) => Err(chaos_failure(None, Some(t.into()), a)),
+                (Ok(_), Chaos::FailOnce) => Err(chaos_failure(TaskId::Chunk(t), a)),
                 (Ok(mut res), c) => {
                     if c == Chaos::Malformed {
                         tracing::warn!("chaos: sending a malformed result");
@@ -773,13 +770,7 @@ impl Worker {
                     }
                     Ok(pb::ChunkResult::from_result(&res, a))
                 }
-                (Err((kind, message)), _) => Err(pb::TaskFailure {
-                    key: None,
-                    attempt: a,
-                    kind: kind as i32,
-                    message,
-                    chunk: Some(t.into()),
-                }),
+                (Err((kind, message)), _) => Err(pb::TaskFailure::new(TaskId::Chunk(t), a, kind, message)),
             };
             match item {
                 Ok(c) => {
@@ -1052,15 +1043,14 @@ fn panicked<K: Copy, R>(tasks: &[(K, u32)], e: &str) -> Vec<Outcome<K, R>> {
         .collect()
 }
 
-fn chaos_failure(key: Option<pb::TaskKey>, chunk: Option<pb::ChunkKey>, attempt: u32) -> pb::TaskFailure {
+fn chaos_failure(id: TaskId, attempt: u32) -> pb::TaskFailure {
     tracing::warn!("chaos: reporting a retryable failure");
-    pb::TaskFailure {
-        key,
+    pb::TaskFailure::new(
+        id,
         attempt,
-        kind: pb::FailureKind::Retryable as i32,
-        message: "chaos: injected retryable failure".into(),
-        chunk,
-    }
+        pb::FailureKind::Retryable,
+        "chaos: injected retryable failure".into(),
+    )
 }
 
 /// The coordinator restarted or is gone: register again (a resumed
