@@ -8,6 +8,7 @@
 
 pub mod basis;
 pub mod closed_loop;
+mod codec;
 pub mod config;
 pub mod eval;
 pub mod gec;

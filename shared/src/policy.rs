@@ -12,6 +12,7 @@
 //! (SHA-256) covers coefficients, config, roll library and seed only.
 
 use crate::basis::{quadratic_basis, N_BASIS};
+use crate::codec::{self, CodecError, Schema};
 use crate::config::Config;
 use crate::kernel::StateBatch;
 use crate::partition::{Partition, PartitionSpec};
@@ -30,7 +31,6 @@ pub const POLICY_SCHEMA: u32 = 3;
 /// stores written before it), unchecked beyond decoding and validation.
 const LEGACY_SCHEMA: u32 = 2;
 /// Length of the SHA-256 trailer.
-const CHECKSUM_LEN: usize = 32;
 /// Joint action slots per roll pair: `(u1 - r1 + 1) * 3 + (u2 - r2 + 1)`.
 pub const ACTION_SLOTS: usize = 9;
 
@@ -263,55 +263,35 @@ pub fn config_hash(cfg: &Config) -> String {
     hex::encode(Sha256::digest(cfg.to_toml().as_bytes()))
 }
 
+/// The schemas a policy file is read in: 3 (checksummed) and legacy 2.
+const READABLE: [Schema; 2] = [
+    Schema {
+        number: POLICY_SCHEMA,
+        checksummed: true,
+    },
+    Schema {
+        number: LEGACY_SCHEMA,
+        checksummed: false,
+    },
+];
+
+impl From<CodecError> for PolicyError {
+    fn from(e: CodecError) -> Self {
+        match e {
+            CodecError::Magic => PolicyError::Magic,
+            CodecError::Schema { found } => PolicyError::Schema { found },
+            CodecError::Checksum => PolicyError::Checksum,
+            CodecError::Decode(m) => PolicyError::Decode(m),
+        }
+    }
+}
+
 pub(crate) fn encode<T: Serialize>(magic: &[u8; 8], v: &T) -> Result<Vec<u8>, PolicyError> {
-    let mut out = magic.to_vec();
-    out.extend_from_slice(&POLICY_SCHEMA.to_le_bytes());
-    let body = postcard::to_allocvec(v).map_err(|e| PolicyError::Decode(e.to_string()))?;
-    out.extend_from_slice(&body);
-    let sum = Sha256::digest(&out);
-    out.extend_from_slice(&sum);
-    Ok(out)
+    Ok(codec::encode(magic, READABLE[0], v)?)
 }
 
 pub(crate) fn decode<T: for<'de> Deserialize<'de>>(magic: &[u8; 8], bytes: &[u8]) -> Result<T, PolicyError> {
-    if bytes.len() < 12 || &bytes[..8] != magic {
-        return Err(PolicyError::Magic);
-    }
-    let found = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
-    let body = match found {
-        POLICY_SCHEMA => {
-            if bytes.len() < 12 + CHECKSUM_LEN {
-                return Err(PolicyError::Decode(format!(
-                    "{} bytes, shorter than a header and its checksum",
-                    bytes.len()
-                )));
-            }
-            let (content, sum) = bytes.split_at(bytes.len() - CHECKSUM_LEN);
-            if Sha256::digest(content).as_slice() != sum {
-                return Err(PolicyError::Checksum);
-            }
-            &content[12..]
-        }
-        LEGACY_SCHEMA => &bytes[12..],
-        _ => return Err(PolicyError::Schema { found }),
-    };
-    let (v, rest) = postcard::take_from_bytes(body).map_err(|e| PolicyError::Decode(postcard_msg(e)))?;
-    if !rest.is_empty() {
-        return Err(PolicyError::Decode(format!("{} trailing bytes", rest.len())));
-    }
-    Ok(v)
-}
-
-/// A postcard error in words: its "Serde Deserialization Error" stands for
-/// a value serde refused (the message is dropped), in these files an
-/// unknown enum variant.
-pub(crate) fn postcard_msg(e: postcard::Error) -> String {
-    match e {
-        postcard::Error::SerdeDeCustom => {
-            "a field holds a value this build does not know (an unknown enum variant such as the symmetry mode)".into()
-        }
-        e => e.to_string(),
-    }
+    Ok(codec::decode(magic, &READABLE, bytes)?)
 }
 
 /// SHA-256 of a policy file's bytes, as `sha256sum` prints it: what

@@ -33,6 +33,7 @@
 //! far below the Monte Carlo error, while a paper table is 68 MB, not 135.
 //! Sums and comparisons are `f64`.
 
+use crate::codec::{self, CodecError, Schema};
 use crate::config::{Config, ConfigError};
 use crate::gec::Gec;
 use crate::policy::{config_hash, Provenance};
@@ -1208,31 +1209,13 @@ impl UncoordinatedPolicy {
     }
 
     pub fn to_bytes(&self) -> Result<Vec<u8>, UncoordinatedError> {
-        let mut out = MAGIC.to_vec();
-        out.extend_from_slice(&UNCOORDINATED_SCHEMA.to_le_bytes());
-        let body = postcard::to_allocvec(self).map_err(|e| UncoordinatedError::Decode(e.to_string()))?;
-        out.extend_from_slice(&body);
-        Ok(out)
+        encode_blob(MAGIC, self)
     }
 
     /// Decodes and validates: config, grid and horizon consistent with it,
     /// table sizes, every action allowed from its state's roll, finite values.
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, UncoordinatedError> {
-        if bytes.len() < 12 || &bytes[..8] != MAGIC {
-            return Err(UncoordinatedError::Magic);
-        }
-        let found = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
-        if found != UNCOORDINATED_SCHEMA {
-            return Err(UncoordinatedError::Schema { found });
-        }
-        let (w, rest): (UncoordinatedPolicyWire, _) = postcard::take_from_bytes(&bytes[12..])
-            .map_err(|e| UncoordinatedError::Decode(crate::policy::postcard_msg(e)))?;
-        if !rest.is_empty() {
-            return Err(UncoordinatedError::Decode(format!(
-                "{} trailing bytes",
-                rest.len()
-            )));
-        }
+        let w: UncoordinatedPolicyWire = decode_blob(MAGIC, bytes)?;
         let p = UncoordinatedPolicy {
             config: Config::from_toml_str(&w.config, "embedded config")
                 .map_err(|e| UncoordinatedError::Invalid(e.to_string()))?,
@@ -1346,31 +1329,30 @@ const MAGIC_TABLE: &[u8; 8] = b"TANDEMV\x01";
 const MAGIC_CHUNKS: &[u8; 8] = b"TANDEMC\x01";
 const MAGIC_STEP_TABLES: &[u8; 8] = b"TANDEMI\x01";
 
+/// The uncoordinated formats' one schema (no checksum trailer: their blobs
+/// are verified by content address in the store).
+const SCHEMA: Schema = Schema {
+    number: UNCOORDINATED_SCHEMA,
+    checksummed: false,
+};
+
+impl From<CodecError> for UncoordinatedError {
+    fn from(e: CodecError) -> Self {
+        match e {
+            CodecError::Magic => UncoordinatedError::Magic,
+            CodecError::Schema { found } => UncoordinatedError::Schema { found },
+            CodecError::Checksum => UncoordinatedError::Decode("checksum mismatch".into()),
+            CodecError::Decode(m) => UncoordinatedError::Decode(m),
+        }
+    }
+}
+
 fn encode_blob<T: Serialize>(magic: &[u8; 8], v: &T) -> Result<Vec<u8>, UncoordinatedError> {
-    let mut out = magic.to_vec();
-    out.extend_from_slice(&UNCOORDINATED_SCHEMA.to_le_bytes());
-    let body = postcard::to_allocvec(v).map_err(|e| UncoordinatedError::Decode(e.to_string()))?;
-    out.extend_from_slice(&body);
-    Ok(out)
+    Ok(codec::encode(magic, SCHEMA, v)?)
 }
 
 fn decode_blob<T: for<'de> Deserialize<'de>>(magic: &[u8; 8], bytes: &[u8]) -> Result<T, UncoordinatedError> {
-    if bytes.len() < 12 || &bytes[..8] != magic {
-        return Err(UncoordinatedError::Magic);
-    }
-    let found = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
-    if found != UNCOORDINATED_SCHEMA {
-        return Err(UncoordinatedError::Schema { found });
-    }
-    let (v, rest) = postcard::take_from_bytes(&bytes[12..])
-        .map_err(|e| UncoordinatedError::Decode(crate::policy::postcard_msg(e)))?;
-    if !rest.is_empty() {
-        return Err(UncoordinatedError::Decode(format!(
-            "{} trailing bytes",
-            rest.len()
-        )));
-    }
-    Ok(v)
+    Ok(codec::decode(magic, &[SCHEMA], bytes)?)
 }
 
 /// Finished tasks of one step, as checkpointed by the coordinator.
