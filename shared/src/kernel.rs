@@ -289,14 +289,10 @@ impl TransitionKernel {
                 });
             }
         }
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2 (checked just above), the only
-            // requirement of calling a `target_feature(enable = "avx2")` fn.
-            unsafe { self.step_avx2(batch, actions, streams, kind, costs) };
-            return Ok(());
-        }
-        self.step_portable(batch, actions, streams, kind, costs);
+        dispatch_avx2!(
+            self.step_avx2(batch, actions, streams, kind, costs),
+            self.step_portable(batch, actions, streams, kind, costs)
+        );
         Ok(())
     }
 

@@ -6,6 +6,26 @@
 //! knows no RPC, no CLI and no async runtime: everything is a plain function
 //! or type.
 
+/// Evaluates `$avx2` (a call of a `#[target_feature(enable = "avx2")]`
+/// build of the same code) where the CPU has AVX2, else `$portable`. Rust
+/// never contracts `a*b+c` into an FMA, so both give the same bits; the
+/// tests compare them. The one place the dispatch and its `unsafe` live.
+macro_rules! dispatch_avx2 {
+    ($avx2:expr, $portable:expr $(,)?) => {{
+        #[cfg(target_arch = "x86_64")]
+        let v = if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 is present (checked just above), the only
+            // requirement of calling a `target_feature(enable = "avx2")` fn.
+            unsafe { $avx2 }
+        } else {
+            $portable
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let v = $portable;
+        v
+    }};
+}
+
 pub mod basis;
 pub mod closed_loop;
 mod codec;

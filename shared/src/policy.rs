@@ -420,14 +420,10 @@ impl QEvaluator {
     /// compiled for AVX2 where the CPU has it; same bits either way (Rust
     /// never fuses multiply-adds on its own).
     pub fn decide_all(&self, q: &StepQ, batch: &StateBatch, out: &mut [JointAction]) {
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: AVX2 is present (checked just above), the only
-            // requirement of calling a `target_feature(enable = "avx2")` fn.
-            unsafe { self.decide_all_avx2(q, batch, out) };
-            return;
-        }
-        self.decide_all_portable(q, batch, out);
+        dispatch_avx2!(
+            self.decide_all_avx2(q, batch, out),
+            self.decide_all_portable(q, batch, out)
+        )
     }
 
     #[cfg(target_arch = "x86_64")]

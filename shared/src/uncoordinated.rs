@@ -549,14 +549,10 @@ fn accumulate_dispatch(
     acc: &mut [f64],
     half: usize,
 ) {
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: AVX2 is present (checked just above), the only
-        // requirement of calling a `target_feature(enable = "avx2")` fn.
-        unsafe { accumulate_all_avx2(v_next, planes, samples, gx, gy, acc, half) };
-        return;
-    }
-    accumulate_all(v_next, planes, samples, gx, gy, acc, half)
+    dispatch_avx2!(
+        accumulate_all_avx2(v_next, planes, samples, gx, gy, acc, half),
+        accumulate_all(v_next, planes, samples, gx, gy, acc, half)
+    )
 }
 
 /// The mirror permutation of a library: for each pair slot, `perm[j]` is the
