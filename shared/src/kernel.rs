@@ -20,8 +20,8 @@ use crate::roll::{RollIndex, RollLibrary};
 use crate::state::{JointAction, State, UavRel};
 use crate::target::{TargetControl, TargetModel, TargetState, TargetStep};
 use crate::trig::sin_cos;
+use crate::trig::wrap_angle;
 use crate::uav::UavModel;
-use crate::wrap_angle;
 
 /// Everything one transition needs, built once per job.
 #[derive(Debug, Clone)]

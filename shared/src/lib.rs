@@ -38,6 +38,7 @@ pub mod lasso;
 pub mod mesh;
 pub mod partition;
 pub mod policy;
+pub mod provenance;
 pub mod rng;
 pub mod roll;
 pub mod rollout;
@@ -60,25 +61,12 @@ pub use state::{JointAction, RollPair, State, UavRel};
 pub use target::{TargetModel, TargetState};
 pub use uav::{UavModel, UavPose};
 
-use std::f64::consts::{PI, TAU};
-
-/// Wraps an angle into [-pi, pi).
-#[inline(always)]
-pub fn wrap_angle(a: f64) -> f64 {
-    // Branch-free (selects only) so the kernel's loops vectorise; angles in
-    // [-pi, pi) come back unchanged, bit for bit.
-    let r = a - TAU * trig::round_even(a * (1.0 / TAU));
-    let r = if r >= PI { r - TAU } else { r };
-    if r < -PI {
-        r + TAU
-    } else {
-        r
-    }
-}
+pub use trig::wrap_angle;
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::f64::consts::{PI, TAU};
 
     #[test]
     fn wrap_angle_range_and_identity() {

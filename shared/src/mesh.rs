@@ -19,7 +19,7 @@
 use crate::config::{Config, Symmetry};
 use crate::rng::{Purpose, Stream, StreamKey};
 use crate::trig::sin_cos;
-use crate::wrap_angle;
+use crate::trig::wrap_angle;
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
 use std::ops::Range;
 

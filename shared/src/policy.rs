@@ -16,6 +16,7 @@ use crate::codec::{self, CodecError, Schema};
 use crate::config::Config;
 use crate::kernel::StateBatch;
 use crate::partition::{Partition, PartitionSpec};
+pub use crate::provenance::{config_hash, Provenance};
 use crate::roll::{RollIndex, RollSet};
 use crate::state::{JointAction, RollPair, State};
 use crate::symmetry::Symmetries;
@@ -185,17 +186,6 @@ impl StepBlob {
     }
 }
 
-/// Where a policy came from.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Provenance {
-    /// SHA-256 of the resolved config's TOML.
-    pub config_hash: String,
-    pub roll_library_hash: String,
-    pub seed: u64,
-    /// Version of the tandem crate that trained it (not part of the digest).
-    pub crate_version: String,
-}
-
 /// Summary of the fits of one backward step (diagnostics, not content).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StepFitSummary {
@@ -256,11 +246,6 @@ pub struct DeployedPolicy {
     pub symmetry: crate::config::Symmetry,
     pub partition: PartitionSpec,
     pub q0: StepQ,
-}
-
-/// SHA-256 of a config's canonical TOML.
-pub fn config_hash(cfg: &Config) -> String {
-    hex::encode(Sha256::digest(cfg.to_toml().as_bytes()))
 }
 
 /// The schemas a policy file is read in: 3 (checksummed) and legacy 2.

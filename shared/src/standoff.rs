@@ -76,8 +76,8 @@ use crate::closed_loop::Strategy;
 use crate::config::Config;
 use crate::roll::{RollIndex, RollSet};
 use crate::state::{JointAction, State, UavRel};
+use crate::trig::wrap_angle;
 use crate::trig::{atan2, sin_cos, tan};
-use crate::wrap_angle;
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
 
 /// Time step of the finite-difference feed-forward of the course, s.

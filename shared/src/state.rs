@@ -3,8 +3,8 @@
 use crate::roll::{RollIndex, RollSet};
 use crate::target::TargetState;
 use crate::trig::sin_cos;
+use crate::trig::wrap_angle;
 use crate::uav::UavPose;
-use crate::wrap_angle;
 
 /// One UAV relative to the target, in the target's frame (x forward along
 /// the target's heading, y to its left), with relative heading and roll state.

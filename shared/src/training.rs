@@ -15,9 +15,7 @@ use crate::kernel::{StateBatch, TransitionKernel};
 use crate::lasso::{fit_cell_with_design, CellDesign, CellFit, FitDiagnostics, FitError, LassoWorkspace};
 use crate::mesh::{combo_index, Mesh};
 use crate::partition::Partition;
-use crate::policy::{
-    config_hash, slot_action, PolicyData, Provenance, QEvaluator, StepFitSummary, StepQ, ACTION_SLOTS,
-};
+use crate::policy::{slot_action, PolicyData, Provenance, QEvaluator, StepFitSummary, StepQ, ACTION_SLOTS};
 use crate::rng::{Purpose, Stream, StreamKey};
 use crate::roll::{RollLibrary, RollLibraryError};
 use crate::state::{JointAction, RollPair, State, UavRel};
@@ -352,12 +350,7 @@ impl TrainingContext {
 
     pub fn policy(&self, steps: Vec<StepQ>, fit_summary: Vec<StepFitSummary>) -> PolicyData {
         PolicyData {
-            provenance: Provenance {
-                config_hash: config_hash(&self.config),
-                roll_library_hash: self.roll_library_hash.clone(),
-                seed: self.config.seed,
-                crate_version: env!("CARGO_PKG_VERSION").to_string(),
-            },
+            provenance: Provenance::of(&self.config, &self.roll_library_hash),
             config: self.config.clone(),
             partition: self.partition().spec(),
             steps,

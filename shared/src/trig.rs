@@ -94,6 +94,21 @@ pub fn floor(x: f64) -> f64 {
 
 pub use libm::{atan2, exp, log as ln, tan};
 
+/// Wraps an angle into [-pi, pi).
+#[inline(always)]
+pub fn wrap_angle(a: f64) -> f64 {
+    use std::f64::consts::{PI, TAU};
+    // Branch-free (selects only) so the kernel's loops vectorise; angles in
+    // [-pi, pi) come back unchanged, bit for bit.
+    let r = a - TAU * round_even(a * (1.0 / TAU));
+    let r = if r >= PI { r - TAU } else { r };
+    if r < -PI {
+        r + TAU
+    } else {
+        r
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -36,14 +36,14 @@
 use crate::codec::{self, CodecError, Schema};
 use crate::config::{Config, ConfigError};
 use crate::gec::Gec;
-use crate::policy::{config_hash, Provenance};
+use crate::provenance::Provenance;
 use crate::rng::{Purpose, Stream, StreamKey};
 use crate::roll::{RollIndex, RollLibrary, RollSet};
 use crate::state::{JointAction, State, UavRel};
 use crate::target::{TargetControl, TargetModel};
+use crate::trig::wrap_angle;
 use crate::trig::{round_even, sin_cos};
 use crate::uav::UavModel;
-use crate::wrap_angle;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -1172,12 +1172,7 @@ pub struct UncoordinatedPolicy {
 impl UncoordinatedPolicy {
     pub fn new(ctx: &UncoordinatedContext, altitudes: [AltitudePolicy; 2]) -> Self {
         UncoordinatedPolicy {
-            provenance: Provenance {
-                config_hash: config_hash(&ctx.config),
-                roll_library_hash: ctx.roll_library_hash.clone(),
-                seed: ctx.config.seed,
-                crate_version: env!("CARGO_PKG_VERSION").to_string(),
-            },
+            provenance: Provenance::of(&ctx.config, &ctx.roll_library_hash),
             config: ctx.config.clone(),
             grid: ctx.grid.clone(),
             horizon: ctx.horizon,
