@@ -310,7 +310,7 @@ async fn check_resume(
 ) -> Result<()> {
     if m.config_blob != config_blob {
         let old = store.get_blob(&m.config_blob).await?;
-        let old = Config::from_toml_str(&String::from_utf8_lossy(&old), "stored config")?;
+        let old = Config::from_toml_bytes(old, &format!("stored config blob {}", m.config_blob))?;
         let diff = old.diff(cfg).join("; ");
         bail!(
             "--resume: the config differs from the one job `{}` started with ({diff}); config hash {} vs {}",

@@ -390,6 +390,17 @@ impl Config {
     }
 
     /// Parses and validates TOML text; `origin` names the source in errors.
+    /// A config as stored bytes (a file, a job's config blob): strict
+    /// UTF-8, then [`from_toml_str`](Self::from_toml_str); errors name
+    /// `origin`. The one way every reader of a stored config decodes it.
+    pub fn from_toml_bytes(bytes: Vec<u8>, origin: &str) -> Result<Self, ConfigError> {
+        let text = String::from_utf8(bytes).map_err(|e| ConfigError::Io {
+            path: origin.to_string(),
+            source: std::io::Error::new(std::io::ErrorKind::InvalidData, format!("not UTF-8 text: {e}")),
+        })?;
+        Self::from_toml_str(&text, origin)
+    }
+
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
         let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
             path: origin.to_string(),
@@ -419,13 +430,7 @@ impl Config {
                 "larger than {MAX_CONFIG_BYTES} bytes: not a Tandem config (they are a few KB)"
             ))));
         }
-        let text = String::from_utf8(bytes).map_err(|e| {
-            io(std::io::Error::new(
-                std::io::ErrorKind::InvalidData,
-                format!("not UTF-8 text: {e}"),
-            ))
-        })?;
-        let mut cfg = Self::from_toml_str(&text, &path.display().to_string())?;
+        let mut cfg = Self::from_toml_bytes(bytes, &path.display().to_string())?;
         if let Some(file) = &cfg.roll_library.file {
             if Path::new(file).is_relative() && !file.starts_with(LIBRARY_CONTENT_PREFIX) {
                 let dir = path.parent().unwrap_or(Path::new(""));

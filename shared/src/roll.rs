@@ -192,8 +192,13 @@ fn read_bounded(path: &str, limit: u64) -> Result<String, RollLibraryError> {
     if bytes.len() as u64 > limit {
         return Err(too_big(format!("more than {limit} bytes (not a regular file)")));
     }
+    utf8(bytes, path)
+}
+
+/// Stored CSV bytes as text: strict UTF-8, the error naming `origin`.
+fn utf8(bytes: Vec<u8>, origin: &str) -> Result<String, RollLibraryError> {
     String::from_utf8(bytes).map_err(|e| RollLibraryError::Library {
-        origin: path.to_string(),
+        origin: origin.to_string(),
         msg: format!(
             "is not UTF-8 text (invalid byte at offset {})",
             e.utf8_error().valid_up_to()
@@ -313,6 +318,13 @@ impl RollLibrary {
     /// Parses and validates a CSV library against the config's roll set and
     /// `Ts`: every `(r, u)` with `u ∈ U(r)` present, uniform time grids
     /// covering `[0, Ts]`, finite values, first sample at `r`.
+    /// A library as stored bytes (a job's roll-library blob): strict UTF-8,
+    /// then [`from_csv`](Self::from_csv). The one way every reader of a
+    /// stored library decodes it.
+    pub fn from_csv_bytes(bytes: Vec<u8>, origin: &str, cfg: &Config) -> Result<Self, RollLibraryError> {
+        Self::from_csv(&utf8(bytes, origin)?, origin, cfg)
+    }
+
     pub fn from_csv(text: &str, origin: &str, cfg: &Config) -> Result<Self, RollLibraryError> {
         let rolls = RollSet::from_config(cfg);
         let ts = cfg.timing.ts;

@@ -302,12 +302,9 @@ impl Worker {
         let lib_bytes = self
             .input_blob(store, inputs, &inputs.roll_library_blob, "roll library")
             .await?;
-        let cfg = Config::from_toml_str(
-            &String::from_utf8(cfg_bytes).context("job config blob is not UTF-8")?,
-            &format!("config blob {}", inputs.config_blob),
-        )?;
-        let lib = RollLibrary::from_csv(
-            &String::from_utf8(lib_bytes).context("roll library blob is not UTF-8")?,
+        let cfg = Config::from_toml_bytes(cfg_bytes, &format!("config blob {}", inputs.config_blob))?;
+        let lib = RollLibrary::from_csv_bytes(
+            lib_bytes,
             &format!("roll library blob {}", inputs.roll_library_blob),
             &cfg,
         )?;

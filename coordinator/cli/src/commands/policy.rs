@@ -125,7 +125,7 @@ pub fn load_job(store_url: &str, job_ref: &str) -> Result<(Manifest, PolicyData,
     let (m, p) = load_policy(&store, &rt, job_ref)?;
     let bytes = rt.block_on(store.get_blob(&m.roll_library_blob))?;
     let origin = format!("roll library blob {} of job `{}`", m.roll_library_blob, m.job);
-    let lib = RollLibrary::from_csv(&String::from_utf8_lossy(&bytes), &origin, &p.config)?;
+    let lib = RollLibrary::from_csv_bytes(bytes, &origin, &p.config)?;
     if lib.content_hash() != p.provenance.roll_library_hash {
         bail!(
             "{origin}: content hash {} does not match the policy's provenance {}",
