@@ -51,6 +51,14 @@ fn digest_of(out: &Output) -> Option<String> {
         .map(|d| d.trim().to_string())
 }
 
+/// `tandem train` of job `job` on the scenario's config and store, then
+/// `extra` flags.
+fn train_job(s: &Setup, job: &str, extra: &[&str], limit: Duration) -> Output {
+    let mut args = vec!["train", "--config", &s.config, "--store", &s.store, "--job", job];
+    args.extend_from_slice(extra);
+    tandem(&args, limit)
+}
+
 #[test]
 fn tls_coordinator_with_local_workers_trains() {
     // Local workers used to dial http:// at a TLS listener and the job
@@ -59,22 +67,10 @@ fn tls_coordinator_with_local_workers_trains() {
     let s = setup(31);
     let dir = tempfile::tempdir().unwrap();
     let (cert, key, _ca) = tls_files(dir.path());
-    let out = tandem(
-        &[
-            "train",
-            "--config",
-            &s.config,
-            "--store",
-            &s.store,
-            "--job",
-            "tls-local",
-            "--workers",
-            "1",
-            "--tls-cert",
-            &cert,
-            "--tls-key",
-            &key,
-        ],
+    let out = train_job(
+        &s,
+        "tls-local",
+        &["--workers", "1", "--tls-cert", &cert, "--tls-key", &key],
         LONG,
     );
     assert!(out.status.success(), "{}", text(&out.stderr));
@@ -100,15 +96,10 @@ fn unusable_tls_material_fails_before_listening() {
     )
     .unwrap();
     let junk = junk.to_string_lossy().into_owned();
-    let out = tandem(
+    let out = train_job(
+        &s,
+        "tls-junk",
         &[
-            "train",
-            "--config",
-            &s.config,
-            "--store",
-            &s.store,
-            "--job",
-            "tls-junk",
             "--workers",
             "0",
             "--listen",
@@ -147,19 +138,10 @@ fn a_job_without_workers_says_so_and_a_second_coordinator_is_refused_at_open() {
     // Before the job lease, a second coordinator (here on the same new job,
     // which has no manifest yet) found out only when its first commit lost
     // the manifest race, after computing a step.
-    let second = tandem(
-        &[
-            "train",
-            "--config",
-            &s.config,
-            "--store",
-            &s.store,
-            "--job",
-            "lonely",
-            "--workers",
-            "1",
-            "--quiet",
-        ],
+    let second = train_job(
+        &s,
+        "lonely",
+        &["--workers", "1", "--quiet"],
         Duration::from_secs(60),
     );
     let err = text(&second.stderr);
