@@ -27,7 +27,7 @@ use tandem::uncoordinated::{
     UncoordinatedTask, ValueTable,
 };
 use tandem::{Config, RollLibrary};
-use tandem_proto::{pb, MAX_RESULT_BYTES};
+use tandem_proto::MAX_RESULT_BYTES;
 
 /// What a job trains, with the context its tasks run in.
 pub enum Model {
@@ -361,6 +361,55 @@ pub enum Phase {
     Failed { error: String },
 }
 
+/// What the job hands every worker at registration (the wire form is the
+/// service's business).
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobInputs {
+    pub job: String,
+    /// The store URL workers are told to open.
+    pub store_url: String,
+    pub config_blob: String,
+    pub roll_library_blob: String,
+    pub roll_library_hash: String,
+    pub kind: JobKind,
+}
+
+/// One look at the job, for `tandem status` (through the service) and the
+/// progress display.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobStatus {
+    pub job: String,
+    pub kind: JobKind,
+    /// "starting", "waiting for workers", "running", "complete", "failed".
+    pub state: &'static str,
+    pub phase: Phase,
+    pub horizon: usize,
+    /// The step in progress (meaningless once complete).
+    pub step: usize,
+    pub steps_done: usize,
+    pub step_tasks: u64,
+    pub tasks_done: u64,
+    pub tasks_leased: u64,
+    pub tasks_pending: u64,
+    pub workers: Vec<WorkerStatus>,
+    pub transitions_per_s: f64,
+    /// Seconds to the end at the current rate, when known.
+    pub eta_s: Option<f64>,
+    pub retries: u64,
+    /// How long the running step has had no live worker.
+    pub no_workers: Option<Duration>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct WorkerStatus {
+    pub id: u64,
+    pub name: String,
+    pub threads: u32,
+    pub leases: usize,
+    pub tasks_done: u64,
+    pub last_seen: Duration,
+}
+
 /// How often a step without live workers is logged.
 const NO_WORKERS_WARN: Duration = Duration::from_secs(30);
 
@@ -389,7 +438,7 @@ pub struct Job {
     pub name: String,
     pub store: PolicyStore,
     pub model: Model,
-    pub inputs: pb::JobInputs,
+    pub inputs: JobInputs,
     /// Most chunk tasks in one lease, so that their results stay within
     /// `MAX_RESULT_BYTES` (uncoordinated jobs; at least 1, see `Model::uncoordinated`).
     pub max_chunks_per_lease: usize,
@@ -420,13 +469,13 @@ impl Job {
             Model::Uncoordinated(c) => (MAX_RESULT_BYTES / c.max_chunk_bytes().max(1)).max(1),
             Model::Coordinated(_) => usize::MAX,
         };
-        let inputs = pb::JobInputs {
+        let inputs = JobInputs {
             job: m.job.clone(),
             store_url: opts.store_url.clone(),
             config_blob: m.config_blob.clone(),
             roll_library_blob: m.roll_library_blob.clone(),
             roll_library_hash: m.roll_library_hash.clone(),
-            kind: pb::JobKind::from(kind) as i32,
+            kind,
         };
         Arc::new(Job {
             name: m.job.clone(),
@@ -471,7 +520,7 @@ impl Job {
         st.transitions_done += n * self.per_task.get(k).copied().unwrap_or(0);
     }
 
-    pub fn status(&self) -> pb::StatusReply {
+    pub fn status(&self) -> JobStatus {
         let mut st = self.lock();
         let now = Instant::now();
         let done = st.transitions_done;
@@ -494,44 +543,43 @@ impl Job {
             .table
             .workers()
             .into_iter()
-            .map(|(id, w, leases)| pb::WorkerInfo {
-                worker_id: id,
+            .map(|(id, w, leases)| WorkerStatus {
+                id,
                 name: w.name.clone(),
                 threads: w.threads,
-                leases: leases as u32,
+                leases,
                 tasks_done: w.tasks_done,
-                last_seen_ms_ago: now.saturating_duration_since(w.last_seen).as_millis() as u64,
+                last_seen: now.saturating_duration_since(w.last_seen),
             })
             .collect::<Vec<_>>();
-        let no_workers_s = match (&st.phase, st.no_workers_since) {
-            (Phase::Running, Some(t)) if workers.is_empty() => now.saturating_duration_since(t).as_secs(),
-            _ => 0,
+        let no_workers = match (&st.phase, st.no_workers_since) {
+            (Phase::Running, Some(t)) if workers.is_empty() => Some(now.saturating_duration_since(t)),
+            _ => None,
         };
-        let (state, digest, error) = match &st.phase {
-            Phase::Starting => ("starting", String::new(), String::new()),
-            Phase::Running if workers.is_empty() => ("waiting for workers", String::new(), String::new()),
-            Phase::Running => ("running", String::new(), String::new()),
-            Phase::Complete { digest } => ("complete", digest.clone(), String::new()),
-            Phase::Failed { error } => ("failed", String::new(), error.clone()),
+        let state = match &st.phase {
+            Phase::Starting => "starting",
+            Phase::Running if workers.is_empty() => "waiting for workers",
+            Phase::Running => "running",
+            Phase::Complete { .. } => "complete",
+            Phase::Failed { .. } => "failed",
         };
-        pb::StatusReply {
+        JobStatus {
             job: self.name.clone(),
-            state: state.into(),
-            horizon: self.model.horizon() as u32,
-            step: st.table.step().unwrap_or(0) as u32,
-            steps_done: st.steps_done as u32,
+            kind: self.model.kind(),
+            state,
+            phase: st.phase.clone(),
+            horizon: self.model.horizon(),
+            step: st.table.step().unwrap_or(0),
+            steps_done: st.steps_done,
             step_tasks: total,
             tasks_done: tdone,
             tasks_leased: leased,
             tasks_pending: pending,
             workers,
             transitions_per_s: tps,
-            eta_s,
-            policy_digest: digest,
-            error,
+            eta_s: (eta_s >= 0.0).then_some(eta_s),
             retries: st.table.retries(),
-            kind: self.model.kind().to_string(),
-            no_workers_s,
+            no_workers,
         }
     }
 

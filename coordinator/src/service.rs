@@ -2,7 +2,7 @@
 //! sent, then makes one call on the lease table under the job's lock. No
 //! handler does CPU work or I/O while holding the lock.
 
-use crate::job::{Job, JobState, Model, Phase, Table};
+use crate::job::{Job, JobInputs, JobState, JobStatus, Model, Phase, Table};
 use crate::lease::{FailureKind, Grant, LeaseOutcome, TableError};
 use std::collections::BTreeSet;
 use std::net::SocketAddr;
@@ -125,7 +125,7 @@ impl Coordinator for CoordinatorService {
         tracing::info!(worker_id, name, threads = r.threads, "worker registered");
         Ok(Response::new(pb::RegisterReply {
             worker_id,
-            inputs: Some(self.job.inputs.clone()),
+            inputs: Some(wire_inputs(&self.job.inputs)),
             heartbeat_interval_ms: self.job.opts.heartbeat_interval.as_millis() as u32,
         }))
     }
@@ -245,7 +245,58 @@ impl Coordinator for CoordinatorService {
     }
 
     async fn status(&self, _req: Request<pb::StatusRequest>) -> Result<Response<pb::StatusReply>, Status> {
-        Ok(Response::new(self.job.status()))
+        Ok(Response::new(wire_status(self.job.status())))
+    }
+}
+
+/// The job inputs as registration sends them.
+fn wire_inputs(i: &JobInputs) -> pb::JobInputs {
+    pb::JobInputs {
+        job: i.job.clone(),
+        store_url: i.store_url.clone(),
+        config_blob: i.config_blob.clone(),
+        roll_library_blob: i.roll_library_blob.clone(),
+        roll_library_hash: i.roll_library_hash.clone(),
+        kind: pb::JobKind::from(i.kind) as i32,
+    }
+}
+
+/// The job's status as the Status RPC answers it.
+fn wire_status(s: JobStatus) -> pb::StatusReply {
+    let (policy_digest, error) = match s.phase {
+        Phase::Complete { digest } => (digest, String::new()),
+        Phase::Failed { error } => (String::new(), error),
+        Phase::Starting | Phase::Running => (String::new(), String::new()),
+    };
+    pb::StatusReply {
+        job: s.job,
+        state: s.state.into(),
+        horizon: s.horizon as u32,
+        step: s.step as u32,
+        steps_done: s.steps_done as u32,
+        step_tasks: s.step_tasks,
+        tasks_done: s.tasks_done,
+        tasks_leased: s.tasks_leased,
+        tasks_pending: s.tasks_pending,
+        workers: s
+            .workers
+            .into_iter()
+            .map(|w| pb::WorkerInfo {
+                worker_id: w.id,
+                name: w.name,
+                threads: w.threads,
+                leases: w.leases as u32,
+                tasks_done: w.tasks_done,
+                last_seen_ms_ago: w.last_seen.as_millis() as u64,
+            })
+            .collect(),
+        transitions_per_s: s.transitions_per_s,
+        eta_s: s.eta_s.unwrap_or(-1.0),
+        policy_digest,
+        error,
+        retries: s.retries,
+        kind: s.kind.to_string(),
+        no_workers_s: s.no_workers.map_or(0, |d| d.as_secs()),
     }
 }
 

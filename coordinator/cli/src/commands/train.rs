@@ -195,8 +195,8 @@ async fn show_progress(job: Arc<Job>, quiet: bool) {
             s.step_tasks,
             s.workers.len()
         ));
-        if s.steps_done as usize > steps_seen {
-            steps_seen = s.steps_done as usize;
+        if s.steps_done > steps_seen {
+            steps_seen = s.steps_done;
             let (wall, cpu) = (step_wall.elapsed().as_secs_f64(), super::cpu_seconds() - step_cpu);
             let (_, total) = job.transitions();
             // The last step's rate predicts the rest: steps get longer
