@@ -216,14 +216,7 @@ impl JobLease {
     }
 
     async fn generations(store: &PolicyStore, job: &str) -> Result<Vec<u64>, JobLeaseError> {
-        let mut g: Vec<u64> = store
-            .list_names(&prefix(job))
-            .await?
-            .iter()
-            .filter_map(|n| n.strip_suffix(".json")?.parse().ok())
-            .collect();
-        g.sort_unstable();
-        Ok(g)
+        Ok(store.numbered(&prefix(job)).await?)
     }
 
     async fn newest(store: &PolicyStore, job: &str) -> Result<Option<(u64, LeaseRecord)>, JobLeaseError> {

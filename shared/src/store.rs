@@ -312,16 +312,16 @@ impl PolicyStore {
             mode: PutMode::Create,
             ..Default::default()
         };
-        let payload = || PutPayload::from(Bytes::copy_from_slice(bytes));
-        match self.inner.put_opts(&path, payload(), opts).await {
+        match self
+            .inner
+            .put_opts(&path, PutPayload::from(Bytes::copy_from_slice(bytes)), opts)
+            .await
+        {
             Ok(_) => Ok(hex),
             Err(object_store::Error::AlreadyExists { .. }) => match self.get_blob(&hex).await {
                 Ok(_) => Ok(hex),
                 Err(StoreError::Corrupt { .. }) => {
-                    self.inner
-                        .put(&path, payload())
-                        .await
-                        .map_err(Self::obj_err(&path))?;
+                    self.replace(path.as_ref(), bytes.to_vec()).await?;
                     Ok(hex)
                 }
                 Err(e) => Err(e),
@@ -373,10 +373,9 @@ impl PolicyStore {
             // not fail the commit that already happened.
             Ok(_) => {
                 let _ = self
-                    .inner
-                    .put(
-                        &Self::pointer_path(&m.job),
-                        PutPayload::from(m.version.to_string()),
+                    .replace(
+                        Self::pointer_path(&m.job).as_ref(),
+                        m.version.to_string().into_bytes(),
                     )
                     .await;
                 Ok(())
@@ -392,16 +391,17 @@ impl PolicyStore {
     /// Manifest versions of a job, ascending.
     pub async fn versions(&self, job: &str) -> Result<Vec<u64>, StoreError> {
         check_job(job)?;
-        let prefix = Path::from(format!("jobs/{job}/manifest"));
-        let listed = self
-            .inner
-            .list_with_delimiter(Some(&prefix))
-            .await
-            .map_err(Self::obj_err(&prefix))?;
-        let mut out: Vec<u64> = listed
-            .objects
+        self.numbered(&format!("jobs/{job}/manifest")).await
+    }
+
+    /// The numbers `n` of the `<n>.json` objects directly under `prefix`,
+    /// ascending (manifest versions, job-lease generations).
+    pub(crate) async fn numbered(&self, prefix: &str) -> Result<Vec<u64>, StoreError> {
+        let mut out: Vec<u64> = self
+            .list_names(prefix)
+            .await?
             .iter()
-            .filter_map(|o| o.location.filename()?.strip_suffix(".json")?.parse().ok())
+            .filter_map(|n| n.strip_suffix(".json")?.parse().ok())
             .collect();
         out.sort_unstable();
         Ok(out)
@@ -411,16 +411,13 @@ impl PolicyStore {
     pub async fn manifest(&self, job: &str, version: u64) -> Result<Manifest, StoreError> {
         check_job(job)?;
         let path = Self::manifest_path(job, version);
-        let bytes = match self.inner.get(&path).await {
-            Ok(r) => r.bytes().await.map_err(Self::obj_err(&path))?,
-            Err(object_store::Error::NotFound { .. }) => {
-                return Err(StoreError::NoVersion {
-                    job: job.to_string(),
-                    version,
-                })
-            }
-            Err(e) => return Err(Self::obj_err(&path)(e)),
-        };
+        let bytes = self
+            .get_optional(path.as_ref())
+            .await?
+            .ok_or_else(|| StoreError::NoVersion {
+                job: job.to_string(),
+                version,
+            })?;
         let bad = |msg: String| StoreError::BadManifest {
             path: path.to_string(),
             msg,
