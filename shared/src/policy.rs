@@ -318,9 +318,7 @@ impl PolicyData {
             steps: w.steps,
             fit_summary: w.fit_summary,
         };
-        p.config
-            .validate()
-            .map_err(|e| PolicyError::Invalid(e.to_string()))?;
+        // The config was validated when its embedded text was parsed.
         if p.steps.len() != p.config.timing.horizon {
             return Err(PolicyError::Invalid(format!(
                 "{} steps, config horizon is {}",

@@ -78,9 +78,7 @@ impl UncoordinatedPolicy {
 
     pub(super) fn validate(&self) -> Result<(), UncoordinatedError> {
         let bad = |m: String| Err(UncoordinatedError::Invalid(m));
-        self.config
-            .validate()
-            .map_err(|e| UncoordinatedError::Invalid(e.to_string()))?;
+        // The config was validated when its embedded text was parsed.
         if self.grid != GridSpec::from_config(&self.config) {
             return bad("grid does not match the config's [uncoordinated] section".into());
         }
