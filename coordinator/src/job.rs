@@ -163,6 +163,10 @@ impl Table {
         each!(self, t => t.retries())
     }
 
+    pub fn has_workers(&self) -> bool {
+        each!(self, t => t.has_workers())
+    }
+
     pub fn workers(&self) -> Vec<(u64, WorkerEntry, usize)> {
         each!(self, t => t.workers().map(|(id, w, n)| (id, w.clone(), n)).collect())
     }
@@ -736,7 +740,7 @@ impl Job {
     /// Keeps `no_workers_since` and logs, every [`NO_WORKERS_WARN`], how
     /// long the step has had no live worker.
     fn watch_workers(&self, st: &mut JobState, k: usize, now: Instant) {
-        if !st.table.workers().is_empty() {
+        if st.table.has_workers() {
             st.no_workers_since = None;
             st.no_workers_warned = 0;
             return;
@@ -786,9 +790,10 @@ impl Job {
         }
     }
 
-    /// Ends the job as failed from outside the driver (a local worker or
-    /// the server task died): workers are told at their next call, and the
-    /// checkpointed progress stays for `--resume`.
+    /// Ends the job as failed (the driver's error, or from outside it: a
+    /// local worker or the server task died), unless it already failed:
+    /// workers are told at their next call, and the checkpointed progress
+    /// stays for `--resume`.
     pub fn abort(&self, error: &str) {
         let mut st = self.lock();
         if matches!(st.phase, Phase::Starting | Phase::Running) {
@@ -829,14 +834,7 @@ impl Job {
         match self.drive_inner(&mut manifest).await {
             Ok(d) => Ok(d),
             Err(e) => {
-                let msg = format!("{e:#}");
-                let mut st = self.lock();
-                if !matches!(st.phase, Phase::Failed { .. }) {
-                    st.phase = Phase::Failed { error: msg };
-                }
-                st.table.idle();
-                drop(st);
-                self.kick_leasers();
+                self.abort(&format!("{e:#}"));
                 Err(e)
             }
         }
@@ -957,6 +955,9 @@ impl Job {
         manifest: &mut Manifest,
     ) -> Result<String> {
         let horizon = ctx.horizon;
+        // Only the lowest committed step's tables are read again (by the
+        // workers of the next step, or for V_0): higher ones need no check.
+        let lowest = manifest.steps.keys().next().copied();
         let mut index: BTreeMap<usize, StepTables> = BTreeMap::new();
         for (&k, hex) in &manifest.steps {
             if k >= horizon {
@@ -971,11 +972,13 @@ impl Job {
             };
             let s = StepTables::from_bytes(&bytes, k)
                 .with_context(|| format!("step {k} of job `{}` (blob {hex})", self.name))?;
-            // Workers fetch the tables; a damaged one is recomputed here
-            // rather than failing every worker that reads it.
+            // A damaged table that will be read is recomputed here rather
+            // than failing every worker that reads it.
             let mut intact = true;
-            for t in &s.tables {
-                intact &= self.step_blob(k, t).await?.is_some();
+            if Some(k) == lowest {
+                for t in &s.tables {
+                    intact &= self.step_blob(k, t).await?.is_some();
+                }
             }
             if intact {
                 index.insert(k, s);

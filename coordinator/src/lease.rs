@@ -220,6 +220,10 @@ impl<K: Key, R: Clone> LeaseTable<K, R> {
         id
     }
 
+    pub fn has_workers(&self) -> bool {
+        !self.workers.is_empty()
+    }
+
     pub fn workers(&self) -> impl Iterator<Item = (u64, &WorkerEntry, usize)> {
         self.workers.iter().map(|(&id, w)| {
             let leases = self.leases.values().filter(|l| l.worker == id).count();

@@ -105,11 +105,8 @@ pub async fn run(
                 };
                 break Err(anyhow!("the coordinator's gRPC server {why}; progress is checkpointed, continue with --resume"));
             }
-            Some(r) = workers.join_next(), if !workers.is_empty() => match r {
-                // The job ended (the driver reports it) or is ending.
-                Ok((_, Ok(Exit::Complete(_) | Exit::Shutdown | Exit::JobFailed(_)))) => {}
-                Ok((name, Err(e))) => break Err(anyhow!("local worker {name} stopped: {e:#}; progress is checkpointed, fix the cause and --resume")),
-                Err(e) => break Err(anyhow!("a local worker panicked: {e}; progress is checkpointed, continue with --resume")),
+            Some(r) = workers.join_next(), if !workers.is_empty() => if let Some(why) = worker_failure(r) {
+                break Err(anyhow!("{why}; progress is checkpointed, fix the cause and --resume"));
             },
         }
     };
@@ -121,12 +118,8 @@ pub async fn run(
     }
     let _ = stop_tx.send(true);
     while let Some(w) = workers.join_next().await {
-        match w {
-            Ok((_, Ok(Exit::Complete(_) | Exit::Shutdown | Exit::JobFailed(_)))) => {}
-            Ok((name, Err(e))) => {
-                tracing::warn!(worker = name, error = %format!("{e:#}"), "local worker ended with an error")
-            }
-            Err(e) => tracing::warn!(error = %e, "local worker panicked"),
+        if let Some(why) = worker_failure(w) {
+            tracing::warn!(error = why, "local worker ended with an error");
         }
     }
     while let Some(r) = servers.join_next().await {
@@ -136,6 +129,16 @@ pub async fn run(
     }
     job.release_lease().await;
     result
+}
+
+/// What a local worker's end says about the job: `None` when it ended
+/// because the job did (the driver reports that), else why it stopped.
+fn worker_failure(r: Result<(String, Result<Exit>), tokio::task::JoinError>) -> Option<String> {
+    match r {
+        Ok((_, Ok(Exit::Complete(_) | Exit::Shutdown | Exit::JobFailed(_)))) => None,
+        Ok((name, Err(e))) => Some(format!("local worker {name} stopped: {e:#}")),
+        Err(e) => Some(format!("a local worker panicked: {e}")),
+    }
 }
 
 #[cfg(test)]
