@@ -49,6 +49,16 @@ pub enum JobLeaseError {
     Store(#[from] StoreError),
 }
 
+impl JobLeaseError {
+    fn held(job: &str, rec: &LeaseRecord) -> Self {
+        JobLeaseError::Held {
+            job: job.to_string(),
+            owner: rec.owner.clone(),
+            expires_in_s: rec.expires_unix_ms.saturating_sub(now_ms()) as f64 / 1e3,
+        }
+    }
+}
+
 /// A held job lease.
 #[derive(Debug, Clone)]
 pub struct JobLease {
@@ -126,11 +136,7 @@ impl JobLease {
                     let stale = rec.expires_unix_ms <= now
                         || (rec.host == host && (rec.pid == pid || pid_is_dead(rec.pid)));
                     if !stale {
-                        return Err(JobLeaseError::Held {
-                            job: job.to_string(),
-                            owner: rec.owner.clone(),
-                            expires_in_s: (rec.expires_unix_ms - now) as f64 / 1e3,
-                        });
+                        return Err(JobLeaseError::held(job, rec));
                     }
                     g + 1
                 }
@@ -158,11 +164,7 @@ impl JobLease {
             }
         }
         match Self::newest(store, job).await? {
-            Some((_, rec)) => Err(JobLeaseError::Held {
-                job: job.to_string(),
-                owner: rec.owner,
-                expires_in_s: rec.expires_unix_ms.saturating_sub(now_ms()) as f64 / 1e3,
-            }),
+            Some((_, rec)) => Err(JobLeaseError::held(job, &rec)),
             None => Err(JobLeaseError::Lost {
                 job: job.to_string(),
                 owner: "nobody (the lease objects vanished)".into(),
