@@ -518,6 +518,7 @@ mod tests {
     fn fit(x: f64) -> CellFit {
         CellFit {
             coef: [x; 36],
+            features: None,
             diag: FitDiagnostics {
                 r2: 0.5,
                 nnz: 3,

@@ -183,6 +183,34 @@ pub struct RegressionConfig {
     /// TOML when off, so existing configs and digests are unchanged.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub common_random_numbers: bool,
+    /// SPEC 6.1 decoupled-value features: the uncoordinated job whose
+    /// single-UAV action values `Q_unc_j,k(z_j, u_j)` join the basis
+    /// (unpenalised). Written as a job name in the same store; a job
+    /// stores it as `sha256:<hex>`, the content hash of the feature tables
+    /// built from that job (so the digest names content, not a name). Left
+    /// out of the TOML when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub decoupled_values: Option<String>,
+}
+
+impl RegressionConfig {
+    /// Extra (unpenalised) regressors per fit: 2 with decoupled-value
+    /// features (one per UAV), else 0.
+    pub fn n_features(&self) -> usize {
+        if self.decoupled_values.is_some() {
+            crate::decoupled::N_FEATURES
+        } else {
+            0
+        }
+    }
+
+    /// The content hash of the feature tables, once the job has resolved
+    /// `decoupled_values` (`sha256:<hex>`); `None` for a job name or none.
+    pub fn decoupled_blob(&self) -> Option<&str> {
+        self.decoupled_values
+            .as_deref()?
+            .strip_prefix(LIBRARY_CONTENT_PREFIX)
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -664,6 +692,19 @@ impl Config {
             ));
         }
 
+        if let Some(d) = &reg.decoupled_values {
+            let ok = match d.strip_prefix(LIBRARY_CONTENT_PREFIX) {
+                Some(h) => h.len() == 64 && h.bytes().all(|b| b.is_ascii_hexdigit()),
+                None => !d.is_empty() && !d.contains(char::is_whitespace),
+            };
+            if !ok {
+                return Err(invalid(
+                    "regression.decoupled_values",
+                    format!("`{d}` is neither an uncoordinated job name nor `sha256:` and 64 hex digits"),
+                ));
+            }
+        }
+
         let e = &self.evaluation;
         if e.runs == 0 {
             return Err(invalid("evaluation.runs", "must be at least 1"));
@@ -703,6 +744,17 @@ impl Config {
         }
         self.standoff.validate()?;
         Ok(())
+    }
+
+    /// The model fields (vehicles, roll library, `Ts`, target, sensor) in
+    /// which `self` and `other` differ, as [`Config::diff`] words them: a
+    /// baseline or feature source must share these with the job it serves.
+    pub fn model_differences(&self, other: &Config) -> Vec<String> {
+        const MODEL_FIELDS: &[&str] = &["uav.", "roll_library.", "timing.ts", "target.", "sensor."];
+        self.diff(other)
+            .into_iter()
+            .filter(|d| MODEL_FIELDS.iter().any(|f| d.starts_with(f)))
+            .collect()
     }
 
     /// The fields whose values differ, as `field: old -> new` with dotted

@@ -30,6 +30,7 @@ pub mod basis;
 pub mod closed_loop;
 mod codec;
 pub mod config;
+pub mod decoupled;
 pub mod eval;
 pub mod gec;
 pub mod job_lease;

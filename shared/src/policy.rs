@@ -14,6 +14,7 @@
 use crate::basis::{quadratic_basis, N_BASIS};
 use crate::codec::{self, CodecError, Schema};
 use crate::config::Config;
+use crate::decoupled::{DecoupledValues, N_FEATURES};
 use crate::kernel::StateBatch;
 use crate::partition::{Partition, PartitionSpec};
 pub use crate::provenance::{config_hash, Provenance};
@@ -22,6 +23,7 @@ use crate::state::{JointAction, RollPair, State};
 use crate::symmetry::Symmetries;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
+use std::sync::Arc;
 
 /// Version of the policy file schema; bump on any incompatible change
 /// (2: the config is embedded as TOML text, so new config fields stay
@@ -31,6 +33,13 @@ pub const POLICY_SCHEMA: u32 = 3;
 /// The last schema without the checksum trailer: still read (files and
 /// stores written before it), unchecked beyond decoding and validation.
 const LEGACY_SCHEMA: u32 = 2;
+/// Schema 3 followed by the decoupled-value tables of `Q_0` (SPEC 6.1):
+/// written only by policies that use them, so every other policy file
+/// keeps its schema-3 bytes.
+const DECOUPLED_SCHEMA: Schema = Schema {
+    number: 4,
+    checksummed: true,
+};
 /// Length of the SHA-256 trailer.
 /// Joint action slots per roll pair: `(u1 - r1 + 1) * 3 + (u2 - r2 + 1)`.
 pub const ACTION_SLOTS: usize = 9;
@@ -91,56 +100,78 @@ pub struct StepQ {
     pub k: usize,
     pub n_roll_pairs: usize,
     pub n_cells: usize,
-    /// Index `((roll_pair * n_cells + cell) * N_BASIS + term) * ACTION_SLOTS + slot`:
-    /// the 9 slots of one basis term are adjacent, so an argmin evaluates
-    /// all actions in one pass with independent accumulators (vectorisable,
-    /// and each slot's sum keeps its term order, so the bits do not change).
+    /// Index `((roll_pair * n_cells + cell) * n_terms + term) * ACTION_SLOTS + slot`:
+    /// the 9 slots of one term are adjacent, so an argmin evaluates all
+    /// actions in one pass with independent accumulators (vectorisable, and
+    /// each slot's sum keeps its term order, so the bits do not change).
+    /// Terms are the 36 basis functions, then the decoupled-value features
+    /// when the job has them (SPEC 6.1): `n_terms` is 36 or 38, read off
+    /// the length.
     pub coef: Vec<f64>,
 }
 
 impl StepQ {
     pub fn zeros(k: usize, n_roll_pairs: usize, n_cells: usize) -> Self {
+        Self::zeros_with(k, n_roll_pairs, n_cells, N_BASIS)
+    }
+
+    /// Zeros with `n_terms` terms per slot (36, or 38 with features).
+    pub fn zeros_with(k: usize, n_roll_pairs: usize, n_cells: usize, n_terms: usize) -> Self {
         StepQ {
             k,
             n_roll_pairs,
             n_cells,
-            coef: vec![0.0; n_roll_pairs * n_cells * ACTION_SLOTS * N_BASIS],
+            coef: vec![0.0; n_roll_pairs * n_cells * ACTION_SLOTS * n_terms],
         }
     }
 
-    /// The block of one (roll pair, cell): `N_BASIS x ACTION_SLOTS`.
+    /// Terms per (roll pair, cell, slot): 36 basis functions, plus the
+    /// features of a job that has them.
     #[inline(always)]
-    fn block(&self, rp: usize, cell: usize) -> &[f64] {
-        let o = (rp * self.n_cells + cell) * N_BASIS * ACTION_SLOTS;
-        &self.coef[o..o + N_BASIS * ACTION_SLOTS]
+    pub fn n_terms(&self) -> usize {
+        match self.n_roll_pairs * self.n_cells * ACTION_SLOTS {
+            0 => N_BASIS,
+            per => self.coef.len() / per,
+        }
     }
 
-    pub fn set(&mut self, rp: usize, cell: usize, slot: usize, c: &[f64; N_BASIS]) {
-        let o = (rp * self.n_cells + cell) * N_BASIS * ACTION_SLOTS;
-        for (i, v) in c.iter().enumerate() {
+    /// The block of one (roll pair, cell): `n_terms x ACTION_SLOTS`.
+    #[inline(always)]
+    fn block(&self, rp: usize, cell: usize) -> &[f64] {
+        let nt = self.n_terms();
+        let o = (rp * self.n_cells + cell) * nt * ACTION_SLOTS;
+        &self.coef[o..o + nt * ACTION_SLOTS]
+    }
+
+    /// Sets one (roll pair, cell, slot): the basis coefficients, then the
+    /// feature coefficients (`c.len() == n_terms`).
+    pub fn set(&mut self, rp: usize, cell: usize, slot: usize, c: &[f64]) {
+        let nt = self.n_terms();
+        let o = (rp * self.n_cells + cell) * nt * ACTION_SLOTS;
+        for (i, v) in c.iter().take(nt).enumerate() {
             self.coef[o + i * ACTION_SLOTS + slot] = *v;
         }
     }
 
-    /// The 36 raw coefficients of one (roll pair, cell, slot).
+    /// The 36 raw basis coefficients of one (roll pair, cell, slot).
     pub fn get(&self, rp: usize, cell: usize, slot: usize) -> [f64; N_BASIS] {
         let b = self.block(rp, cell);
         std::array::from_fn(|i| b[i * ACTION_SLOTS + slot])
     }
 
-    fn check(&self, n_roll_pairs: usize, n_cells: usize) -> Result<(), PolicyError> {
+    fn check(&self, n_roll_pairs: usize, n_cells: usize, n_terms: usize) -> Result<(), PolicyError> {
         if self.n_roll_pairs != n_roll_pairs || self.n_cells != n_cells {
             return Err(PolicyError::Invalid(format!(
                 "Q_{} has {} roll pairs x {} cells, expected {n_roll_pairs} x {n_cells}",
                 self.k, self.n_roll_pairs, self.n_cells
             )));
         }
-        if self.coef.len() != n_roll_pairs * n_cells * ACTION_SLOTS * N_BASIS {
+        if self.coef.len() != n_roll_pairs * n_cells * ACTION_SLOTS * n_terms {
             return Err(PolicyError::Invalid(format!(
                 "Q_{} has {} coefficients, expected {}",
                 self.k,
                 self.coef.len(),
-                n_roll_pairs * n_cells * ACTION_SLOTS * N_BASIS
+                n_roll_pairs * n_cells * ACTION_SLOTS * n_terms
             )));
         }
         if let Some(i) = self.coef.iter().position(|c| !c.is_finite()) {
@@ -181,7 +212,14 @@ impl StepBlob {
                 b.q.k
             )));
         }
-        b.q.check(n_roll_pairs, n_cells)?;
+        b.q.check(n_roll_pairs, n_cells, b.q.n_terms().max(N_BASIS))?;
+        if ![N_BASIS, N_BASIS + N_FEATURES].contains(&b.q.n_terms()) {
+            return Err(PolicyError::Invalid(format!(
+                "Q_{k} has {} terms per action, expected {N_BASIS} or {}",
+                b.q.n_terms(),
+                N_BASIS + N_FEATURES
+            )));
+        }
         Ok(b)
     }
 }
@@ -222,6 +260,11 @@ pub struct PolicyData {
     /// `steps[k]` is `Q_k`, for `k = 0..K`.
     pub steps: Vec<StepQ>,
     pub fit_summary: Vec<StepFitSummary>,
+    /// `Q_unc` of step 0 when the job used decoupled-value features (what
+    /// the controller needs; the other steps' tables stay a job input).
+    /// Encoded after the rest, under schema 4.
+    #[serde(skip)]
+    pub decoupled: Option<Arc<DecoupledValues>>,
 }
 
 /// [`PolicyData`] as encoded, its config still TOML text: parsed apart,
@@ -246,6 +289,9 @@ pub struct DeployedPolicy {
     pub symmetry: crate::config::Symmetry,
     pub partition: PartitionSpec,
     pub q0: StepQ,
+    /// As [`PolicyData::decoupled`].
+    #[serde(skip)]
+    pub decoupled: Option<Arc<DecoupledValues>>,
 }
 
 /// The schemas a policy file is read in: 3 (checksummed) and legacy 2.
@@ -279,6 +325,64 @@ pub(crate) fn decode<T: for<'de> Deserialize<'de>>(magic: &[u8; 8], bytes: &[u8]
     Ok(codec::decode(magic, &READABLE, bytes)?)
 }
 
+/// A policy file's body with its decoupled-value tables, if any: schema 4
+/// is the schema-3 body followed by the tables.
+fn encode_policy<T: Serialize>(
+    magic: &[u8; 8],
+    v: &T,
+    decoupled: Option<&DecoupledValues>,
+) -> Result<Vec<u8>, PolicyError> {
+    match decoupled {
+        None => encode(magic, v),
+        Some(d) => Ok(codec::encode(magic, DECOUPLED_SCHEMA, &(v, d))?),
+    }
+}
+
+fn decode_policy<T: for<'de> Deserialize<'de>>(
+    magic: &[u8; 8],
+    bytes: &[u8],
+) -> Result<(T, Option<Arc<DecoupledValues>>), PolicyError> {
+    match codec::decode::<T>(magic, &READABLE, bytes) {
+        Ok(v) => Ok((v, None)),
+        Err(CodecError::Schema { found }) if found == DECOUPLED_SCHEMA.number => {
+            let (v, d): (T, DecoupledValues) = codec::decode(magic, &[DECOUPLED_SCHEMA], bytes)?;
+            Ok((v, Some(Arc::new(d))))
+        }
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// The decoupled-value tables a policy of `n_terms` terms per action
+/// needs: none for 36, step 0's for 38.
+fn check_decoupled(
+    d: Option<&Arc<DecoupledValues>>,
+    n_terms: usize,
+    roll_set_deg: &[f64],
+) -> Result<(), PolicyError> {
+    match (n_terms, d) {
+        (N_BASIS, None) => Ok(()),
+        (N_BASIS, Some(_)) => Err(PolicyError::Invalid(
+            "decoupled-value tables in a policy without decoupled-value features".into(),
+        )),
+        (t, Some(d)) if t == N_BASIS + N_FEATURES => {
+            if !d.covers(0) || d.tables.len() != 1 {
+                return Err(PolicyError::Invalid(
+                    "the decoupled-value tables are not those of Q_0 alone".into(),
+                ));
+            }
+            d.check_grid(roll_set_deg, 1)
+                .map_err(|e| PolicyError::Invalid(e.to_string()))
+        }
+        (t, None) if t == N_BASIS + N_FEATURES => Err(PolicyError::Invalid(
+            "a policy with decoupled-value features carries no decoupled-value tables".into(),
+        )),
+        (t, _) => Err(PolicyError::Invalid(format!(
+            "{t} terms per action, expected {N_BASIS} or {}",
+            N_BASIS + N_FEATURES
+        ))),
+    }
+}
+
 /// SHA-256 of a policy file's bytes, as `sha256sum` prints it: what
 /// `tandem policy export` reports, to check a copy on the aircraft.
 pub fn file_sha256(bytes: &[u8]) -> String {
@@ -304,12 +408,12 @@ impl PolicyData {
     }
 
     pub fn to_bytes(&self) -> Result<Vec<u8>, PolicyError> {
-        encode(MAGIC_FULL, self)
+        encode_policy(MAGIC_FULL, self, self.decoupled.as_deref())
     }
 
     /// Decodes and validates (dimensions, finiteness, partition spec).
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, PolicyError> {
-        let w: PolicyDataWire = decode(MAGIC_FULL, bytes)?;
+        let (w, decoupled): (PolicyDataWire, _) = decode_policy(MAGIC_FULL, bytes)?;
         let p = PolicyData {
             config: Config::from_toml_str(&w.config, "embedded config")
                 .map_err(|e| PolicyError::Invalid(e.to_string()))?,
@@ -317,6 +421,7 @@ impl PolicyData {
             partition: w.partition,
             steps: w.steps,
             fit_summary: w.fit_summary,
+            decoupled,
         };
         // The config was validated when its embedded text was parsed.
         if p.steps.len() != p.config.timing.horizon {
@@ -327,12 +432,14 @@ impl PolicyData {
             )));
         }
         let ev = QEvaluator::new(&p.config, &p.partition)?;
+        let nt = N_BASIS + p.config.regression.n_features();
         for (k, s) in p.steps.iter().enumerate() {
             if s.k != k {
                 return Err(PolicyError::Invalid(format!("step {k} is labelled Q_{}", s.k)));
             }
-            s.check(ev.sym.roll_pairs().len(), ev.partition.n_cells())?;
+            s.check(ev.sym.roll_pairs().len(), ev.partition.n_cells(), nt)?;
         }
+        check_decoupled(p.decoupled.as_ref(), nt, &p.config.uav.roll_set_deg)?;
         Ok(p)
     }
 
@@ -345,17 +452,19 @@ impl PolicyData {
             symmetry: self.config.regression.symmetry,
             partition: self.partition.clone(),
             q0: self.steps[0].clone(),
+            decoupled: self.decoupled.clone(),
         }
     }
 }
 
 impl DeployedPolicy {
     pub fn to_bytes(&self) -> Result<Vec<u8>, PolicyError> {
-        encode(MAGIC_DEPLOY, self)
+        encode_policy(MAGIC_DEPLOY, self, self.decoupled.as_deref())
     }
 
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, PolicyError> {
-        let p: DeployedPolicy = decode(MAGIC_DEPLOY, bytes)?;
+        let (mut p, decoupled): (DeployedPolicy, _) = decode_policy(MAGIC_DEPLOY, bytes)?;
+        p.decoupled = decoupled;
         // Validate by building the controller once.
         Controller::from_deployed(&p)?;
         Ok(p)
@@ -368,6 +477,9 @@ pub struct QEvaluator {
     pub rolls: RollSet,
     pub sym: Symmetries,
     pub partition: Partition,
+    /// The decoupled-value tables of a job or policy with features (SPEC
+    /// 6.1); `Q_k` with 38 terms per action reads step `k`'s.
+    pub decoupled: Option<Arc<DecoupledValues>>,
 }
 
 impl QEvaluator {
@@ -387,7 +499,14 @@ impl QEvaluator {
             sym: Symmetries::new(mode, &rolls),
             rolls,
             partition,
+            decoupled: None,
         })
+    }
+
+    /// The evaluator with decoupled-value tables.
+    pub fn with_decoupled(mut self, d: Option<Arc<DecoupledValues>>) -> Self {
+        self.decoupled = d;
+        self
     }
 
     pub fn with_partition(cfg: &Config, partition: Partition) -> Self {
@@ -396,6 +515,7 @@ impl QEvaluator {
             sym: Symmetries::new(cfg.regression.symmetry, &rolls),
             rolls,
             partition,
+            decoupled: None,
         }
     }
 
@@ -425,6 +545,7 @@ impl QEvaluator {
     #[inline(always)]
     fn decide_all_portable(&self, q: &StepQ, batch: &StateBatch, out: &mut [JointAction]) {
         let n = out.len().min(batch.len());
+        let fk = self.feature_step(q);
         // Taken out of the thread-local rather than used inside `with`: a
         // closure there is compiled without this function's AVX2 (measured
         // 20% slower decisions).
@@ -436,7 +557,7 @@ impl QEvaluator {
             // Blocks, then one bucket for states outside the tables.
             let outside = (q.n_roll_pairs * q.n_cells) as u32;
             for i in 0..n {
-                let l = self.locate(&batch.get(i));
+                let l = self.locate(&batch.get(i), fk);
                 sc.keys.push(l.as_ref().map_or(outside, |l| l.block.min(outside)));
                 sc.located.push(l);
             }
@@ -488,28 +609,67 @@ impl QEvaluator {
         DECIDE_SCRATCH.set(scratch);
     }
 
-    /// Canonical form, roll pair, Q block and clamped `chi` of a state.
+    /// The step whose decoupled-value tables `q` reads: `Some(q.k)` when
+    /// `q` has feature terms (the tables' coverage is checked where the
+    /// evaluator and its `Q`s are paired: policy load, job context).
     #[inline(always)]
-    fn locate(&self, s: &State) -> Option<Located> {
+    fn feature_step(&self, q: &StepQ) -> Option<usize> {
+        (q.n_terms() > N_BASIS && self.decoupled.as_ref().is_some_and(|d| d.covers(q.k))).then_some(q.k)
+    }
+
+    /// Canonical form, roll pair, Q block and clamped `chi` of a state,
+    /// and with `features = Some(k)` its decoupled values at step `k`.
+    #[inline(always)]
+    fn locate(&self, s: &State, features: Option<usize>) -> Option<Located> {
+        use crate::symmetry::SymmetryMap;
         let (c, map) = self.sym.canonicalize(s);
         let rp = c.roll_pair();
         // Canonical states always have a kept roll pair and a kept cell.
         let rpi = self.sym.roll_pair_index(rp)?;
         let cell = self.partition.cell_of(&c.chi())?;
+        let mut feat = [[0.0; 3]; N_FEATURES];
+        if let (Some(k), Some(d)) = (features, &self.decoupled) {
+            // Each UAV's own altitude: a relabelled state's canonical UAV j
+            // is the caller's UAV 1 - j.
+            let swap = matches!(map, SymmetryMap::Relabel | SymmetryMap::ReflectRelabel) as usize;
+            for (j, f) in feat.iter_mut().enumerate() {
+                *f = d.lookup(k, j ^ swap, &c.uav[j], c.v);
+            }
+        }
         Some(Located {
             map,
             rp,
             block: (rpi * self.partition.n_cells()) as u32 + cell,
             x: self.partition.clamp(cell, &c.chi()),
+            feat,
         })
+    }
+
+    /// Adds the feature terms (rows 36, 37 of a 38-term block) to the nine
+    /// sums: slot `(d1, d2)` reads UAV 1's value of action `d1` and UAV 2's
+    /// of `d2`. After the basis terms, in one fixed order everywhere.
+    #[inline(always)]
+    fn add_features(rows: &[f64], feat: &[[f64; 3]; N_FEATURES], acc: &mut [f64; ACTION_SLOTS]) {
+        for (slot, a) in acc.iter_mut().enumerate() {
+            *a += rows[slot] * feat[0][slot / 3];
+            *a += rows[ACTION_SLOTS + slot] * feat[1][slot % 3];
+        }
     }
 
     /// The minimal slot and value of `Q` at a located state.
     #[inline(always)]
     fn evaluate(&self, q: &StepQ, l: &Located) -> (usize, f64) {
+        let acc = self.values(q, l);
+        argmin_allowed(&acc, allowed_slots(&self.rolls, l.rp))
+    }
+
+    /// `Q` of all nine slots at a located state (unallowed ones arbitrary).
+    #[inline(always)]
+    fn values(&self, q: &StepQ, l: &Located) -> [f64; ACTION_SLOTS] {
         let b = quadratic_basis(&l.x);
-        let o = l.block as usize * N_BASIS * ACTION_SLOTS;
-        let block = &q.coef[o..o + N_BASIS * ACTION_SLOTS];
+        let nt = q.n_terms();
+        let o = l.block as usize * nt * ACTION_SLOTS;
+        let block = &q.coef[o..o + nt * ACTION_SLOTS];
         let mut acc = [0.0f64; ACTION_SLOTS];
         for (i, bi) in b.iter().enumerate() {
             let row = &block[i * ACTION_SLOTS..(i + 1) * ACTION_SLOTS];
@@ -517,7 +677,10 @@ impl QEvaluator {
                 *a += r * bi;
             }
         }
-        argmin_allowed(&acc, allowed_slots(&self.rolls, l.rp))
+        if nt > N_BASIS {
+            Self::add_features(&block[N_BASIS * ACTION_SLOTS..], &l.feat, &mut acc);
+        }
+        acc
     }
 
     /// [`Self::evaluate`] of four states in one block (`ls[t].block` all
@@ -533,8 +696,9 @@ impl QEvaluator {
                 bt[i][t] = v;
             }
         }
-        let o = ls[0].block as usize * N_BASIS * ACTION_SLOTS;
-        let block = &q.coef[o..o + N_BASIS * ACTION_SLOTS];
+        let nt = q.n_terms();
+        let o = ls[0].block as usize * nt * ACTION_SLOTS;
+        let block = &q.coef[o..o + nt * ACTION_SLOTS];
         let mut sums = [[0.0f64; 4]; ACTION_SLOTS];
         for (bv, row) in bt.iter().zip(block.chunks_exact(ACTION_SLOTS)) {
             for (acc, &r) in sums.iter_mut().zip(row) {
@@ -548,6 +712,9 @@ impl QEvaluator {
             let mut acc = [0.0; ACTION_SLOTS];
             for (a, s) in acc.iter_mut().zip(&sums) {
                 *a = s[t];
+            }
+            if nt > N_BASIS {
+                Self::add_features(&block[N_BASIS * ACTION_SLOTS..], &ls[t].feat, &mut acc);
             }
             *b = argmin_allowed(&acc, allowed_slots(&self.rolls, ls[t].rp));
         }
@@ -569,22 +736,16 @@ impl QEvaluator {
     /// (diagnostics: `tandem policy query --values`); empty for a state
     /// outside the policy's tables.
     pub fn action_values(&self, q: &StepQ, s: &State) -> Vec<(JointAction, f64)> {
-        let Some(l) = self.locate(s) else {
+        let Some(l) = self.locate(s, self.feature_step(q)) else {
             return Vec::new();
         };
-        let b = quadratic_basis(&l.x);
-        let o = l.block as usize * N_BASIS * ACTION_SLOTS;
-        let block = &q.coef[o..o + N_BASIS * ACTION_SLOTS];
+        // The sums `evaluate` takes the minimum of, so the minimum here is
+        // bit-identical to the value `decide` reports.
+        let acc = self.values(q, &l);
         (0..ACTION_SLOTS)
             .filter_map(|slot| {
                 let a = slot_action(&self.rolls, l.rp, slot)?;
-                // Same summation order as `evaluate`, so the minimum here
-                // is bit-identical to the value `decide` reports.
-                let v = b
-                    .iter()
-                    .enumerate()
-                    .fold(0.0, |acc, (i, bi)| acc + block[i * ACTION_SLOTS + slot] * bi);
-                Some((l.map.apply_action(a, &self.rolls), v))
+                Some((l.map.apply_action(a, &self.rolls), acc[slot]))
             })
             .collect()
     }
@@ -593,7 +754,7 @@ impl QEvaluator {
     /// the lowest slot, so decisions are deterministic.
     #[inline(always)]
     pub fn decide(&self, q: &StepQ, s: &State) -> (JointAction, f64) {
-        match self.locate(s) {
+        match self.locate(s, self.feature_step(q)) {
             Some(l) => self.finish(&l, self.evaluate(q, &l)),
             None => (JointAction([s.uav[0].roll, s.uav[1].roll]), f64::NAN),
         }
@@ -621,6 +782,8 @@ struct Located {
     /// `roll_pair_index * n_cells + cell`.
     block: u32,
     x: [f64; 7],
+    /// Decoupled values of each UAV's three actions (zeros without features).
+    feat: [[f64; 3]; N_FEATURES],
 }
 
 /// The receding-horizon controller: always `mu_0`.
@@ -638,14 +801,23 @@ impl Controller {
             .first()
             .cloned()
             .ok_or_else(|| PolicyError::Invalid("no Q_0".into()))?;
-        q0.check(ev.sym.roll_pairs().len(), ev.partition.n_cells())?;
-        Ok(Controller { ev, q0 })
+        Self::paired(ev, q0, p.decoupled.clone())
     }
 
     pub fn from_deployed(p: &DeployedPolicy) -> Result<Self, PolicyError> {
         let ev = QEvaluator::from_parts(&p.roll_set_deg, p.symmetry, &p.partition)?;
-        p.q0.check(ev.sym.roll_pairs().len(), ev.partition.n_cells())?;
-        Ok(Controller { ev, q0: p.q0.clone() })
+        Self::paired(ev, p.q0.clone(), p.decoupled.clone())
+    }
+
+    /// `Q_0` checked against the evaluator and, with features, its tables.
+    fn paired(ev: QEvaluator, q0: StepQ, d: Option<Arc<DecoupledValues>>) -> Result<Self, PolicyError> {
+        let nt = q0.n_terms();
+        q0.check(ev.sym.roll_pairs().len(), ev.partition.n_cells(), nt)?;
+        check_decoupled(d.as_ref(), nt, ev.rolls.degrees())?;
+        Ok(Controller {
+            ev: ev.with_decoupled(d),
+            q0,
+        })
     }
 
     pub fn rolls(&self) -> &RollSet {
@@ -688,7 +860,7 @@ pub struct OutOfDomain {
 impl QEvaluator {
     fn out_of_domain(&self, s: &State) -> Vec<OutOfDomain> {
         use crate::symmetry::SymmetryMap;
-        let Some(l) = self.locate(s) else {
+        let Some(l) = self.locate(s, None) else {
             return Vec::new();
         };
         let (reflect, relabel) = match l.map {
@@ -923,6 +1095,7 @@ mod tests {
             symmetry: cfg.regression.symmetry,
             partition: ev.partition.spec(),
             q0: q,
+            decoupled: None,
         }
     }
 

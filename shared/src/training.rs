@@ -10,9 +10,13 @@
 
 use crate::basis::N_BASIS;
 use crate::config::Config;
+use crate::decoupled::{DecoupledValues, N_FEATURES};
 use crate::gec::CostKind;
 use crate::kernel::{StateBatch, TransitionKernel};
-use crate::lasso::{fit_cell_with_design, CellDesign, CellFit, FitDiagnostics, FitError, LassoWorkspace};
+use crate::lasso::{
+    fit_cell_with_design, fit_cell_with_features, CellDesign, CellFit, FitDiagnostics, FitError,
+    LassoWorkspace,
+};
 use crate::mesh::{combo_index, Mesh};
 use crate::partition::Partition;
 use crate::policy::{slot_action, PolicyData, Provenance, QEvaluator, StepFitSummary, StepQ, ACTION_SLOTS};
@@ -20,6 +24,7 @@ use crate::rng::{Purpose, Stream, StreamKey};
 use crate::roll::{RollLibrary, RollLibraryError};
 use crate::state::{JointAction, RollPair, State, UavRel};
 use rayon::prelude::*;
+use std::sync::Arc;
 
 /// Identity of one task; also the key of its random streams. The derived
 /// order is the canonical task order of [`TrainingContext::tasks`].
@@ -51,6 +56,8 @@ pub enum TrainingError {
     BadTask(TaskKey),
     #[error("later policy steps are missing or misnumbered for step {0}")]
     MissingSteps(usize),
+    #[error("regression.decoupled_values: {0}")]
+    Decoupled(String),
 }
 
 /// Everything a task needs, derived deterministically from (config, roll
@@ -71,14 +78,49 @@ pub struct TrainingContext {
     /// on the positions alone, so every task of a cell starts from the same
     /// costs, whatever its step, roll pair or action.
     point_cost: Vec<f64>,
+    /// SPEC 6.1 feature tables of every step, when the config names them.
+    pub decoupled: Option<Arc<DecoupledValues>>,
 }
 
 impl TrainingContext {
+    /// The context of a job without decoupled-value features.
     pub fn new(config: &Config, lib: &RollLibrary) -> Result<Self, TrainingError> {
+        Self::with_decoupled(config, lib, None)
+    }
+
+    /// The context with the feature tables the config's
+    /// `regression.decoupled_values` names (required then, refused otherwise).
+    pub fn with_decoupled(
+        config: &Config,
+        lib: &RollLibrary,
+        decoupled: Option<Arc<DecoupledValues>>,
+    ) -> Result<Self, TrainingError> {
+        match (&config.regression.decoupled_values, &decoupled) {
+            (None, None) => {}
+            (Some(name), None) => {
+                return Err(TrainingError::Decoupled(format!(
+                    "`{name}` names feature tables, but none were given"
+                )))
+            }
+            (None, Some(_)) => {
+                return Err(TrainingError::Decoupled(
+                    "feature tables given to a job whose config has none".into(),
+                ))
+            }
+            (Some(_), Some(d)) => {
+                if d.first_k != 0 {
+                    return Err(TrainingError::Decoupled(
+                        "the tables do not start at step 0".into(),
+                    ));
+                }
+                d.check_grid(&config.uav.roll_set_deg, config.timing.horizon)
+                    .map_err(|e| TrainingError::Decoupled(e.to_string()))?;
+            }
+        }
         let kernel = TransitionKernel::new(config, lib);
         let mut mesh = Mesh::generate(config).map_err(|e| TrainingError::Mesh(e.to_string()))?;
         let layout = Partition::new(config, &mut mesh).map_err(|e| TrainingError::Mesh(e.to_string()))?;
-        let eval = QEvaluator::with_partition(config, layout.clone());
+        let eval = QEvaluator::with_partition(config, layout.clone()).with_decoupled(decoupled.clone());
         let designs = (0..layout.n_cells() as u32)
             .into_par_iter()
             .map_init(LassoWorkspace::default, |ws, cell| {
@@ -102,7 +144,13 @@ impl TrainingContext {
             eval,
             designs,
             point_cost,
+            decoupled,
         })
+    }
+
+    /// Terms per action of this job's `Q_k`: 36, or 38 with features.
+    pub fn n_terms(&self) -> usize {
+        N_BASIS + self.config.regression.n_features()
     }
 
     pub fn partition(&self) -> &Partition {
@@ -197,7 +245,12 @@ impl TrainingContext {
         {
             return Err(TrainingError::BadTask(key));
         }
-        if later.len() != horizon - key.k - 1 || later.iter().enumerate().any(|(i, q)| q.k != key.k + 1 + i) {
+        if later.len() != horizon - key.k - 1
+            || later
+                .iter()
+                .enumerate()
+                .any(|(i, q)| q.k != key.k + 1 + i || q.n_terms() != self.n_terms())
+        {
             return Err(TrainingError::MissingSteps(key.k));
         }
         let rp = self.roll_pairs()[key.roll_pair];
@@ -265,8 +318,37 @@ impl TrainingContext {
             .designs
             .get(key.cell as usize)
             .ok_or(TrainingError::BadTask(key))?;
-        fit_cell_with_design(ws, design, chi, &y, self.config.regression.lambda)
-            .map_err(|source| TrainingError::Fit { key, source })
+        let lambda = self.config.regression.lambda;
+        match &self.decoupled {
+            None => fit_cell_with_design(ws, design, chi, &y, lambda),
+            Some(d) => {
+                let f = self.features(d, key, chi)?;
+                fit_cell_with_features(ws, design, chi, &y, &f, lambda)
+            }
+        }
+        .map_err(|source| TrainingError::Fit { key, source })
+    }
+
+    /// The task's feature rows: `Q_unc` of each UAV's own action at step k
+    /// (mesh points are states as they are: UAV j flies altitude j).
+    fn features(
+        &self,
+        d: &DecoupledValues,
+        key: TaskKey,
+        chi: &[[f64; 7]],
+    ) -> Result<Vec<[f64; N_FEATURES]>, TrainingError> {
+        let rp = self.roll_pairs()[key.roll_pair];
+        let action = slot_action(&self.eval.rolls, rp, key.slot).ok_or(TrainingError::BadTask(key))?;
+        Ok(chi
+            .iter()
+            .map(|p| {
+                let s = state_at(p, rp);
+                std::array::from_fn(|j| {
+                    let slot = (action.0[j] as usize + 1) - rp.0[j] as usize;
+                    d.lookup(key.k, j, &s.uav[j], s.v)[slot]
+                })
+            })
+            .collect())
     }
 
     /// Whether `key` is a task of step `k` of this job.
@@ -282,12 +364,12 @@ impl TrainingContext {
     /// order: they are summed in canonical task order, so the summary's bits
     /// do not depend on which worker finished first).
     pub fn assemble(&self, k: usize, fits: &[(TaskKey, CellFit)]) -> (StepQ, StepFitSummary) {
-        let mut q = StepQ::zeros(k, self.roll_pairs().len(), self.n_cells());
+        let mut q = StepQ::zeros_with(k, self.roll_pairs().len(), self.n_cells(), self.n_terms());
         let (mut r2, mut min_r2, mut nnz, mut sd) = (0.0, f64::INFINITY, 0.0, 0.0);
         let mut sorted: Vec<&(TaskKey, CellFit)> = fits.iter().collect();
         sorted.sort_by_key(|(key, _)| *key);
         for (key, f) in sorted {
-            q.set(key.roll_pair, key.cell as usize, key.slot, &f.coef);
+            q.set(key.roll_pair, key.cell as usize, key.slot, &f.terms());
             r2 += f.diag.r2;
             min_r2 = f64::min(min_r2, f.diag.r2);
             nnz += f.diag.nnz as f64;
@@ -355,6 +437,8 @@ impl TrainingContext {
             partition: self.partition().spec(),
             steps,
             fit_summary,
+            // The controller decides with Q_0 alone: step 0's tables.
+            decoupled: self.decoupled.as_ref().map(|d| Arc::new(d.first_step())),
         }
     }
 }
@@ -404,8 +488,12 @@ pub struct FitRecord {
 pub enum FitRecordError {
     #[error("task {0:?} is not a task of this step")]
     NotATask(TaskKey),
-    #[error("task {key:?}: {got} coefficients (expected {N_BASIS})")]
-    Coefficients { key: TaskKey, got: usize },
+    #[error("task {key:?}: {got} coefficients (expected {expected})")]
+    Coefficients {
+        key: TaskKey,
+        got: usize,
+        expected: usize,
+    },
     #[error("task {key:?}: non-finite {what}")]
     NonFinite { key: TaskKey, what: &'static str },
     #[error("task {key:?}: {what} = {value} is out of range")]
@@ -422,7 +510,7 @@ impl FitRecord {
     pub fn new(key: TaskKey, f: &CellFit) -> Self {
         FitRecord {
             key,
-            coef: f.coef.to_vec(),
+            coef: f.terms(),
             r2: f.diag.r2,
             nnz: f.diag.nnz as u32,
             resid_sd: f.diag.resid_sd,
@@ -438,15 +526,16 @@ impl FitRecord {
         if !ctx.is_task(k, key) {
             return Err(FitRecordError::NotATask(key));
         }
-        let coef: [f64; N_BASIS] =
-            self.coef
-                .as_slice()
-                .try_into()
-                .map_err(|_| FitRecordError::Coefficients {
-                    key,
-                    got: self.coef.len(),
-                })?;
-        if coef.iter().any(|c| !c.is_finite()) {
+        if self.coef.len() != ctx.n_terms() {
+            return Err(FitRecordError::Coefficients {
+                key,
+                got: self.coef.len(),
+                expected: ctx.n_terms(),
+            });
+        }
+        let coef: [f64; N_BASIS] = std::array::from_fn(|i| self.coef[i]);
+        let features = (ctx.n_terms() > N_BASIS).then(|| std::array::from_fn(|f| self.coef[N_BASIS + f]));
+        if self.coef.iter().any(|c| !c.is_finite()) {
             return Err(FitRecordError::NonFinite {
                 key,
                 what: "coefficient",
@@ -476,6 +565,7 @@ impl FitRecord {
         }
         Ok(CellFit {
             coef,
+            features,
             diag: FitDiagnostics {
                 r2: self.r2,
                 nnz: self.nnz as usize,

@@ -406,6 +406,7 @@ static SEEDS: LazyLock<Seeds> = LazyLock::new(|| {
         partition: spec,
         steps: steps.clone(),
         fit_summary: (0..cfg.timing.horizon).map(summary).collect(),
+        decoupled: None,
     };
     let deployed = policy.export().to_bytes().expect("encode");
     let step = StepBlob {

@@ -21,6 +21,7 @@ use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
+use tandem::decoupled::DecoupledValues;
 use tandem::lasso::LassoWorkspace;
 use tandem::policy::{StepBlob, StepQ};
 use tandem::store::{JobKind, PolicyStore, StoreError};
@@ -316,11 +317,24 @@ impl Worker {
                 inputs.roll_library_hash
             );
         }
+        // Decoupled-value feature tables (SPEC 6.1), a job input named by
+        // content in the config.
+        let decoupled = match cfg.regression.decoupled_blob() {
+            Some(hex) => {
+                let bytes = self
+                    .input_blob(store, inputs, hex, "decoupled-value tables")
+                    .await?;
+                let d = DecoupledValues::from_bytes(&bytes)
+                    .with_context(|| format!("decoupled-value tables blob {hex}"))?;
+                Some(Arc::new(d))
+            }
+            None => None,
+        };
         let pool = Arc::clone(&self.pool);
         let t0 = Instant::now();
         let model = tokio::task::spawn_blocking(move || {
             pool.install(|| match kind {
-                JobKind::Coordinated => TrainingContext::new(&cfg, &lib)
+                JobKind::Coordinated => TrainingContext::with_decoupled(&cfg, &lib, decoupled)
                     .map(|c| JobModel::Cells(Arc::new(c)))
                     .map_err(anyhow::Error::from),
                 JobKind::Uncoordinated => UncoordinatedContext::new(&cfg, &lib)

@@ -211,5 +211,5 @@ pub use blob::{ChunkBatch, StepTables};
 pub use grid::{GridPoint, GridSpec};
 pub use policy::UncoordinatedPolicy;
 use sampler::*;
-pub use solve::{assemble, run_chunk, solve, solve_altitude, AltitudePolicy};
+pub use solve::{action_values, assemble, run_chunk, solve, solve_altitude, AltitudePolicy};
 pub use strategy::UncoordinatedStrategy;

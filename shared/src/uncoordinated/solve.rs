@@ -328,6 +328,10 @@ impl UncoordinatedContext {
         scratch.best.resize(n, f64::INFINITY);
         scratch.best_u.clear();
         scratch.best_u.resize(n, u8::MAX);
+        if let Some(qa) = scratch.q_all.as_mut() {
+            qa.clear();
+            qa.resize(3 * n, f32::NAN);
+        }
         let inv_n = 1.0 / self.samples as f64;
         let cost = &self.cost[task.altitude];
         let allowed: Vec<RollIndex> = self.rolls.allowed(ir as RollIndex).collect();
@@ -375,9 +379,15 @@ impl UncoordinatedContext {
                     acc,
                     g.half(),
                 );
+                // Every action's value, when asked for (SPEC 6.1 features):
+                // slot `u - r + 1` of the state's three.
+                let du = iu + 1 - ir;
                 for (i, a) in acc.iter().enumerate() {
                     let q = cost[s0 + i] + a * inv_n;
                     let j = s0 - p0 + i;
+                    if let Some(qa) = scratch.q_all.as_mut() {
+                        qa[3 * j + du] = q as f32;
+                    }
                     if q < scratch.best[j] {
                         scratch.best[j] = q;
                         scratch.best_u[j] = u;
@@ -412,6 +422,9 @@ pub(super) struct Scratch {
     acc: Vec<f64>,
     best: Vec<f64>,
     best_u: Vec<u8>,
+    /// `Q_k(state, u)` of the piece's states, three slots each (`u - r + 1`,
+    /// NaN where not allowed); only when [`action_values`] asks.
+    q_all: Option<Vec<f32>>,
 }
 
 /// One task: the values and argmins of its states given `V_{k+1}`. Its bits
@@ -466,6 +479,82 @@ pub fn run_chunk(
         values,
         actions,
     })
+}
+
+/// `Q_k(state, u)` of every grid state and allowed action of `altitude`
+/// given `V_{k+1}`, three slots per state (`u - r + 1`, NaN where `u` is
+/// not allowed): the single-UAV action values of SPEC 6.1's features. The
+/// same draws and arithmetic as [`run_chunk`] (so `min_u` of a state's
+/// slots is its `V_k`, bit for bit), chunks in parallel on the current
+/// rayon pool, mirror states filled in under `Reduce`.
+pub fn action_values(
+    ctx: &UncoordinatedContext,
+    altitude: usize,
+    k: usize,
+    v_next: &ValueTable,
+) -> Result<Vec<f32>, UncoordinatedError> {
+    let tasks = ctx.tasks(altitude, k);
+    if let Some(&t) = tasks.first() {
+        ctx.check_task(t)?;
+    }
+    if v_next.altitude != altitude || v_next.k != k + 1 || v_next.values.len() != ctx.grid.n_states() {
+        return Err(UncoordinatedError::Table(format!(
+            "action values of step {k} at altitude index {altitude} need that altitude's V_{} over the grid",
+            k + 1
+        )));
+    }
+    let pieces = tasks
+        .par_iter()
+        .map(|&t| {
+            let (lo, hi) = ctx.chunk_range(t.chunk);
+            let mut scratch = Scratch {
+                q_all: Some(Vec::new()),
+                ..Scratch::default()
+            };
+            let (mut values, mut actions) = (Vec::new(), Vec::new());
+            let mut out = Vec::new();
+            for (b, p0, p1) in ctx.pieces(lo, hi) {
+                ctx.run_piece(
+                    t,
+                    b,
+                    (p0, p1),
+                    &v_next.values,
+                    &mut scratch,
+                    &mut values,
+                    &mut actions,
+                )?;
+                out.push((b, p0, scratch.q_all.clone().unwrap_or_default()));
+            }
+            Ok(out)
+        })
+        .collect::<Result<Vec<_>, UncoordinatedError>>()?;
+    let g = &ctx.grid;
+    let plane = g.plane();
+    let mut q = vec![f32::NAN; 3 * g.n_states()];
+    for (b, p0, qa) in pieces.into_iter().flatten() {
+        let at = 3 * (b * plane + p0);
+        q[at..at + qa.len()].copy_from_slice(&qa);
+    }
+    if ctx.mode == MirrorMode::Reduce {
+        let split = (g.half() + 1) * g.side;
+        for b in 0..g.n_blocks() {
+            let m = g.mirror_block(b);
+            let first = match m.cmp(&b) {
+                std::cmp::Ordering::Less => 0,
+                std::cmp::Ordering::Equal => split,
+                std::cmp::Ordering::Greater => continue,
+            };
+            for p in first..plane {
+                let src = 3 * (m * plane + g.mirror_position(p));
+                let dst = 3 * (b * plane + p);
+                // The mirror action of slot `d` is slot `2 - d`.
+                for d in 0..3 {
+                    q[dst + d] = q[src + 2 - d];
+                }
+            }
+        }
+    }
+    Ok(q)
 }
 
 /// The chunks of step `k` (all of them, any order) as `V_k` and `pi_k`,

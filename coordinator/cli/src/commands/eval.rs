@@ -22,8 +22,6 @@ use tandem::{Config, TransitionKernel};
 /// policies are trained on and evaluated in: a baseline trained on other
 /// dynamics, altitudes, rolls or sensors would be compared on a problem it
 /// never solved.
-const MODEL_FIELDS: &[&str] = &["uav.", "roll_library.", "timing.ts", "target.", "sensor."];
-
 /// The single place the uncoordinated baseline (SPEC 7) is constructed:
 /// job `job` of `store_url` (trained with `tandem train --baseline
 /// uncoordinated`), verified as every store read is, and refused if its
@@ -36,12 +34,7 @@ pub(crate) fn uncoordinated_strategy(
 ) -> Result<Box<dyn Strategy>> {
     let (m, p) = super::policy::load_uncoordinated(store_url, job)
         .with_context(|| format!("--uncoordinated {job}"))?;
-    let differ: Vec<String> = p
-        .config
-        .diff(cfg)
-        .into_iter()
-        .filter(|d| MODEL_FIELDS.iter().any(|f| d.starts_with(f)))
-        .collect();
+    let differ = p.config.model_differences(cfg);
     if !differ.is_empty() {
         bail!(
             "--uncoordinated {job}: its model differs from the evaluated job's ({}; uncoordinated -> coordinated): train the baseline on the same model",

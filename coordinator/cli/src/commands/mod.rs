@@ -4,6 +4,7 @@
 pub mod bench;
 pub mod config;
 pub mod cost;
+pub mod decoupled;
 pub mod eval;
 pub mod policy;
 pub mod roll_library;

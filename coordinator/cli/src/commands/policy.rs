@@ -75,7 +75,7 @@ fn load_policy(
 
 /// The complete uncoordinated baseline policy of a job reference, verified
 /// (blob hash, content checks, digest against the manifest).
-fn load_uncoordinated_policy(
+pub(crate) fn load_uncoordinated_policy(
     store: &PolicyStore,
     rt: &tokio::runtime::Runtime,
     job_ref: &str,

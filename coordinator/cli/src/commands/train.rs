@@ -52,6 +52,15 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         Some(Baseline::Uncoordinated) => JobKind::Uncoordinated,
     };
     let rt = super::server_runtime()?;
+    // Decoupled-value features (SPEC 6.1): the baseline job resolved to
+    // its tables, before the job is opened with the config naming them.
+    let (cfg, decoupled) = match kind {
+        JobKind::Coordinated => super::decoupled::resolve(&store, &rt, &cfg)?,
+        JobKind::Uncoordinated if cfg.regression.decoupled_values.is_some() => {
+            bail!("regression.decoupled_values: only a coordinated job takes decoupled-value features (remove it for --baseline uncoordinated)")
+        }
+        JobKind::Uncoordinated => (cfg, None),
+    };
     let opened = rt.block_on(open_job(&store, &job_name, &cfg, &lib, kind, mode))?;
     if let Some(d) = &opened.manifest.policy_digest {
         println!(
@@ -65,7 +74,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let model = match kind {
         JobKind::Coordinated => {
             eprintln!("building the stochastic mesh and partition ...");
-            let ctx = TrainingContext::new(&cfg, &lib)?;
+            let ctx = TrainingContext::with_decoupled(&cfg, &lib, decoupled)?;
             eprintln!(
                 "mesh: {} points, {} cells, {} roll pairs, {} (roll pair, action) combinations; {:.1} s",
                 ctx.mesh.len(),
