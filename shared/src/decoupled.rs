@@ -201,3 +201,108 @@ impl DecoupledValues {
         Ok(codec::decode(MAGIC, &[SCHEMA], bytes)?)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{Config, UncoordinatedConfig};
+    use crate::roll::RollLibrary;
+    use crate::uncoordinated::{assemble, run_chunk, MirrorMode};
+
+    /// The uncoordinated tests' small grid (20,280 states), K_u = 3.
+    fn small() -> (Config, UncoordinatedContext) {
+        let mut c = Config::preset("quick").unwrap();
+        c.roll_library.trajectories = 6;
+        c.uncoordinated = UncoordinatedConfig {
+            position_max: 60.0,
+            position_step: 10.0,
+            heading_step_deg: 45.0,
+            speed_step: 4.0,
+            samples: 16,
+            horizon: Some(3),
+            chunk_states: 1000,
+        };
+        let lib = RollLibrary::synthesize(&c).unwrap();
+        let ctx = UncoordinatedContext::with_mode(&c, &lib, MirrorMode::Reduce).unwrap();
+        (c, ctx)
+    }
+
+    /// Every `V_t` of both altitudes, `t = 0..=K_u`, solved as a job does.
+    fn values(ctx: &UncoordinatedContext) -> Vec<[ValueTable; 2]> {
+        let mut v: Vec<[ValueTable; 2]> = vec![[0, 1].map(|a| ctx.terminal(a).unwrap())];
+        for k in (0..ctx.horizon).rev() {
+            let next = &v[0];
+            let t = [0usize, 1].map(|a| {
+                let chunks = ctx
+                    .tasks(a, k)
+                    .into_iter()
+                    .map(|t| run_chunk(ctx, t, &next[a]).unwrap())
+                    .collect();
+                assemble(ctx, a, k, chunks).unwrap()
+            });
+            v.insert(0, t);
+        }
+        v
+    }
+
+    /// The tables are the solver's own action values: at every state the
+    /// minimum over its allowed slots is `V_t` and the lowest minimal slot
+    /// is `pi_t`, bit for bit (one arithmetic), unallowed slots are NaN,
+    /// the mirror state's values are the mirrored slots', and coordinated
+    /// steps take the uncoordinated step with the same steps to go.
+    #[test]
+    fn tables_are_the_solvers_action_values() {
+        let (cfg, ctx) = small();
+        let v = values(&ctx);
+        let d = DecoupledValues::build(&ctx, "src", 2, |t, a| Ok(v[t][a].clone())).unwrap();
+        assert_eq!((d.first_k, d.offset, d.tables.len()), (0, 1, 2));
+        d.check_grid(&cfg.uav.roll_set_deg, 2).unwrap();
+        let g = &ctx.grid;
+        for (k, pair) in d.tables.iter().enumerate() {
+            let t = k + d.offset;
+            for (a, q) in pair.iter().enumerate() {
+                for s in 0..g.n_states() {
+                    let r = g.block_coords(s / g.plane()).2;
+                    let slots = &q[3 * s..3 * s + 3];
+                    let (mut best, mut arg) = (f32::INFINITY, usize::MAX);
+                    for (dlt, &x) in slots.iter().enumerate() {
+                        let u = r as i64 + dlt as i64 - 1;
+                        assert_eq!(x.is_finite(), (0..g.rolls() as i64).contains(&u), "state {s} slot {dlt}");
+                        if x < best {
+                            (best, arg) = (x, u as usize);
+                        }
+                    }
+                    assert_eq!(best.to_bits(), v[t][a].values[s].to_bits(), "V_{t} state {s}");
+                    assert_eq!(arg, v[t][a].actions[s] as usize, "pi_{t} state {s}");
+                    let m = g.mirror(s);
+                    for dlt in 0..3 {
+                        assert_eq!(slots[dlt].to_bits(), q[3 * m + 2 - dlt].to_bits(), "mirror of {s}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// Round trip; a flipped bit, a short horizon, the wrong roll set or a
+    /// table of the wrong size are refused by name.
+    #[test]
+    fn codec_and_checks() {
+        let (cfg, ctx) = small();
+        let v = values(&ctx);
+        let d = DecoupledValues::build(&ctx, "src", 3, |t, a| Ok(v[t][a].clone())).unwrap();
+        let b = d.to_bytes().unwrap();
+        assert_eq!(DecoupledValues::from_bytes(&b).unwrap(), d);
+        let mut flipped = b.clone();
+        flipped[b.len() / 2] ^= 4;
+        assert!(matches!(DecoupledValues::from_bytes(&flipped), Err(DecoupledError::Decode(_))));
+        let e = DecoupledValues::build(&ctx, "src", 4, |t, a| Ok(v[t][a].clone())).unwrap_err();
+        assert!(e.to_string().contains("fewer than the coordinated job's 4"), "{e}");
+        assert!(d.check_grid(&[-20.0, 0.0, 20.0], 3).is_err());
+        assert!(d.check_grid(&cfg.uav.roll_set_deg, 2).is_err());
+        let mut short = d.clone();
+        short.tables[1][0].pop();
+        assert!(short.check_grid(&cfg.uav.roll_set_deg, 3).unwrap_err().to_string().contains("step 1"));
+        let first = d.first_step();
+        assert!(first.covers(0) && !first.covers(1));
+    }
+}
