@@ -48,6 +48,9 @@ pub enum Command {
     Eval(EvalArgs),
     /// One closed-loop run of a strategy: every vehicle's state per step as CSV.
     Simulate(SimulateArgs),
+    /// Fly an exported policy over MAVLink: telemetry of both aircraft and
+    /// the target in, one roll setpoint per aircraft every Ts out.
+    Fly(FlyArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -403,6 +406,124 @@ pub enum RolloutBase {
     Coordinated,
     /// The --uncoordinated job's per-UAV policies.
     Uncoordinated,
+}
+
+#[derive(Debug, Args)]
+pub struct FlyArgs {
+    /// The deployment policy file (`tandem policy export`).
+    #[arg(long, value_name = "FILE")]
+    pub policy: PathBuf,
+    /// The config the policy was trained with (its hash must match the
+    /// policy's provenance): Ts, altitudes, airspeed and the standoff
+    /// fallback come from it.
+    #[command(flatten)]
+    pub source: ConfigSource,
+    /// UDP address to receive MAVLink on (commands go back to the address
+    /// each aircraft's telemetry comes from, or --uav1-addr/--uav2-addr).
+    #[arg(long, value_name = "HOST:PORT", default_value = "0.0.0.0:14550")]
+    pub listen: String,
+    /// Where UAV 1's commands go [default: the source of its telemetry].
+    #[arg(long, value_name = "HOST:PORT")]
+    pub uav1_addr: Option<String>,
+    /// Where UAV 2's commands go [default: the source of its telemetry].
+    #[arg(long, value_name = "HOST:PORT")]
+    pub uav2_addr: Option<String>,
+    /// MAVLink system id of UAV 1.
+    #[arg(long, value_name = "ID", default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..))]
+    pub uav1_sysid: u8,
+    /// MAVLink system id of UAV 2.
+    #[arg(long, value_name = "ID", default_value_t = 2, value_parser = clap::value_parser!(u8).range(1..))]
+    pub uav2_sysid: u8,
+    /// Component id the commands are addressed to (1: the autopilot).
+    #[arg(long, value_name = "ID", default_value_t = 1)]
+    pub uav_compid: u8,
+    /// System id of the target track: FOLLOW_TARGET (or GLOBAL_POSITION_INT)
+    /// from this system.
+    #[arg(long, value_name = "ID", default_value_t = 3, value_parser = clap::value_parser!(u8).range(1..))]
+    pub target_sysid: u8,
+    /// This runtime's own system id (191: onboard computer).
+    #[arg(long, value_name = "ID", default_value_t = 191, value_parser = clap::value_parser!(u8).range(1..))]
+    pub own_sysid: u8,
+    /// Origin of the local frame as LAT,LON (deg) [default: the first
+    /// position received].
+    #[arg(long, value_name = "LAT,LON", allow_hyphen_values = true, value_parser = parse_lat_lon)]
+    pub origin: Option<[f64; 2]>,
+    /// A fix older than this (s, by its arrival here) is stale.
+    #[arg(long, value_name = "S", default_value_t = 1.0)]
+    pub stale_s: f64,
+    /// After the last policy decision, hold its command at most this long
+    /// (s) while telemetry is stale, then fall back.
+    #[arg(long, value_name = "S", default_value_t = 4.0)]
+    pub hold_s: f64,
+    /// Loiter bank of the fallback (deg, an element of the roll set;
+    /// positive = right wing down, a clockwise circle) [default: the
+    /// smallest positive roll of the set].
+    #[arg(long, value_name = "DEG", allow_negative_numbers = true)]
+    pub fallback_roll_deg: Option<f64>,
+    /// A measured roll farther than this (deg) from every roll-set value is
+    /// replaced by the last commanded setpoint (with a warning).
+    #[arg(long, value_name = "DEG", default_value_t = 5.0)]
+    pub roll_tolerance_deg: f64,
+    /// Warn when an aircraft's height above the target differs from the
+    /// config's altitude by more than this (m).
+    #[arg(long, value_name = "M", default_value_t = 15.0)]
+    pub alt_tolerance_m: f64,
+    /// After each Ts tick, wait at most this long (s) for every source's
+    /// next position fix before deciding (the freshest state).
+    #[arg(long, value_name = "S", default_value_t = 0.3)]
+    pub max_wait_s: f64,
+    /// Pitch of the attitude setpoint (deg, positive nose up).
+    #[arg(
+        long,
+        value_name = "DEG",
+        default_value_t = 0.0,
+        allow_negative_numbers = true
+    )]
+    pub pitch_deg: f64,
+    /// Thrust of the attitude setpoint (0..1) [default: none, the
+    /// autopilot keeps its own throttle (THROTTLE_IGNORE)].
+    #[arg(long, value_name = "F")]
+    pub thrust: Option<f64>,
+    /// Re-send the current setpoints this often (Hz, wall clock; PX4
+    /// offboard needs > 2 Hz, ArduPlane GUIDED drops a setpoint after 3 s).
+    #[arg(long, value_name = "HZ", default_value_t = 5.0)]
+    pub resend_hz: f64,
+    /// Run this many times faster than real time (tests and simulators;
+    /// every duration above is in flight seconds).
+    #[arg(long, value_name = "F", default_value_t = 1.0)]
+    pub time_scale: f64,
+    /// Stop after this many flight seconds [default: until SIGINT/SIGTERM].
+    #[arg(long, value_name = "S")]
+    pub duration_s: Option<f64>,
+    /// Refuse a state outside the policy's domain (fall back) instead of
+    /// clamping it with a warning.
+    #[arg(long)]
+    pub strict: bool,
+    /// Decision log, one JSON object a line (replace an existing file).
+    #[arg(long, value_name = "FILE", default_value = "fly-log.jsonl")]
+    pub log: PathBuf,
+}
+
+/// Parses `LAT,LON` in degrees.
+pub fn parse_lat_lon(s: &str) -> Result<[f64; 2], String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    if parts.len() != 2 {
+        return Err(format!(
+            "expected LAT,LON (two numbers, deg), got {} value(s)",
+            parts.len()
+        ));
+    }
+    let mut out = [0.0; 2];
+    for (k, (p, (name, lim))) in parts.iter().zip([("LAT", 90.0), ("LON", 180.0)]).enumerate() {
+        let x: f64 = p.parse().map_err(|_| format!("{name} = `{p}` is not a number"))?;
+        if !x.is_finite() || x.abs() > lim {
+            return Err(format!(
+                "{name} = `{p}` must be a finite angle within [-{lim}, {lim}] deg"
+            ));
+        }
+        out[k] = x;
+    }
+    Ok(out)
 }
 
 /// Parses nine comma-separated finite numbers.

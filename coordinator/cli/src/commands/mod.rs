@@ -5,6 +5,7 @@ pub mod bench;
 pub mod config;
 pub mod cost;
 pub mod eval;
+pub mod fly;
 pub mod policy;
 pub mod roll_library;
 pub mod sample;
@@ -42,6 +43,7 @@ pub fn run(cmd: Command) -> Result<()> {
         Command::Bench(BenchCommand::Store(args)) => bench::store(&args),
         Command::Eval(args) => eval::run(&args),
         Command::Simulate(args) => simulate::run(&args),
+        Command::Fly(args) => fly::run(&args),
     }
 }
 

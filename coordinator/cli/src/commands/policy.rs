@@ -296,7 +296,7 @@ fn round(x: f64) -> f64 {
 }
 
 /// `x1,y1,psi1,r1,x2,y2,psi2,r2,v` with angles in degrees.
-fn state_from_cli(z: &[f64; 9], rolls: &RollSet) -> Result<State> {
+pub(crate) fn state_from_cli(z: &[f64; 9], rolls: &RollSet) -> Result<State> {
     let roll = |deg: f64, name: &str| {
         rolls.index_of_deg(deg).ok_or_else(|| {
             anyhow::anyhow!(
