@@ -449,11 +449,11 @@ pub struct FlyArgs {
     #[arg(long, value_name = "LAT,LON", allow_hyphen_values = true, value_parser = parse_lat_lon)]
     pub origin: Option<[f64; 2]>,
     /// A fix older than this (s, by its arrival here) is stale.
-    #[arg(long, value_name = "S", default_value_t = 1.0)]
+    #[arg(long, value_name = "S", default_value_t = 1.0, allow_negative_numbers = true)]
     pub stale_s: f64,
     /// After the last policy decision, hold its command at most this long
     /// (s) while telemetry is stale, then fall back.
-    #[arg(long, value_name = "S", default_value_t = 4.0)]
+    #[arg(long, value_name = "S", default_value_t = 4.0, allow_negative_numbers = true)]
     pub hold_s: f64,
     /// Loiter bank of the fallback (deg, an element of the roll set;
     /// positive = right wing down, a clockwise circle) [default: the
@@ -462,15 +462,20 @@ pub struct FlyArgs {
     pub fallback_roll_deg: Option<f64>,
     /// A measured roll farther than this (deg) from every roll-set value is
     /// replaced by the last commanded setpoint (with a warning).
-    #[arg(long, value_name = "DEG", default_value_t = 5.0)]
+    #[arg(
+        long,
+        value_name = "DEG",
+        default_value_t = 5.0,
+        allow_negative_numbers = true
+    )]
     pub roll_tolerance_deg: f64,
     /// Warn when an aircraft's height above the target differs from the
     /// config's altitude by more than this (m).
-    #[arg(long, value_name = "M", default_value_t = 15.0)]
+    #[arg(long, value_name = "M", default_value_t = 15.0, allow_negative_numbers = true)]
     pub alt_tolerance_m: f64,
     /// After each Ts tick, wait at most this long (s) for every source's
     /// next position fix before deciding (the freshest state).
-    #[arg(long, value_name = "S", default_value_t = 0.3)]
+    #[arg(long, value_name = "S", default_value_t = 0.3, allow_negative_numbers = true)]
     pub max_wait_s: f64,
     /// Pitch of the attitude setpoint (deg, positive nose up).
     #[arg(
@@ -482,18 +487,18 @@ pub struct FlyArgs {
     pub pitch_deg: f64,
     /// Thrust of the attitude setpoint (0..1) [default: none, the
     /// autopilot keeps its own throttle (THROTTLE_IGNORE)].
-    #[arg(long, value_name = "F")]
+    #[arg(long, value_name = "F", allow_negative_numbers = true)]
     pub thrust: Option<f64>,
     /// Re-send the current setpoints this often (Hz, wall clock; PX4
     /// offboard needs > 2 Hz, ArduPlane GUIDED drops a setpoint after 3 s).
-    #[arg(long, value_name = "HZ", default_value_t = 5.0)]
+    #[arg(long, value_name = "HZ", default_value_t = 5.0, allow_negative_numbers = true)]
     pub resend_hz: f64,
     /// Run this many times faster than real time (tests and simulators;
     /// every duration above is in flight seconds).
-    #[arg(long, value_name = "F", default_value_t = 1.0)]
+    #[arg(long, value_name = "F", default_value_t = 1.0, allow_negative_numbers = true)]
     pub time_scale: f64,
     /// Stop after this many flight seconds [default: until SIGINT/SIGTERM].
-    #[arg(long, value_name = "S")]
+    #[arg(long, value_name = "S", allow_negative_numbers = true)]
     pub duration_s: Option<f64>,
     /// Refuse a state outside the policy's domain (fall back) instead of
     /// clamping it with a warning.

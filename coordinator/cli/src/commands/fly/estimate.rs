@@ -40,7 +40,7 @@ impl Origin {
     }
 
     /// (east, north) in metres.
-    pub fn to_local(&self, lat_deg: f64, lon_deg: f64) -> (f64, f64) {
+    pub fn local(self, lat_deg: f64, lon_deg: f64) -> (f64, f64) {
         // Longitude difference wrapped so the antimeridian is no edge.
         let dlon = (lon_deg - self.lon0 + 540.0).rem_euclid(360.0) - 180.0;
         let east = dlon.to_radians() * EARTH_RADIUS_M * self.cos_lat0;
@@ -218,11 +218,11 @@ mod tests {
     #[test]
     fn equirectangular_is_metric_near_the_origin() {
         let o = Origin::new(47.0, 8.0);
-        let (e, n) = o.to_local(47.0 + 1e-3, 8.0 + 1e-3);
+        let (e, n) = o.local(47.0 + 1e-3, 8.0 + 1e-3);
         // 1e-3 deg of latitude is 111.2 m; of longitude, times cos(47 deg).
         assert!((n - 111.195).abs() < 0.01, "{n}");
         assert!((e - 111.195 * 47f64.to_radians().cos()).abs() < 0.01, "{e}");
-        let (e, _) = Origin::new(0.0, 179.9999).to_local(0.0, -179.9999);
+        let (e, _) = Origin::new(0.0, 179.9999).local(0.0, -179.9999);
         assert!((e - 22.24).abs() < 0.01, "antimeridian: {e}");
     }
 

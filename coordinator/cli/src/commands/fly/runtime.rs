@@ -238,7 +238,7 @@ impl Runtime {
     fn build(&mut self, t: f64) -> Result<Built, String> {
         let origin = self.origin.ok_or("no position yet")?;
         let tgt = self.target.latest().ok_or("no target fix yet")?;
-        let (tx, ty) = origin.to_local(tgt.fix.lat_deg, tgt.fix.lon_deg);
+        let (tx, ty) = origin.local(tgt.fix.lat_deg, tgt.fix.lon_deg);
         let v = tgt.fix.vn.hypot(tgt.fix.ve);
         if v >= MIN_COURSE_SPEED {
             self.target_psi = Some(tgt.fix.vn.atan2(tgt.fix.ve));
@@ -275,7 +275,7 @@ impl Runtime {
                     SOURCES[j]
                 )
             })?;
-            let (x, y) = origin.to_local(pos.fix.lat_deg, pos.fix.lon_deg);
+            let (x, y) = origin.local(pos.fix.lat_deg, pos.fix.lon_deg);
             newest = newest.max(pos.wall);
             // Only a fresh attitude says what the roll is now.
             let measured = att
@@ -365,15 +365,13 @@ impl Runtime {
             yaw: [0, 1].map(|j| self.uav_att[j].latest().map(|a| a.fix.yaw)),
         };
         let mut warnings: Vec<(String, String)> = Vec::new();
-        for j in 0..2 {
-            if let Some(e) = d.alt_error[j].filter(|e| e.abs() > self.p.alt_tolerance_m) {
+        for ((name, err), h) in SOURCES.iter().zip(d.alt_error).zip(self.p.altitudes) {
+            if let Some(e) = err.filter(|e| e.abs() > self.p.alt_tolerance_m) {
                 warnings.push((
-                    format!("alt:{}", SOURCES[j]),
+                    format!("alt:{name}"),
                     format!(
-                        "{}: height above the target is {:.1} m, the policy assumes {} m (off by {e:+.1} m, tolerance {} m)",
-                        SOURCES[j],
-                        self.p.altitudes[j] + e,
-                        self.p.altitudes[j],
+                        "{name}: height above the target is {:.1} m, the policy assumes {h} m (off by {e:+.1} m, tolerance {} m)",
+                        h + e,
                         self.p.alt_tolerance_m
                     ),
                 ));

@@ -1,0 +1,246 @@
+"""End-to-end test of `tandem fly` against an independent MAVLink peer
+(pymavlink, harness.py): train a tiny policy, fly 200 s of flight time at
+10x real time over loopback UDP, then check the decision log against
+`tandem policy query`, the fallbacks and the garbage counts.
+
+Run: TANDEM_BIN=target/debug/tandem target/ci-venv/bin/python -m pytest tests/fly
+"""
+
+import json
+import math
+import os
+import pathlib
+import re
+import subprocess
+import sys
+import threading
+import tomllib
+
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from harness import Harness, wrap  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+SCALE = 10.0
+FLIGHT_S = 200.0
+UAV2_SILENT = (60.0, 90.0)
+TARGET_FROZEN = (120.0, 145.0)
+STALE_S = 1.0
+HOLD_S = 4.0
+
+
+def tandem_bin():
+    if os.environ.get("TANDEM_BIN"):
+        return os.environ["TANDEM_BIN"]
+    found = [ROOT / "target" / p / "tandem" for p in ("debug", "release")]
+    found = [p for p in found if p.exists()]
+    if not found:
+        pytest.skip("no tandem binary: build it (cargo build -p tandem-cli) or set TANDEM_BIN")
+    return str(max(found, key=lambda p: p.stat().st_mtime))
+
+
+def tandem(*args, **kw):
+    return subprocess.run([tandem_bin(), *args], check=True, capture_output=True, text=True, **kw)
+
+
+def small_config(path):
+    """The quick preset shrunk to seconds (tandem_e2e::small_quick): 3 steps,
+    16 cells of 150 points, 10 roll trajectories."""
+    text = tandem("config", "show", "--preset", "quick").stdout
+    subs = [
+        (r"(?m)^horizon = \d+$", "horizon = 3"),
+        (r"(?m)^cells = \[[^\]]*\]$", "cells = [2, 2, 1, 2, 2, 1, 1]"),
+        (r"(?m)^points_per_cell = \d+$", "points_per_cell = 150"),
+        (r"(?m)^trajectories = \d+$", "trajectories = 10"),
+    ]
+    for pat, rep in subs:
+        text, n = re.subn(pat, rep, text)
+        assert n == 1, f"config show no longer has one `{pat}`"
+    path.write_text(text)
+    return tomllib.loads(text)
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fly")
+    cfg = small_config(d / "small.toml")
+    store = str(d / "store")
+    tandem("train", "--config", str(d / "small.toml"), "--job", "fly", "--store", store,
+           "--workers", "1", "--threads", "1", "--quiet")
+    policy = str(d / "fly.tdp")
+    tandem("policy", "export", "fly", "--store", store, "--out", policy)
+
+    log = d / "fly.jsonl"
+    proc = subprocess.Popen(
+        [tandem_bin(), "fly", "--policy", policy, "--config", str(d / "small.toml"),
+         "--listen", "127.0.0.1:0", "--log", str(log), "--time-scale", str(SCALE),
+         "--duration-s", str(FLIGHT_S), "--origin", "47,8",
+         "--stale-s", str(STALE_S), "--hold-s", str(HOLD_S)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = proc.stderr.readline()
+    m = re.search(r"listening on 127\.0\.0\.1:(\d+)", first)
+    assert m, f"no listening line: {first!r}"
+    stderr = [first]
+    reader = threading.Thread(target=lambda: stderr.extend(proc.stderr), daemon=True)
+    reader.start()
+
+    model = {
+        "airspeed": cfg["uav"]["airspeed_mean"],
+        "ts": cfg["timing"]["ts"],
+        "altitudes": cfg["uav"]["altitudes"],
+        "v": 8.5,
+        "turn_radius_min": cfg["target"]["turn_radius_min"],
+        "turn_rate_max": cfg["target"]["turn_rate_max"],
+    }
+    h = Harness(int(m.group(1)), model, scale=SCALE, uav2_silent=UAV2_SILENT,
+                target_frozen=TARGET_FROZEN, garbage_until=FLIGHT_S - 5.0)
+    h.run(FLIGHT_S + 5.0, alive=lambda: proc.poll() is None)
+    out, _ = proc.communicate(timeout=30)
+    reader.join(timeout=5)
+    assert proc.returncode == 0, "".join(stderr)
+    lines = [json.loads(x) for x in log.read_text().splitlines()]
+    return {
+        "decisions": [x for x in lines if "seq" in x],
+        "summary": lines[-1],
+        "harness": h,
+        "policy": policy,
+        "stdout": out,
+        "stderr": "".join(stderr),
+    }
+
+
+def in_window(t, w, pad_before=0.0, pad_after=0.0):
+    return w[0] - pad_before <= t < w[1] + pad_after
+
+
+def normal_time(t):
+    """Away from the scripted outages (and the start)."""
+    return t > 3.0 and not in_window(t, UAV2_SILENT, 1.0, 3.0) and not in_window(t, TARGET_FROZEN, 1.0, 3.0)
+
+
+def test_policy_decisions_match_policy_query(flight):
+    pol = [d for d in flight["decisions"] if d["mode"] == "policy"]
+    assert len(pol) >= 40, f"only {len(pol)} policy decisions"
+    for d in pol:
+        state = ",".join(repr(float(x)) for x in d["state"])
+        out = tandem("policy", "query", "--policy", flight["policy"], "--state", state).stdout
+        u = re.findall(r"(?m)^u([12]) (\S+)$", out)
+        got = [float(v) for _, v in u]
+        assert got == d["action"], f"seq {d['seq']}: fly {d['action']} query {got} for {state}"
+        assert d["q_margin"] is not None and d["q_margin"] >= 0.0
+
+
+def test_commands_received_are_the_decisions(flight):
+    h = flight["harness"]
+    got = {}
+    for _, j, roll, boot_ms, mask, sysid in h.commands:
+        assert sysid == (1, 2)[j]
+        # Body rates ignored, throttle ignored (no --thrust), attitude used.
+        assert mask == 0b0100_0111
+        got.setdefault((j, boot_ms), set()).add(round(roll, 3))
+    sent = [d for d in flight["decisions"] if d["action"] is not None]
+    assert sent
+    for d in sent:
+        for j in range(2):
+            rolls = got.get((j, d["time_boot_ms"]))
+            assert rolls == {float(d["action"][j])}, f"seq {d['seq']} uav{j + 1}: {rolls} vs {d['action']}"
+
+
+def test_logged_states_are_the_aircrafts_true_states(flight):
+    """The runtime's frames and signs agree with the harness's truth."""
+    truth = flight["harness"].truth
+    k = 0
+    checked = 0
+    for d in flight["decisions"]:
+        # Only states made of current fixes (a policy decision may use a
+        # fix up to --stale-s old, which the truth has moved on from).
+        if d["mode"] != "policy" or max(d["ages_s"].values()) > 0.2:
+            continue
+        while k + 1 < len(truth) and truth[k + 1][0] <= d["unix_time"]:
+            k += 1
+        best = math.inf
+        for _, _, rels, v in truth[max(0, k - 2):k + 2]:
+            s = d["state"]
+            err = max(
+                max(abs(s[0] - rels[0][0]), abs(s[1] - rels[0][1]), abs(s[4] - rels[1][0]), abs(s[5] - rels[1][1])),
+                math.degrees(abs(wrap(math.radians(s[2] - rels[0][2])))),
+                math.degrees(abs(wrap(math.radians(s[6] - rels[1][2])))),
+                abs(s[8] - v) * 10,
+            )
+            best = min(best, err)
+        assert best < 3.0, f"seq {d['seq']}: state {d['state']} is {best:.2f} from the harness's truth"
+        checked += 1
+    assert checked >= 40
+
+
+def test_lost_telemetry_holds_then_falls_back(flight):
+    ds = flight["decisions"]
+    lost = [d for d in ds if in_window(d["t"], UAV2_SILENT)]
+    modes = [d["mode"] for d in lost]
+    assert "hold" in modes and "fallback" in modes, modes
+    last_policy = max(d["t"] for d in ds if d["mode"] == "policy" and d["t"] < UAV2_SILENT[1])
+    for d in lost:
+        if d["mode"] == "hold":
+            assert d["t"] - last_policy <= HOLD_S + 1e-6
+            assert "uav2 fix" in d["reason"]
+        if d["mode"] == "fallback":
+            # UAV 1 and the target are fresh: UAV 1 flies standoff, UAV 2 loiters.
+            assert d["fallback"] == ["standoff", "loiter"], d
+    first_fb = min(d["t"] for d in lost if d["mode"] == "fallback")
+    assert first_fb <= UAV2_SILENT[0] + STALE_S + HOLD_S + 2 * 2.0 + 0.5
+    # Back to the policy once UAV 2 reports again.
+    after = [d["mode"] for d in ds if UAV2_SILENT[1] + 1.0 < d["t"] < UAV2_SILENT[1] + 10.0]
+    assert after and all(m == "policy" for m in after), after
+
+
+def test_frozen_target_fix_goes_stale(flight):
+    ds = [d for d in flight["decisions"] if in_window(d["t"], TARGET_FROZEN, 0.0, 0.0)]
+    fb = [d for d in ds if d["mode"] == "fallback"]
+    assert fb, [d["mode"] for d in ds]
+    for d in fb:
+        assert d["fallback"] == ["loiter", "loiter"], d
+        assert "target fix" in d["reason"]
+    # The fix kept arriving, but with its old timestamp: only repeats.
+    assert flight["summary"]["repeated_fixes"] > 0
+
+
+def test_garbage_is_ignored_and_counted(flight):
+    s = flight["summary"]
+    h = flight["harness"]
+    assert h.garbage_sent >= 45
+    assert s["garbage_datagrams"] == h.garbage_sent, (s, h.garbage_sent)
+    # The garbage never disturbed normal operation.
+    normal = [d["mode"] for d in flight["decisions"] if normal_time(d["t"])]
+    assert normal.count("policy") >= 0.95 * len(normal), normal
+
+
+def test_latency_is_reported(flight):
+    s = flight["summary"]["latency_ms"]
+    assert s["n"] > 0 and s["p50"] is not None and s["p99"] >= s["p50"]
+    assert "latency telemetry->command" in flight["stdout"]
+    print(flight["stdout"])
+
+
+def test_bad_flags_and_configs_are_named(flight, tmp_path):
+    cfg = str(pathlib.Path(flight["policy"]).with_name("small.toml"))
+    base = [tandem_bin(), "fly", "--policy", flight["policy"],
+            "--log", str(tmp_path / "x.jsonl"), "--duration-s", "1"]
+    cases = [
+        (["--config", cfg, "--listen", "127.0.0.1:0", "--time-scale", "0"], "--time-scale = 0"),
+        (["--config", cfg, "--hold-s", "-1"], "--hold-s = -1"),
+        (["--config", cfg, "--thrust", "2"], "--thrust = 2"),
+        (["--config", cfg, "--fallback-roll-deg", "7"], "--fallback-roll-deg 7"),
+        (["--config", cfg, "--uav2-sysid", "3"], "must differ"),
+        (["--config", cfg, "--origin", "95,8"], "LAT = `95`"),
+        (["--config", cfg, "--listen", "nowhere"], "--listen `nowhere`"),
+        # The preset is not the config the policy was trained with.
+        (["--preset", "quick", "--listen", "127.0.0.1:0"], "is not the policy's"),
+    ]
+    for extra, want in cases:
+        r = subprocess.run(base + extra, capture_output=True, text=True, timeout=30)
+        assert r.returncode != 0, (extra, r.stderr)
+        assert want in r.stderr, (extra, r.stderr)
+    r = subprocess.run([tandem_bin(), "fly", "--policy", str(tmp_path / "none.tdp"), "--config", cfg],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode != 0 and "--policy" in r.stderr, r.stderr
