@@ -203,3 +203,35 @@ class Harness:
         # Commands still in flight.
         time.sleep(0.05)
         self.poll_commands(sim_prev)
+
+
+def main():
+    """Flies the harness against a running `tandem fly` (for latency
+    measurements by hand): python tests/fly/harness.py --port P --config C."""
+    import argparse
+    import tomllib
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("--port", type=int, required=True, help="the UDP port `tandem fly --listen` uses")
+    ap.add_argument("--config", required=True, help="the policy's config TOML (`tandem config show`)")
+    ap.add_argument("--seconds", type=float, default=60.0, help="flight seconds to fly")
+    ap.add_argument("--scale", type=float, default=1.0, help="as `tandem fly --time-scale`")
+    ap.add_argument("--telemetry-hz", type=float, default=10.0, help="telemetry rate, flight time")
+    a = ap.parse_args()
+    with open(a.config, "rb") as f:
+        cfg = tomllib.load(f)
+    model = {
+        "airspeed": cfg["uav"]["airspeed_mean"],
+        "ts": cfg["timing"]["ts"],
+        "altitudes": cfg["uav"]["altitudes"],
+        "v": 8.5,
+        "turn_radius_min": cfg["target"]["turn_radius_min"],
+        "turn_rate_max": cfg["target"]["turn_rate_max"],
+    }
+    h = Harness(a.port, model, scale=a.scale, garbage_every_s=0.0, telemetry_hz=a.telemetry_hz)
+    h.run(a.seconds)
+    print(f"{len(h.commands)} commands received, {len(h.truth)} telemetry bursts sent")
+
+
+if __name__ == "__main__":
+    main()
