@@ -6,6 +6,7 @@ pub mod config;
 pub mod cost;
 pub mod decoupled;
 pub mod eval;
+pub mod fly;
 pub mod policy;
 pub mod roll_library;
 pub mod sample;
@@ -43,6 +44,7 @@ pub fn run(cmd: Command) -> Result<()> {
         Command::Bench(BenchCommand::Store(args)) => bench::store(&args),
         Command::Eval(args) => eval::run(&args),
         Command::Simulate(args) => simulate::run(&args),
+        Command::Fly(args) => fly::run(&args),
     }
 }
 
