@@ -1,0 +1,72 @@
+"""Fixtures: the `tandem` CLI and a small policy trained with it.
+
+The policy is the quick preset shrunk to seconds (the Rust e2e tests'
+`small_quick`: 3 steps, 16 cells of 150 points, 10 roll trajectories),
+trained with `tandem train` into a temporary store and exported with
+`tandem policy export`, once per session.
+"""
+
+import os
+import re
+import subprocess
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[3]
+QUICK = REPO / "shared" / "presets" / "quick.toml"
+
+
+def tandem_bin() -> str:
+    b = os.environ.get("TANDEM_BIN") or str(REPO / "target" / "debug" / "tandem")
+    if not os.access(b, os.X_OK):
+        pytest.exit(f"no tandem binary at {b}: build it (cargo build -p tandem-cli) or set TANDEM_BIN", 2)
+    return b
+
+
+def run(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    """Runs the CLI; its stdout and stderr as text."""
+    p = subprocess.run([tandem_bin(), *args], capture_output=True, text=True)
+    if check and p.returncode != 0:
+        raise AssertionError(f"tandem {' '.join(args)} failed ({p.returncode}):\n{p.stderr}")
+    return p
+
+
+def small_quick_toml(seed: int) -> str:
+    """quick.toml with `small_quick`'s edits (tests/src/lib.rs)."""
+    text = QUICK.read_text()
+    edits = [
+        (r"^seed\s*=.*$", f"seed = {seed}"),
+        (r"^horizon\s*=\s*10\b.*$", "horizon = 3"),
+        (r"^cells\s*=.*$", "cells = [2, 2, 1, 2, 2, 1, 1]"),
+        (r"^points_per_cell\s*=.*$", "points_per_cell = 150"),
+        (r"^trajectories\s*=.*$", "trajectories = 10"),
+    ]
+    for pat, new in edits:
+        text, n = re.subn(pat, new, text, count=1, flags=re.M)
+        assert n == 1, f"quick.toml has no line matching {pat}"
+    return text
+
+
+class Trained:
+    """A trained job: its store, job name, config file and exported file."""
+
+    def __init__(self, root: Path):
+        self.root = root
+        self.store = str(root / "store")
+        self.job = "small"
+        self.config = root / "small.toml"
+        self.tdp = root / "small.tdp"
+        self.digest = ""
+
+
+@pytest.fixture(scope="session")
+def trained(tmp_path_factory) -> Trained:
+    t = Trained(tmp_path_factory.mktemp("trained"))
+    t.config.write_text(small_quick_toml(seed=11))
+    run("train", "--config", str(t.config), "--job", t.job, "--store", t.store, "--quiet")
+    out = run("policy", "export", t.job, "--store", t.store, "--out", str(t.tdp)).stdout
+    m = re.search(r"^digest (\w+)$", out, flags=re.M)
+    assert m, out
+    t.digest = m.group(1)
+    return t
