@@ -256,9 +256,13 @@ mod tests {
 
     #[test]
     fn only_local_stores() {
-        let e = open_local_store("s3://bucket/x").err().expect("s3 refused");
+        let Err(e) = open_local_store("s3://bucket/x") else {
+            panic!("s3 accepted")
+        };
         assert!(e.message().contains("only local stores"), "{e}");
-        let e = open_local_store("/nonexistent/store").err().expect("missing");
+        let Err(e) = open_local_store("/nonexistent/store") else {
+            panic!("missing store accepted")
+        };
         assert!(matches!(e, Error::NotFound(_)), "{e:?}");
     }
 }

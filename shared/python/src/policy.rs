@@ -78,7 +78,7 @@ impl Policy {
             return Err(Error::value(format!("{msg} (strict)")).into());
         }
         let warnings = py.import("warnings")?;
-        warnings.call_method1("warn", (msg, py.get_type::<DomainWarning>(), 2))?;
+        warnings.call_method1("warn", (msg, py.get_type::<DomainWarning>(), 1))?;
         Ok(())
     }
 }

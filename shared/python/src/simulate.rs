@@ -291,7 +291,9 @@ mod tests {
             strategy: Name::Coordinated,
             ..plan
         };
-        let e = fly(&model, None, None, &plan).err().expect("no policy");
+        let Err(e) = fly(&model, None, None, &plan) else {
+            panic!("coordinated without a policy")
+        };
         assert!(e.message().starts_with("policy: "), "{e}");
     }
 }

@@ -17,7 +17,7 @@ def random_states(rolls, n, seed, spread=120.0):
     s[:, [0, 1, 4, 5]] = g.uniform(-spread, spread, (n, 4))
     s[:, [2, 6]] = g.uniform(-180, 180, (n, 2))
     s[:, [3, 7]] = g.choice(rolls, (n, 2))
-    s[:, 8] = g.uniform(4.0, 12.0, n)
+    s[:, 8] = g.uniform(5.0, 12.0, n)
     return s
 
 
