@@ -50,7 +50,7 @@ impl From<CodecError> for DecoupledError {
 }
 
 /// `Q_unc` of both altitudes for a run of coordinated steps.
-#[derive(Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Serialize, Deserialize)]
 pub struct DecoupledValues {
     /// Digest of the uncoordinated policy the tables were computed from.
     pub source_digest: String,
@@ -62,6 +62,22 @@ pub struct DecoupledValues {
     /// `tables[i][altitude]`: `Q_unc` of step `first_k + i`, three slots per
     /// grid state (`u - r + 1`), NaN where `u` is not allowed from `r`.
     pub tables: Vec<[Vec<f32>; 2]>,
+}
+
+/// Equal bits (NaN marks the unallowed slots, so `==` on floats would
+/// make no table equal to itself).
+impl PartialEq for DecoupledValues {
+    fn eq(&self, o: &Self) -> bool {
+        let bits = |t: &Vec<[Vec<f32>; 2]>| -> Vec<u32> {
+            t.iter().flatten().flatten().map(|x| x.to_bits()).collect()
+        };
+        self.source_digest == o.source_digest
+            && self.grid == o.grid
+            && self.first_k == o.first_k
+            && self.offset == o.offset
+            && self.tables.len() == o.tables.len()
+            && bits(&self.tables) == bits(&o.tables)
+    }
 }
 
 /// Tens of MB of floats: the shape, not the values.
@@ -247,7 +263,7 @@ mod tests {
 
     /// The tables are the solver's own action values: at every state the
     /// minimum over its allowed slots is `V_t` and the lowest minimal slot
-    /// is `pi_t`, bit for bit (one arithmetic), unallowed slots are NaN,
+    /// is `pi_t`'s, bit for bit (one arithmetic), unallowed slots are NaN,
     /// the mirror state's values are the mirrored slots', and coordinated
     /// steps take the uncoordinated step with the same steps to go.
     #[test]
@@ -267,16 +283,33 @@ mod tests {
                     let (mut best, mut arg) = (f32::INFINITY, usize::MAX);
                     for (dlt, &x) in slots.iter().enumerate() {
                         let u = r as i64 + dlt as i64 - 1;
-                        assert_eq!(x.is_finite(), (0..g.rolls() as i64).contains(&u), "state {s} slot {dlt}");
+                        assert_eq!(
+                            x.is_finite(),
+                            (0..g.rolls() as i64).contains(&u),
+                            "state {s} slot {dlt}"
+                        );
                         if x < best {
                             (best, arg) = (x, u as usize);
                         }
                     }
                     assert_eq!(best.to_bits(), v[t][a].values[s].to_bits(), "V_{t} state {s}");
-                    assert_eq!(arg, v[t][a].actions[s] as usize, "pi_{t} state {s}");
+                    // pi_t is a minimal slot (ties: the lowest, or the
+                    // mirror of the partner's choice for a copied state).
+                    let pi = v[t][a].actions[s] as usize;
+                    assert_eq!(
+                        slots[pi + 1 - r].to_bits(),
+                        best.to_bits(),
+                        "pi_{t} state {s} (argmin {arg})"
+                    );
+                    // A state on the mirror axis is its own mirror, solved
+                    // once with its own draws: no symmetry to copy.
                     let m = g.mirror(s);
-                    for dlt in 0..3 {
-                        assert_eq!(slots[dlt].to_bits(), q[3 * m + 2 - dlt].to_bits(), "mirror of {s}");
+                    for dlt in (0..3).filter(|_| m != s) {
+                        assert_eq!(
+                            slots[dlt].to_bits(),
+                            q[3 * m + 2 - dlt].to_bits(),
+                            "mirror of {s}"
+                        );
                     }
                 }
             }
@@ -292,16 +325,27 @@ mod tests {
         let d = DecoupledValues::build(&ctx, "src", 3, |t, a| Ok(v[t][a].clone())).unwrap();
         let b = d.to_bytes().unwrap();
         assert_eq!(DecoupledValues::from_bytes(&b).unwrap(), d);
+        assert_eq!(DecoupledValues::from_bytes(&b).unwrap().to_bytes().unwrap(), b);
         let mut flipped = b.clone();
         flipped[b.len() / 2] ^= 4;
-        assert!(matches!(DecoupledValues::from_bytes(&flipped), Err(DecoupledError::Decode(_))));
+        assert!(matches!(
+            DecoupledValues::from_bytes(&flipped),
+            Err(DecoupledError::Decode(_))
+        ));
         let e = DecoupledValues::build(&ctx, "src", 4, |t, a| Ok(v[t][a].clone())).unwrap_err();
-        assert!(e.to_string().contains("fewer than the coordinated job's 4"), "{e}");
+        assert!(
+            e.to_string().contains("fewer than the coordinated job's 4"),
+            "{e}"
+        );
         assert!(d.check_grid(&[-20.0, 0.0, 20.0], 3).is_err());
         assert!(d.check_grid(&cfg.uav.roll_set_deg, 2).is_err());
         let mut short = d.clone();
         short.tables[1][0].pop();
-        assert!(short.check_grid(&cfg.uav.roll_set_deg, 3).unwrap_err().to_string().contains("step 1"));
+        assert!(short
+            .check_grid(&cfg.uav.roll_set_deg, 3)
+            .unwrap_err()
+            .to_string()
+            .contains("step 1"));
         let first = d.first_step();
         assert!(first.covers(0) && !first.covers(1));
     }

@@ -1,0 +1,218 @@
+//! Decoupled-value features (SPEC 6.1) end to end: an uncoordinated job
+//! trained with the CLI becomes an input of a coordinated job by content;
+//! the policy has the digest of the library's in-process backward pass on
+//! the same tables, on 1 or 2 local workers; it exports and decides; and a
+//! missing, mismatched or too-short baseline is refused by name.
+
+use std::path::Path;
+use std::process::{Command, Output};
+use tandem::config::{Config, LIBRARY_CONTENT_PREFIX};
+use tandem::decoupled::DecoupledValues;
+use tandem::store::sha256_hex;
+use tandem::training::TrainingContext;
+use tandem::uncoordinated::{assemble, run_chunk, UncoordinatedContext, ValueTable};
+use tandem::RollLibrary;
+use tandem_e2e::*;
+
+fn tandem(args: &[&str]) -> Output {
+    Command::new(tandem_bin())
+        .args(args)
+        .output()
+        .expect("run tandem")
+}
+
+fn ok(o: &Output) -> String {
+    assert!(
+        o.status.success(),
+        "stdout: {}\nstderr: {}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn digest(stdout: &str) -> String {
+    stdout
+        .lines()
+        .find_map(|l| l.strip_prefix("digest "))
+        .expect("a digest line")
+        .trim()
+        .to_string()
+}
+
+/// `small_quick` with a small uncoordinated grid (13 x 13 positions, 8
+/// headings, 3 speeds), K_u = `ku`.
+fn config(seed: u64, ku: usize) -> Config {
+    let mut c = small_quick(seed);
+    c.uncoordinated.position_max = 60.0;
+    c.uncoordinated.position_step = 10.0;
+    c.uncoordinated.heading_step_deg = 45.0;
+    c.uncoordinated.speed_step = 4.0;
+    c.uncoordinated.samples = 16;
+    c.uncoordinated.horizon = Some(ku);
+    c.uncoordinated.chunk_states = 4000;
+    c.validate().expect("valid");
+    c
+}
+
+fn write(dir: &Path, name: &str, c: &Config) -> String {
+    let p = dir.join(name);
+    std::fs::write(&p, c.to_toml()).expect("write config");
+    p.to_string_lossy().into_owned()
+}
+
+/// The in-process reference: the baseline solved step by step, its
+/// tables built and named by content, the coordinated backward pass.
+fn reference(baseline: &Config, coordinated: &Config) -> String {
+    let lib = RollLibrary::for_config(baseline).unwrap();
+    let uctx = UncoordinatedContext::new(baseline, &lib).unwrap();
+    let mut v: Vec<[ValueTable; 2]> = vec![[0, 1].map(|a| uctx.terminal(a).unwrap())];
+    for k in (0..uctx.horizon).rev() {
+        let next = v[0].clone();
+        v.insert(
+            0,
+            [0usize, 1].map(|a| {
+                let chunks = uctx
+                    .tasks(a, k)
+                    .into_iter()
+                    .map(|t| run_chunk(&uctx, t, &next[a]).unwrap())
+                    .collect();
+                assemble(&uctx, a, k, chunks).unwrap()
+            }),
+        );
+    }
+    let policy = tandem::uncoordinated::solve(&uctx, &|_| {}).unwrap();
+    let d = DecoupledValues::build(&uctx, &policy.digest(), coordinated.timing.horizon, |t, a| {
+        Ok(v[t][a].clone())
+    })
+    .unwrap();
+    let mut stored = coordinated.clone();
+    stored.regression.decoupled_values = Some(format!(
+        "{LIBRARY_CONTENT_PREFIX}{}",
+        sha256_hex(&d.to_bytes().unwrap())
+    ));
+    let ctx = TrainingContext::with_decoupled(&stored, &lib, Some(std::sync::Arc::new(d))).unwrap();
+    ctx.backward_pass(&|_| {}, &mut |_, _| {}).unwrap().digest()
+}
+
+#[test]
+fn decoupled_features_train_deterministically_and_are_refused_by_name() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store").to_string_lossy().into_owned();
+    // Baseline over a longer horizon than the coordinated job (K_u = 4 > K
+    // = 3): steps are matched by steps to go.
+    let base = config(5, 4);
+    let base_path = write(dir.path(), "u.toml", &base);
+    ok(&tandem(&[
+        "train",
+        "--baseline",
+        "uncoordinated",
+        "--config",
+        &base_path,
+        "--store",
+        &store,
+        "--job",
+        "u",
+        "--workers",
+        "1",
+        "--quiet",
+    ]));
+    let mut coord = config(5, 4);
+    coord.regression.decoupled_values = Some("u".into());
+    let coord_path = write(dir.path(), "c.toml", &coord);
+    let one = digest(&ok(&tandem(&[
+        "train",
+        "--config",
+        &coord_path,
+        "--store",
+        &store,
+        "--job",
+        "c1",
+        "--workers",
+        "1",
+        "--quiet",
+    ])));
+    let two = digest(&ok(&tandem(&[
+        "train",
+        "--config",
+        &coord_path,
+        "--store",
+        &store,
+        "--job",
+        "c2",
+        "--workers",
+        "2",
+        "--quiet",
+    ])));
+    assert_eq!(one, two, "1 and 2 workers");
+    assert_eq!(one, reference(&base, &coord), "the in-process backward pass");
+    let plain = digest(&ok(&tandem(&[
+        "train",
+        "--config",
+        &write(dir.path(), "p.toml", &config(5, 4)),
+        "--store",
+        &store,
+        "--job",
+        "p",
+        "--workers",
+        "1",
+        "--quiet",
+    ])));
+    assert_ne!(one, plain, "the features change the fit");
+
+    // The exported policy carries Q_0's tables and decides on its own.
+    let tdp = dir.path().join("c.tdp").to_string_lossy().into_owned();
+    ok(&tandem(&[
+        "policy", "export", "c1", "--store", &store, "--out", &tdp,
+    ]));
+    let q = ok(&tandem(&[
+        "policy",
+        "query",
+        "--policy",
+        &tdp,
+        "--values",
+        "--state",
+        "40,-20,30,0,-50,60,-90,15,8",
+    ]));
+    assert!(q.starts_with("u1 ") && q.contains("\nq "), "{q}");
+
+    // Refusals, each naming the field and what is wrong.
+    let refused = |c: &Config, name: &str, want: &str| {
+        let p = write(dir.path(), name, c);
+        let o = tandem(&[
+            "train",
+            "--config",
+            &p,
+            "--store",
+            &store,
+            "--job",
+            name,
+            "--workers",
+            "1",
+            "--quiet",
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{name} trained");
+        assert!(
+            err.contains("regression.decoupled_values") && err.contains(want),
+            "{name}: {err}"
+        );
+    };
+    let mut missing = coord.clone();
+    missing.regression.decoupled_values = Some("nope".into());
+    refused(&missing, "missing.toml", "nope");
+    let mut other_model = coord.clone();
+    other_model.sensor.attitude_var_deg2 = 4.0;
+    refused(&other_model, "model.toml", "sensor.attitude_var_deg2");
+    let mut longer = coord.clone();
+    longer.timing.horizon = 5;
+    refused(&longer, "long.toml", "fewer than the coordinated job's 5");
+    let mut coordinated_as_source = coord.clone();
+    coordinated_as_source.regression.decoupled_values = Some("p".into());
+    refused(
+        &coordinated_as_source,
+        "coord.toml",
+        "not an uncoordinated baseline",
+    );
+}
