@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 /// Feature columns per fit: one per UAV.
 pub const N_FEATURES: usize = 2;
 
-const MAGIC: &[u8; 8] = b"TANDEMV\x01";
+const MAGIC: &[u8; 8] = b"TANDEMA\x01";
 const SCHEMA: Schema = Schema {
     number: 1,
     checksummed: true,
@@ -221,23 +221,13 @@ impl DecoupledValues {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::{Config, UncoordinatedConfig};
+    use crate::config::Config;
     use crate::roll::RollLibrary;
     use crate::uncoordinated::{assemble, run_chunk, MirrorMode};
 
     /// The uncoordinated tests' small grid (20,280 states), K_u = 3.
     fn small() -> (Config, UncoordinatedContext) {
-        let mut c = Config::preset("quick").unwrap();
-        c.roll_library.trajectories = 6;
-        c.uncoordinated = UncoordinatedConfig {
-            position_max: 60.0,
-            position_step: 10.0,
-            heading_step_deg: 45.0,
-            speed_step: 4.0,
-            samples: 16,
-            horizon: Some(3),
-            chunk_states: 1000,
-        };
+        let c = crate::uncoordinated::tests::small_cfg();
         let lib = RollLibrary::synthesize(&c).unwrap();
         let ctx = UncoordinatedContext::with_mode(&c, &lib, MirrorMode::Reduce).unwrap();
         (c, ctx)

@@ -44,6 +44,35 @@ pub fn worker_bin() -> PathBuf {
     bin("tandem-worker")
 }
 
+/// `tandem ARGS`, waited for.
+pub fn tandem(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(tandem_bin())
+        .args(args)
+        .output()
+        .expect("run tandem")
+}
+
+/// The stdout of a run that must have succeeded (else both streams in the panic).
+pub fn ok(o: &std::process::Output) -> String {
+    assert!(
+        o.status.success(),
+        "failed: {}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// The policy digest a `tandem train` or `policy show` printed (`digest <hex>`).
+pub fn digest(stdout: &str) -> String {
+    stdout
+        .lines()
+        .find_map(|l| l.strip_prefix("digest "))
+        .expect("a digest line")
+        .trim()
+        .to_string()
+}
+
 /// The quick preset shrunk to seconds: 3 steps, a 3-roll set, 16 cells of
 /// 120 points. Its tasks take microseconds, so the workers the harness
 /// starts are paced ([`TASK_DELAY_MS`]) to keep steps long enough for the

@@ -5,7 +5,6 @@
 //! missing, mismatched or too-short baseline is refused by name.
 
 use std::path::Path;
-use std::process::{Command, Output};
 use tandem::config::{Config, LIBRARY_CONTENT_PREFIX};
 use tandem::decoupled::DecoupledValues;
 use tandem::store::sha256_hex;
@@ -13,32 +12,6 @@ use tandem::training::TrainingContext;
 use tandem::uncoordinated::{assemble, run_chunk, UncoordinatedContext, ValueTable};
 use tandem::RollLibrary;
 use tandem_e2e::*;
-
-fn tandem(args: &[&str]) -> Output {
-    Command::new(tandem_bin())
-        .args(args)
-        .output()
-        .expect("run tandem")
-}
-
-fn ok(o: &Output) -> String {
-    assert!(
-        o.status.success(),
-        "stdout: {}\nstderr: {}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn digest(stdout: &str) -> String {
-    stdout
-        .lines()
-        .find_map(|l| l.strip_prefix("digest "))
-        .expect("a digest line")
-        .trim()
-        .to_string()
-}
 
 /// `small_quick` with a small uncoordinated grid (13 x 13 positions, 8
 /// headings, 3 speeds), K_u = `ku`.
@@ -104,61 +77,36 @@ fn decoupled_features_train_deterministically_and_are_refused_by_name() {
     // = 3): steps are matched by steps to go.
     let base = config(5, 4);
     let base_path = write(dir.path(), "u.toml", &base);
-    ok(&tandem(&[
-        "train",
-        "--baseline",
-        "uncoordinated",
-        "--config",
-        &base_path,
-        "--store",
-        &store,
-        "--job",
-        "u",
-        "--workers",
-        "1",
-        "--quiet",
-    ]));
+    let train = |config: &str, job: &str, workers: &str, extra: &[&str]| {
+        let mut a = vec![
+            "train",
+            "--config",
+            config,
+            "--store",
+            &store,
+            "--job",
+            job,
+            "--workers",
+            workers,
+            "--quiet",
+        ];
+        a.extend_from_slice(extra);
+        tandem(&a)
+    };
+    ok(&train(&base_path, "u", "1", &["--baseline", "uncoordinated"]));
     let mut coord = config(5, 4);
     coord.regression.decoupled_values = Some("u".into());
     let coord_path = write(dir.path(), "c.toml", &coord);
-    let one = digest(&ok(&tandem(&[
-        "train",
-        "--config",
-        &coord_path,
-        "--store",
-        &store,
-        "--job",
-        "c1",
-        "--workers",
-        "1",
-        "--quiet",
-    ])));
-    let two = digest(&ok(&tandem(&[
-        "train",
-        "--config",
-        &coord_path,
-        "--store",
-        &store,
-        "--job",
-        "c2",
-        "--workers",
-        "2",
-        "--quiet",
-    ])));
+    let one = digest(&ok(&train(&coord_path, "c1", "1", &[])));
+    let two = digest(&ok(&train(&coord_path, "c2", "2", &[])));
     assert_eq!(one, two, "1 and 2 workers");
     assert_eq!(one, reference(&base, &coord), "the in-process backward pass");
-    let plain = digest(&ok(&tandem(&[
-        "train",
-        "--config",
+    let plain = digest(&ok(&train(
         &write(dir.path(), "p.toml", &config(5, 4)),
-        "--store",
-        &store,
-        "--job",
         "p",
-        "--workers",
         "1",
-        "--quiet",
-    ])));
+        &[],
+    )));
     assert_ne!(one, plain, "the features change the fit");
 
     // The exported policy carries Q_0's tables and decides on its own.
@@ -180,18 +128,7 @@ fn decoupled_features_train_deterministically_and_are_refused_by_name() {
     // Refusals, each naming the field and what is wrong.
     let refused = |c: &Config, name: &str, want: &str| {
         let p = write(dir.path(), name, c);
-        let o = tandem(&[
-            "train",
-            "--config",
-            &p,
-            "--store",
-            &store,
-            "--job",
-            name,
-            "--workers",
-            "1",
-            "--quiet",
-        ]);
+        let o = train(&p, name, "1", &[]);
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success(), "{name} trained");
         assert!(

@@ -2,23 +2,7 @@
 
 use std::path::Path;
 use std::process::{Command, Output};
-
-fn tandem(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_tandem"))
-        .args(args)
-        .output()
-        .expect("run tandem")
-}
-
-fn ok(o: &Output) -> String {
-    assert!(
-        o.status.success(),
-        "failed: {}\n{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
+use tandem_e2e::{digest, ok, tandem};
 
 fn err(o: &Output) -> String {
     assert!(
@@ -38,14 +22,6 @@ fn manifests(store: &Path, job: &str) -> Vec<std::path::PathBuf> {
         .collect();
     names.sort();
     names
-}
-
-fn digest(stdout: &str) -> String {
-    stdout
-        .lines()
-        .find_map(|l| l.strip_prefix("digest "))
-        .expect("a digest line")
-        .to_string()
 }
 
 /// The quick preset shrunk to seconds: 3 steps, 16 cells of 150 points.

@@ -163,6 +163,24 @@ impl GridSpec {
         (self.side - 1 - p / self.side) * self.side + p % self.side
     }
 
+    /// Every state `Reduce` does not compute, with the computed state it
+    /// mirrors: `f(copy, source)`, in index order of the copies (blocks
+    /// whose mirror comes first, and the upper half of self-mirror blocks).
+    pub fn for_each_mirror_copy(&self, mut f: impl FnMut(usize, usize)) {
+        let (plane, split) = (self.plane(), (self.half() + 1) * self.side);
+        for b in 0..self.n_blocks() {
+            let m = self.mirror_block(b);
+            let first = match m.cmp(&b) {
+                std::cmp::Ordering::Less => 0,
+                std::cmp::Ordering::Equal => split,
+                std::cmp::Ordering::Greater => continue,
+            };
+            for p in first..plane {
+                f(b * plane + p, m * plane + self.mirror_position(p));
+            }
+        }
+    }
+
     /// Reflection of a state index.
     pub fn mirror(&self, index: usize) -> usize {
         let (b, p) = (index / self.plane(), index % self.plane());

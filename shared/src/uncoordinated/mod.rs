@@ -204,7 +204,7 @@ mod sampler;
 mod solve;
 mod strategy;
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;
 
 use blob::{decode_blob, encode_blob};
 pub use blob::{ChunkBatch, StepTables};

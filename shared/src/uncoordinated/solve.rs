@@ -400,6 +400,25 @@ impl UncoordinatedContext {
         Ok(())
     }
 
+    /// [`Self::run_piece`] over every piece of `task`'s chunk; `each` sees
+    /// a piece's block, first position and the scratch it left.
+    fn run_pieces(
+        &self,
+        task: UncoordinatedTask,
+        v_next: &[f32],
+        scratch: &mut Scratch,
+        values: &mut Vec<f32>,
+        actions: &mut Vec<u8>,
+        mut each: impl FnMut(usize, usize, &Scratch),
+    ) -> Result<(), UncoordinatedError> {
+        let (lo, hi) = self.chunk_range(task.chunk);
+        for (b, p0, p1) in self.pieces(lo, hi) {
+            self.run_piece(task, b, (p0, p1), v_next, scratch, values, actions)?;
+            each(b, p0, scratch);
+        }
+        Ok(())
+    }
+
     pub(super) fn check_task(&self, task: UncoordinatedTask) -> Result<(), UncoordinatedError> {
         let bad = |msg: String| Err(UncoordinatedError::Task { task, msg });
         if task.altitude >= 2 {
@@ -463,17 +482,14 @@ pub fn run_chunk(
     let mut values = Vec::with_capacity((hi - lo) as usize);
     let mut actions = Vec::with_capacity((hi - lo) as usize);
     let mut scratch = Scratch::default();
-    for (b, p0, p1) in ctx.pieces(lo, hi) {
-        ctx.run_piece(
-            task,
-            b,
-            (p0, p1),
-            &v_next.values,
-            &mut scratch,
-            &mut values,
-            &mut actions,
-        )?;
-    }
+    ctx.run_pieces(
+        task,
+        &v_next.values,
+        &mut scratch,
+        &mut values,
+        &mut actions,
+        |_, _, _| {},
+    )?;
     Ok(ChunkResult {
         task,
         values,
@@ -506,25 +522,20 @@ pub fn action_values(
     let pieces = tasks
         .par_iter()
         .map(|&t| {
-            let (lo, hi) = ctx.chunk_range(t.chunk);
             let mut scratch = Scratch {
                 q_all: Some(Vec::new()),
                 ..Scratch::default()
             };
             let (mut values, mut actions) = (Vec::new(), Vec::new());
             let mut out = Vec::new();
-            for (b, p0, p1) in ctx.pieces(lo, hi) {
-                ctx.run_piece(
-                    t,
-                    b,
-                    (p0, p1),
-                    &v_next.values,
-                    &mut scratch,
-                    &mut values,
-                    &mut actions,
-                )?;
-                out.push((b, p0, scratch.q_all.clone().unwrap_or_default()));
-            }
+            ctx.run_pieces(
+                t,
+                &v_next.values,
+                &mut scratch,
+                &mut values,
+                &mut actions,
+                |b, p0, sc| out.push((b, p0, sc.q_all.clone().unwrap_or_default())),
+            )?;
             Ok(out)
         })
         .collect::<Result<Vec<_>, UncoordinatedError>>()?;
@@ -536,23 +547,12 @@ pub fn action_values(
         q[at..at + qa.len()].copy_from_slice(&qa);
     }
     if ctx.mode == MirrorMode::Reduce {
-        let split = (g.half() + 1) * g.side;
-        for b in 0..g.n_blocks() {
-            let m = g.mirror_block(b);
-            let first = match m.cmp(&b) {
-                std::cmp::Ordering::Less => 0,
-                std::cmp::Ordering::Equal => split,
-                std::cmp::Ordering::Greater => continue,
-            };
-            for p in first..plane {
-                let src = 3 * (m * plane + g.mirror_position(p));
-                let dst = 3 * (b * plane + p);
-                // The mirror action of slot `d` is slot `2 - d`.
-                for d in 0..3 {
-                    q[dst + d] = q[src + 2 - d];
-                }
+        g.for_each_mirror_copy(|dst, src| {
+            // The mirror action of slot `d` is slot `2 - d`.
+            for d in 0..3 {
+                q[3 * dst + d] = q[3 * src + 2 - d];
             }
-        }
+        });
     }
     Ok(q)
 }
@@ -611,21 +611,10 @@ pub fn assemble(
         )));
     }
     if ctx.mode == MirrorMode::Reduce {
-        let plane = g.plane();
-        let split = (g.half() + 1) * g.side;
-        for b in 0..g.n_blocks() {
-            let m = g.mirror_block(b);
-            let first = match m.cmp(&b) {
-                std::cmp::Ordering::Less => 0,
-                std::cmp::Ordering::Equal => split,
-                std::cmp::Ordering::Greater => continue,
-            };
-            for p in first..plane {
-                let src = m * plane + g.mirror_position(p);
-                values[b * plane + p] = values[src];
-                actions[b * plane + p] = g.mirror_roll(actions[src] as usize) as u8;
-            }
-        }
+        g.for_each_mirror_copy(|dst, src| {
+            values[dst] = values[src];
+            actions[dst] = g.mirror_roll(actions[src] as usize) as u8;
+        });
     }
     Ok(ValueTable {
         altitude,

@@ -7,7 +7,7 @@ use crate::target::TargetState;
 
 /// A small grid on the quick models: 13 x 13 positions every 10 m, 8
 /// headings, 3 speeds, 5 rolls (20,280 states), K = 3.
-fn small_cfg() -> Config {
+pub(crate) fn small_cfg() -> Config {
     let mut c = Config::preset("quick").unwrap();
     c.roll_library.trajectories = 6;
     c.uncoordinated = UncoordinatedConfig {

@@ -36,13 +36,7 @@ pub fn resolve(
     }
     let (m, p) = super::policy::load_uncoordinated_policy(store, rt, &name)
         .with_context(|| format!("{field} = \"{name}\""))?;
-    let differ = p.config.model_differences(cfg);
-    if !differ.is_empty() {
-        bail!(
-            "{field} = \"{name}\": its model differs from this job's ({}; uncoordinated -> coordinated): train the baseline on the same model",
-            differ.join("; ")
-        );
-    }
+    super::policy::same_model(&format!("{field} = \"{name}\""), &p.config, cfg, "this job's")?;
     let lib_bytes = rt.block_on(store.get_blob(&m.roll_library_blob))?;
     let origin = format!("roll library blob {} of job `{name}`", m.roll_library_blob);
     let lib = RollLibrary::from_csv_bytes(lib_bytes, &origin, &p.config)?;

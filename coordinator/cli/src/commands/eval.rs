@@ -34,13 +34,12 @@ pub(crate) fn uncoordinated_strategy(
 ) -> Result<Box<dyn Strategy>> {
     let (m, p) = super::policy::load_uncoordinated(store_url, job)
         .with_context(|| format!("--uncoordinated {job}"))?;
-    let differ = p.config.model_differences(cfg);
-    if !differ.is_empty() {
-        bail!(
-            "--uncoordinated {job}: its model differs from the evaluated job's ({}; uncoordinated -> coordinated): train the baseline on the same model",
-            differ.join("; ")
-        );
-    }
+    super::policy::same_model(
+        &format!("--uncoordinated {job}"),
+        &p.config,
+        cfg,
+        "the evaluated job's",
+    )?;
     tracing::info!(job = m.job, manifest = m.version, digest = ?m.policy_digest, "uncoordinated baseline loaded");
     Ok(Box::new(UncoordinatedStrategy::new(&p).named(name)))
 }

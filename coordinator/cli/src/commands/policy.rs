@@ -110,6 +110,25 @@ pub(crate) fn load_uncoordinated_policy(
     Ok((m, p))
 }
 
+/// Refuses a baseline whose model fields differ from `cfg`'s, naming
+/// them; `what` is the flag or field that chose it, `whose` the job it
+/// serves ("the evaluated job's").
+pub(crate) fn same_model(
+    what: &str,
+    baseline: &tandem::Config,
+    cfg: &tandem::Config,
+    whose: &str,
+) -> Result<()> {
+    let differ = baseline.model_differences(cfg);
+    if !differ.is_empty() {
+        bail!(
+            "{what}: its model differs from {whose} ({}; uncoordinated -> coordinated): train the baseline on the same model",
+            differ.join("; ")
+        );
+    }
+    Ok(())
+}
+
 /// An uncoordinated baseline job's policy from the store, verified.
 pub fn load_uncoordinated(store_url: &str, job_ref: &str) -> Result<(Manifest, UncoordinatedPolicy)> {
     let store = PolicyStore::open_existing(store_url)?;
