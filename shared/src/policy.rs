@@ -546,6 +546,8 @@ impl QEvaluator {
     fn decide_all_portable(&self, q: &StepQ, batch: &StateBatch, out: &mut [JointAction]) {
         let n = out.len().min(batch.len());
         let fk = self.feature_step(q);
+        // Once per batch: the term count is a division, the loop per state.
+        let nt = q.n_terms();
         // Taken out of the thread-local rather than used inside `with`: a
         // closure there is compiled without this function's AVX2 (measured
         // 20% slower decisions).
@@ -595,13 +597,13 @@ impl QEvaluator {
                         Some(l) => l,
                         None => l0, // unreachable: same key as l0, so located
                     });
-                    let best = self.evaluate4(q, &ls);
+                    let best = self.evaluate4(q, nt, &ls);
                     for t in 0..4 {
                         out[idx[t]] = self.finish(ls[t], best[t]).0;
                     }
                     j += 4;
                 } else {
-                    out[i0] = self.finish(l0, self.evaluate(q, l0)).0;
+                    out[i0] = self.finish(l0, self.evaluate(q, nt, l0)).0;
                     j += 1;
                 }
             }
@@ -658,16 +660,15 @@ impl QEvaluator {
 
     /// The minimal slot and value of `Q` at a located state.
     #[inline(always)]
-    fn evaluate(&self, q: &StepQ, l: &Located) -> (usize, f64) {
-        let acc = self.values(q, l);
+    fn evaluate(&self, q: &StepQ, nt: usize, l: &Located) -> (usize, f64) {
+        let acc = self.values(q, nt, l);
         argmin_allowed(&acc, allowed_slots(&self.rolls, l.rp))
     }
 
     /// `Q` of all nine slots at a located state (unallowed ones arbitrary).
     #[inline(always)]
-    fn values(&self, q: &StepQ, l: &Located) -> [f64; ACTION_SLOTS] {
+    fn values(&self, q: &StepQ, nt: usize, l: &Located) -> [f64; ACTION_SLOTS] {
         let b = quadratic_basis(&l.x);
-        let nt = q.n_terms();
         let o = l.block as usize * nt * ACTION_SLOTS;
         let block = &q.coef[o..o + nt * ACTION_SLOTS];
         let mut acc = [0.0f64; ACTION_SLOTS];
@@ -686,7 +687,7 @@ impl QEvaluator {
     /// [`Self::evaluate`] of four states in one block (`ls[t].block` all
     /// equal): the same arithmetic per state, interleaved.
     #[inline(always)]
-    fn evaluate4(&self, q: &StepQ, ls: &[&Located; 4]) -> [(usize, f64); 4] {
+    fn evaluate4(&self, q: &StepQ, nt: usize, ls: &[&Located; 4]) -> [(usize, f64); 4] {
         // Basis transposed (term, state) and sums as (slot, state): the
         // four states of a term are one 4-lane vector, the nine slots nine
         // independent accumulators.
@@ -696,7 +697,6 @@ impl QEvaluator {
                 bt[i][t] = v;
             }
         }
-        let nt = q.n_terms();
         let o = ls[0].block as usize * nt * ACTION_SLOTS;
         let block = &q.coef[o..o + nt * ACTION_SLOTS];
         let mut sums = [[0.0f64; 4]; ACTION_SLOTS];
@@ -741,7 +741,7 @@ impl QEvaluator {
         };
         // The sums `evaluate` takes the minimum of, so the minimum here is
         // bit-identical to the value `decide` reports.
-        let acc = self.values(q, &l);
+        let acc = self.values(q, q.n_terms(), &l);
         (0..ACTION_SLOTS)
             .filter_map(|slot| {
                 let a = slot_action(&self.rolls, l.rp, slot)?;
@@ -755,7 +755,7 @@ impl QEvaluator {
     #[inline(always)]
     pub fn decide(&self, q: &StepQ, s: &State) -> (JointAction, f64) {
         match self.locate(s, self.feature_step(q)) {
-            Some(l) => self.finish(&l, self.evaluate(q, &l)),
+            Some(l) => self.finish(&l, self.evaluate(q, q.n_terms(), &l)),
             None => (JointAction([s.uav[0].roll, s.uav[1].roll]), f64::NAN),
         }
     }
