@@ -129,21 +129,34 @@ pub fn min_feasible_radius(v: f64, s: f64, gravity: f64, phi_max: f64) -> f64 {
     (v + s).powi(2) / (gravity * tan(phi_max))
 }
 
+/// The largest roll magnitude of the roll set, rad.
+fn phi_max(cfg: &Config) -> f64 {
+    cfg.uav
+        .roll_set_deg
+        .iter()
+        .fold(0.0f64, |m, d| m.max(d.abs()))
+        .to_radians()
+}
+
+/// The largest orbit radius the standoff guidance of `cfg` ever commands
+/// (the nominal radius at the target's top speed, widened by the largest
+/// phase correction), m: from the config alone, so what sizes a figure
+/// need not build a strategy.
+pub fn max_commanded_radius(cfg: &Config) -> f64 {
+    let nominal = cfg.standoff.radius.unwrap_or_else(|| {
+        min_feasible_radius(cfg.target.v_max, cfg.uav.airspeed_mean, cfg.uav.gravity, phi_max(cfg))
+    });
+    nominal * (1.0 + cfg.standoff.max_radius_change)
+}
+
 impl StandoffStrategy {
     /// From a validated config.
     pub fn new(cfg: &Config) -> Self {
-        let rolls = RollSet::from_config(cfg);
-        let phi_max = cfg
-            .uav
-            .roll_set_deg
-            .iter()
-            .fold(0.0f64, |m, d| m.max(d.abs()))
-            .to_radians();
         StandoffStrategy {
-            rolls,
+            rolls: RollSet::from_config(cfg),
             gravity: cfg.uav.gravity,
             airspeed: cfg.uav.airspeed_mean,
-            phi_max,
+            phi_max: phi_max(cfg),
             fixed_radius: cfg.standoff.radius,
             v_max: cfg.target.v_max,
             phase_gain: cfg.standoff.phase_gain,
@@ -158,10 +171,6 @@ impl StandoffStrategy {
             .unwrap_or_else(|| min_feasible_radius(v, self.airspeed, self.gravity, self.phi_max))
     }
 
-    /// The largest radius the guidance ever commands, m.
-    pub fn max_radius(&self) -> f64 {
-        self.radius(self.v_max) * (1.0 + self.max_radius_change)
-    }
 
     /// Unit field direction `ĝ` at relative position (x, y) for radius `rd`.
     fn field_direction(x: f64, y: f64, rd: f64) -> (f64, f64) {
@@ -349,10 +358,12 @@ mod tests {
         for v in [4.5, 8.5, 12.5] {
             assert!((s.radius(v) - at(v)).abs() < 1e-9, "{} vs {}", s.radius(v), at(v));
         }
-        assert!((s.max_radius() - 1.3 * at(12.5)).abs() < 1e-9);
+        assert!((max_commanded_radius(&cfg) - 1.3 * at(12.5)).abs() < 1e-9);
         let mut cfg = cfg;
         cfg.standoff.radius = Some(90.0);
         assert_eq!(StandoffStrategy::new(&cfg).radius(12.0), 90.0);
+        // The config-level bound is the strategy's own widest command.
+        assert_eq!(max_commanded_radius(&cfg), 90.0 * (1.0 + cfg.standoff.max_radius_change));
     }
 
     #[test]

@@ -37,8 +37,8 @@ pub struct EvalPlan {
 impl EvalPlan {
     pub fn from_config(cfg: &Config) -> Self {
         let e = &cfg.evaluation;
-        let standoff = crate::standoff::StandoffStrategy::new(cfg);
-        let widest = (cfg.mesh.rho_mean + cfg.mesh.truncation * cfg.mesh.rho_std).max(standoff.max_radius());
+        let widest = (cfg.mesh.rho_mean + cfg.mesh.truncation * cfg.mesh.rho_std)
+            .max(crate::standoff::max_commanded_radius(cfg));
         EvalPlan {
             seed: cfg.seed,
             runs: e.runs,

@@ -36,33 +36,83 @@ fn manifest(store: &PolicyStore, rt: &tokio::runtime::Runtime, job_ref: &str) ->
     })
 }
 
-/// The complete policy of a job reference, verified.
-fn load_policy(
+/// A job kind's finished policy as the store holds it: what one loader
+/// needs to refuse the wrong kind, an unfinished job or a damaged blob.
+trait StoredPolicy: Sized {
+    const KIND: JobKind;
+    /// How the manifest's job is named in the "not complete" error.
+    const LABEL: &'static str;
+    /// Why `m`, a job of another kind, is refused, and what to do instead.
+    fn wrong_kind(m: &Manifest) -> String;
+    /// The command that resumes `job`.
+    fn resume(job: &str) -> String;
+    fn decode(bytes: &[u8]) -> Result<Self>;
+    fn digest(&self) -> String;
+}
+
+impl StoredPolicy for PolicyData {
+    const KIND: JobKind = JobKind::Coordinated;
+    const LABEL: &'static str = "job";
+    fn wrong_kind(m: &Manifest) -> String {
+        format!(
+            "job `{}` is an {} baseline job, not a coordinated policy: evaluate it with `tandem eval --job COORDINATED_JOB --uncoordinated {}`",
+            m.job, m.kind, m.job
+        )
+    }
+    fn resume(job: &str) -> String {
+        format!("tandem train --resume --job {job}")
+    }
+    fn decode(bytes: &[u8]) -> Result<Self> {
+        Ok(PolicyData::from_bytes(bytes)?)
+    }
+    fn digest(&self) -> String {
+        PolicyData::digest(self)
+    }
+}
+
+impl StoredPolicy for UncoordinatedPolicy {
+    const KIND: JobKind = JobKind::Uncoordinated;
+    const LABEL: &'static str = "uncoordinated job";
+    fn wrong_kind(m: &Manifest) -> String {
+        format!(
+            "job `{}` is a {} job, not an uncoordinated baseline (train one with `tandem train --baseline uncoordinated --job NAME`)",
+            m.job, m.kind
+        )
+    }
+    fn resume(job: &str) -> String {
+        format!("tandem train --baseline uncoordinated --resume --job {job}")
+    }
+    fn decode(bytes: &[u8]) -> Result<Self> {
+        Ok(UncoordinatedPolicy::from_bytes(bytes)?)
+    }
+    fn digest(&self) -> String {
+        UncoordinatedPolicy::digest(self)
+    }
+}
+
+/// The complete policy of a job reference, of kind `P`, verified (blob
+/// hash, content checks, digest against the manifest).
+fn load_stored<P: StoredPolicy>(
     store: &PolicyStore,
     rt: &tokio::runtime::Runtime,
     job_ref: &str,
-) -> Result<(Manifest, PolicyData)> {
+) -> Result<(Manifest, P)> {
     let m = manifest(store, rt, job_ref)?;
-    if m.kind != JobKind::Coordinated {
-        bail!(
-            "job `{}` is an {} baseline job, not a coordinated policy: evaluate it with `tandem eval --job COORDINATED_JOB --uncoordinated {}`",
-            m.job,
-            m.kind,
-            m.job
-        );
+    if m.kind != P::KIND {
+        bail!("{}", P::wrong_kind(&m));
     }
     let Some(hex) = &m.policy_blob else {
         bail!(
-            "job `{}` manifest {} is not complete: {} steps committed (resume it with `tandem train --resume --job {}`)",
+            "{} `{}` manifest {} is not complete: {} steps committed (resume it with `{}`)",
+            P::LABEL,
             m.job,
             m.version,
             m.steps.len(),
-            m.job
+            P::resume(&m.job)
         );
     };
     let bytes = rt.block_on(store.get_blob(hex))?;
-    let p =
-        PolicyData::from_bytes(&bytes).with_context(|| format!("policy blob {hex} of job `{}`", m.job))?;
+    let p = P::decode(&bytes).with_context(|| format!("policy blob {hex} of job `{}`", m.job))?;
     let digest = p.digest();
     if m.policy_digest.as_deref() != Some(digest.as_str()) {
         bail!(
@@ -73,41 +123,22 @@ fn load_policy(
     Ok((m, p))
 }
 
-/// The complete uncoordinated baseline policy of a job reference, verified
-/// (blob hash, content checks, digest against the manifest).
+/// The complete coordinated policy of a job reference, verified.
+fn load_policy(
+    store: &PolicyStore,
+    rt: &tokio::runtime::Runtime,
+    job_ref: &str,
+) -> Result<(Manifest, PolicyData)> {
+    load_stored(store, rt, job_ref)
+}
+
+/// The complete uncoordinated baseline policy of a job reference, verified.
 pub(crate) fn load_uncoordinated_policy(
     store: &PolicyStore,
     rt: &tokio::runtime::Runtime,
     job_ref: &str,
 ) -> Result<(Manifest, UncoordinatedPolicy)> {
-    let m = manifest(store, rt, job_ref)?;
-    if m.kind != JobKind::Uncoordinated {
-        bail!(
-            "job `{}` is a {} job, not an uncoordinated baseline (train one with `tandem train --baseline uncoordinated --job NAME`)",
-            m.job,
-            m.kind
-        );
-    }
-    let Some(hex) = &m.policy_blob else {
-        bail!(
-            "uncoordinated job `{}` manifest {} is not complete: {} steps committed (resume it with `tandem train --baseline uncoordinated --resume --job {}`)",
-            m.job,
-            m.version,
-            m.steps.len(),
-            m.job
-        );
-    };
-    let bytes = rt.block_on(store.get_blob(hex))?;
-    let p = UncoordinatedPolicy::from_bytes(&bytes)
-        .with_context(|| format!("policy blob {hex} of job `{}`", m.job))?;
-    let digest = p.digest();
-    if m.policy_digest.as_deref() != Some(digest.as_str()) {
-        bail!(
-            "policy blob {hex} of job `{}`: content digest {digest} does not match the manifest's",
-            m.job
-        );
-    }
-    Ok((m, p))
+    load_stored(store, rt, job_ref)
 }
 
 /// Refuses a baseline whose model fields differ from `cfg`'s, naming
