@@ -20,6 +20,67 @@ use tandem::training::TrainingContext;
 use tandem::RollLibrary;
 use tandem_coordinator::job::{open_job, Job, JobOptions, Model, StartMode};
 
+/// Iterations of [`reference_seconds`]' loops.
+const REFERENCE_ITERS: f64 = 5e7;
+
+/// Seconds of two fixed workloads that share no code with Tandem: one
+/// chain of dependent float multiply-adds fed by an integer LCG (latency
+/// bound), then eight independent chains (throughput bound: slowed where
+/// a busy sibling hyperthread shares the core). How fast this machine is
+/// right now: a virtual machine's speed can differ threefold between days
+/// (measured here), so a bench's wall times are comparable only between
+/// runs with similar references, and a reference that moves between
+/// before and after says the machine changed mid-bench.
+fn reference_seconds() -> (f64, f64) {
+    let t0 = Instant::now();
+    let (mut x, mut s) = (0.5f64, 1u64);
+    for _ in 0..REFERENCE_ITERS as u64 {
+        s = s
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        x = x * 0.999_999 + (s >> 40) as f64 * 1e-12;
+    }
+    std::hint::black_box((x, s));
+    let latency = t0.elapsed().as_secs_f64();
+    let t0 = Instant::now();
+    let mut xs = [0.5f64; 8];
+    for i in 0..REFERENCE_ITERS as u64 {
+        let d = std::hint::black_box(i) as f64 * 1e-12;
+        for (j, x) in xs.iter_mut().enumerate() {
+            *x = *x * 0.999_999 + d * j as f64;
+        }
+    }
+    std::hint::black_box(xs);
+    (latency, t0.elapsed().as_secs_f64())
+}
+
+/// Entries (u32) of [`memory_reference_ns`]' table: 64 MiB, past any
+/// cache of the machines Tandem trains on.
+const MEMORY_ENTRIES: usize = 1 << 24;
+/// Dependent loads it times.
+const MEMORY_LOADS: usize = 2_000_000;
+
+/// Nanoseconds per dependent load from a 64 MiB table in an order no
+/// prefetcher predicts (a full-period LCG walk): the machine's memory
+/// latency right now. Training reads Q blocks, mesh points and state
+/// columns far beyond L2, so on a shared host whose caches or memory are
+/// contended it slows where a register-only loop does not.
+fn memory_reference_ns() -> f64 {
+    let mask = MEMORY_ENTRIES as u64 - 1;
+    // i -> (a i + c) mod 2^24 with a = 1 (mod 4) and c odd: one cycle
+    // through every entry (Hull-Dobell).
+    let table: Vec<u32> = (0..MEMORY_ENTRIES as u64)
+        .map(|i| (i.wrapping_mul(0x5851_f42d_4c95_7f2d).wrapping_add(0x1405_7b7e_f767_814f) & mask) as u32)
+        .collect();
+    let t0 = Instant::now();
+    let mut at = 0u32;
+    for _ in 0..MEMORY_LOADS {
+        at = table[at as usize];
+    }
+    std::hint::black_box(at);
+    t0.elapsed().as_secs_f64() * 1e9 / MEMORY_LOADS as f64
+}
+
 /// Wall and CPU seconds of `f`.
 fn timed<T>(f: impl FnOnce() -> Result<T>) -> Result<(T, f64, f64)> {
     let (c0, t0) = (super::cpu_seconds(), Instant::now());
@@ -46,12 +107,18 @@ pub fn workers(args: &BenchWorkersArgs) -> Result<()> {
         );
         return Ok(());
     }
+    let before = (reference_seconds(), memory_reference_ns());
     for &h in &args.horizon {
         let mut cfg = base.clone();
         cfg.timing.horizon = h as usize;
         cfg.validate()?;
         horizon(args, h, &args.workers)?;
     }
+    let after = (reference_seconds(), memory_reference_ns());
+    println!(
+        "machine reference, before / after the modes (independent of Tandem's code; compare wall times only between runs with similar references): latency {:.3} / {:.3} s ({REFERENCE_ITERS:.0e} dependent multiply-adds), throughput {:.3} / {:.3} s (8 chains of them), memory {:.0} / {:.0} ns per dependent load (64 MiB)",
+        before.0 .0, after.0 .0, before.0 .1, after.0 .1, before.1, after.1
+    );
     println!("(each mode ran in a fresh process; cpu: its CPU seconds / wall seconds, 100% = one core busy; efficiency: 1-worker wall (or, without a 1-worker run, the single pass's) / (n x n-worker wall); overhead/task: (1-worker - single) / tasks, incl. the worker's own mesh build)");
     Ok(())
 }
