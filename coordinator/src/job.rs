@@ -12,7 +12,7 @@
 //! another coordinator is writing the same job, and the job stops rather
 //! than interleave.
 
-use crate::lease::{Counts, LeaseConfig, LeaseTable, TableError, WorkerEntry};
+use crate::lease::{Counts, Key, LeaseConfig, LeaseTable, TableError, WorkerEntry};
 use anyhow::{anyhow, bail, Context, Result};
 use std::collections::{BTreeMap, HashSet, VecDeque};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -82,18 +82,97 @@ pub enum Table {
     Chunks(ChunkTable),
 }
 
-/// Results finished since the last checkpoint.
-pub enum Unsaved {
-    Cells(Vec<(TaskKey, CellFit)>),
-    Chunks(Vec<(UncoordinatedTask, Arc<ChunkResult>)>),
+/// What the driver and the service need of a job kind beyond the lease
+/// table's generic machinery: its table inside [`Table`] and its
+/// checkpoint blobs. The kind is matched here, once per kind, so the step
+/// loop, checkpoints and recovery are written once.
+pub trait StepKind: Send + Sync + 'static {
+    type Task: Key + Send + Sync + 'static;
+    type Result: Clone + Send + Sync + 'static;
+    /// The kind's name in errors ("coordinated", "uncoordinated").
+    const NAME: &'static str;
+    /// This kind's lease table (`None`: the job's table is another kind's).
+    fn table(t: &mut Table) -> Option<&mut LeaseTable<Self::Task, Self::Result>>;
+    /// A checkpoint blob of step `k`'s finished results (CPU work: run off
+    /// the RPC runtime).
+    fn encode_checkpoint(k: usize, results: Vec<(Self::Task, Self::Result)>) -> Result<Vec<u8>>;
+    /// A checkpoint blob's results, validated exactly like a worker's.
+    fn decode_checkpoint(&self, bytes: &[u8], k: usize) -> Result<Vec<(Self::Task, Self::Result)>>;
 }
 
-impl Unsaved {
-    fn is_empty(&self) -> bool {
-        match self {
-            Unsaved::Cells(v) => v.is_empty(),
-            Unsaved::Chunks(v) => v.is_empty(),
+/// This kind's table of the job, or the internal error that the job's
+/// model and table differ in kind (they are built together in [`Job::new`]).
+fn table_of<P: StepKind>(t: &mut Table) -> Result<&mut LeaseTable<P::Task, P::Result>> {
+    P::table(t).ok_or_else(|| anyhow!("internal: a {} job without its lease table", P::NAME))
+}
+
+impl StepKind for TrainingContext {
+    type Task = TaskKey;
+    type Result = CellFit;
+    const NAME: &'static str = "coordinated";
+    fn table(t: &mut Table) -> Option<&mut CellTable> {
+        match t {
+            Table::Cells(t) => Some(t),
+            Table::Chunks(_) => None,
         }
+    }
+    fn encode_checkpoint(k: usize, fits: Vec<(TaskKey, CellFit)>) -> Result<Vec<u8>> {
+        Ok(FitBatch {
+            k,
+            fits: fits.iter().map(|(t, f)| FitRecord::new(*t, f)).collect(),
+        }
+        .to_bytes()?)
+    }
+    fn decode_checkpoint(&self, bytes: &[u8], k: usize) -> Result<Vec<(TaskKey, CellFit)>> {
+        let batch = FitBatch::from_bytes(bytes)?;
+        if batch.k != k {
+            bail!("it is for step {}, not {k}", batch.k);
+        }
+        batch
+            .fits
+            .iter()
+            .map(|r| Ok((r.key, r.to_fit(self, k)?)))
+            .collect()
+    }
+}
+
+impl StepKind for UncoordinatedContext {
+    type Task = UncoordinatedTask;
+    type Result = Arc<ChunkResult>;
+    const NAME: &'static str = "uncoordinated";
+    fn table(t: &mut Table) -> Option<&mut ChunkTable> {
+        match t {
+            Table::Chunks(t) => Some(t),
+            Table::Cells(_) => None,
+        }
+    }
+    fn encode_checkpoint(k: usize, results: Vec<(UncoordinatedTask, Arc<ChunkResult>)>) -> Result<Vec<u8>> {
+        Ok(ChunkBatch {
+            k,
+            results: results
+                .into_iter()
+                .map(|(_, r)| Arc::unwrap_or_clone(r))
+                .collect(),
+        }
+        .to_bytes()?)
+    }
+    fn decode_checkpoint(
+        &self,
+        bytes: &[u8],
+        k: usize,
+    ) -> Result<Vec<(UncoordinatedTask, Arc<ChunkResult>)>> {
+        let batch = ChunkBatch::from_bytes(bytes)?;
+        if batch.k != k {
+            bail!("it is for step {}, not {k}", batch.k);
+        }
+        batch
+            .results
+            .into_iter()
+            .map(|r| {
+                self.check_result(&r, k)?;
+                Ok((r.task, Arc::new(r)))
+            })
+            .collect()
     }
 }
 
@@ -169,13 +248,6 @@ impl Table {
 
     pub fn workers(&self) -> Vec<(u64, WorkerEntry, usize)> {
         each!(self, t => t.workers().map(|(id, w, n)| (id, w.clone(), n)).collect())
-    }
-
-    fn take_unsaved(&mut self) -> Unsaved {
-        match self {
-            Table::Cells(t) => Unsaved::Cells(t.take_unsaved()),
-            Table::Chunks(t) => Unsaved::Chunks(t.take_unsaved()),
-        }
     }
 }
 
@@ -601,32 +673,21 @@ impl Job {
         })
     }
 
-    /// Saves fits finished since the last checkpoint as a blob plus a new
-    /// manifest naming it.
-    async fn checkpoint(&self, m: &mut Manifest, k: usize, unsaved: Unsaved) -> Result<()> {
+    /// Saves results finished since the last checkpoint as a blob plus a
+    /// new manifest naming it.
+    async fn checkpoint<P: StepKind>(
+        &self,
+        m: &mut Manifest,
+        k: usize,
+        unsaved: Vec<(P::Task, P::Result)>,
+    ) -> Result<()> {
         if unsaved.is_empty() {
             return Ok(());
         }
-        let bytes = match unsaved {
-            Unsaved::Cells(fits) => FitBatch {
-                k,
-                fits: fits.iter().map(|(t, f)| FitRecord::new(*t, f)).collect(),
-            }
-            .to_bytes()?,
-            // Chunk batches can be large: encode off the RPC runtime.
-            Unsaved::Chunks(results) => tokio::task::spawn_blocking(move || {
-                ChunkBatch {
-                    k,
-                    results: results
-                        .into_iter()
-                        .map(|(_, r)| Arc::unwrap_or_clone(r))
-                        .collect(),
-                }
-                .to_bytes()
-            })
+        // Chunk batches can be large: encode off the RPC runtime.
+        let bytes = tokio::task::spawn_blocking(move || P::encode_checkpoint(k, unsaved))
             .await
-            .context("encoding a checkpoint")??,
-        };
+            .context("encoding a checkpoint")??;
         let hex = self.store.put_blob(&bytes).await?;
         let p = m.in_progress.get_or_insert(StepProgress {
             k,
@@ -636,63 +697,31 @@ impl Job {
         self.commit(m).await
     }
 
-    /// Fits of step `k` saved in the manifest's checkpoints (resume).
-    async fn recover(
+    /// Results of step `k` saved in the manifest's checkpoints (resume),
+    /// validated exactly like a worker's.
+    async fn recover<P: StepKind>(
         &self,
-        ctx: &TrainingContext,
+        ctx: &P,
         m: &Manifest,
         k: usize,
-    ) -> Result<BTreeMap<TaskKey, CellFit>> {
+    ) -> Result<BTreeMap<P::Task, P::Result>> {
         let mut out = BTreeMap::new();
         let Some(p) = m.in_progress.as_ref().filter(|p| p.k == k) else {
             return Ok(out);
         };
         for hex in &p.checkpoints {
             let bytes = self.store.get_blob(hex).await?;
-            let batch = FitBatch::from_bytes(&bytes).with_context(|| format!("checkpoint blob {hex}"))?;
-            if batch.k != k {
-                bail!("checkpoint blob {hex} is for step {}, not {k}", batch.k);
-            }
-            for r in &batch.fits {
-                let f = r
-                    .to_fit(ctx, k)
-                    .with_context(|| format!("checkpoint blob {hex}"))?;
-                out.insert(r.key, f);
-            }
-        }
-        Ok(out)
-    }
-
-    /// Chunk results of step `k` saved in the manifest's checkpoints
-    /// (resume), validated exactly like a worker's results.
-    async fn recover_chunks(
-        &self,
-        ctx: &UncoordinatedContext,
-        m: &Manifest,
-        k: usize,
-    ) -> Result<BTreeMap<UncoordinatedTask, Arc<ChunkResult>>> {
-        let mut out = BTreeMap::new();
-        let Some(p) = m.in_progress.as_ref().filter(|p| p.k == k) else {
-            return Ok(out);
-        };
-        for hex in &p.checkpoints {
-            let bytes = self.store.get_blob(hex).await?;
-            let batch = ChunkBatch::from_bytes(&bytes).with_context(|| format!("checkpoint blob {hex}"))?;
-            if batch.k != k {
-                bail!("checkpoint blob {hex} is for step {}, not {k}", batch.k);
-            }
-            for r in batch.results {
-                ctx.check_result(&r, k)
-                    .with_context(|| format!("checkpoint blob {hex}"))?;
-                out.insert(r.task, Arc::new(r));
-            }
+            let results = ctx
+                .decode_checkpoint(&bytes, k)
+                .with_context(|| format!("checkpoint blob {hex}"))?;
+            out.extend(results);
         }
         Ok(out)
     }
 
     /// Leases step `k` out until every task is done: expiry ticks,
     /// checkpoints, and a stop (after checkpointing) when the table fails.
-    async fn run_step(&self, manifest: &mut Manifest, k: usize) -> Result<()> {
+    async fn run_step<P: StepKind>(&self, manifest: &mut Manifest, k: usize) -> Result<()> {
         // The step's tasks are in the table: wake the waiting leasers.
         self.kick_leasers();
         let mut last_checkpoint = Instant::now();
@@ -712,7 +741,7 @@ impl Job {
                 let due = complete || last_checkpoint.elapsed() >= self.opts.checkpoint_interval;
                 let failure = st.table.failure().map(String::from);
                 let unsaved = if due || failure.is_some() {
-                    Some(st.table.take_unsaved())
+                    Some(table_of::<P>(&mut st.table)?.take_unsaved())
                 } else {
                     None
                 };
@@ -721,7 +750,7 @@ impl Job {
             if let Some(f) = failure {
                 // Keep the progress, then stop.
                 if let Some(u) = unsaved {
-                    self.checkpoint(manifest, k, u).await?;
+                    self.checkpoint::<P>(manifest, k, u).await?;
                 }
                 return Err(self.fail(format!(
                     "step {k}: {f}; finished tasks are checkpointed, fix the cause and --resume"
@@ -731,7 +760,7 @@ impl Job {
                 return Ok(());
             }
             if let Some(u) = unsaved.filter(|u| !u.is_empty()) {
-                self.checkpoint(manifest, k, u).await?;
+                self.checkpoint::<P>(manifest, k, u).await?;
                 last_checkpoint = Instant::now();
             }
         }
@@ -828,6 +857,48 @@ impl Job {
         anyhow!(error)
     }
 
+    /// Step `k` of a kind-`P` job from its checkpoints to every task done:
+    /// the part of the step loop both kinds share. `have_later`: every
+    /// later step is committed; `inputs` sets what workers fetch for the
+    /// step (the later `Q`s, or the next step's tables).
+    async fn train_step<P: StepKind>(
+        &self,
+        ctx: &P,
+        manifest: &mut Manifest,
+        k: usize,
+        have_later: bool,
+        tasks: &[P::Task],
+        inputs: impl FnOnce(&mut JobState),
+    ) -> Result<()> {
+        if !have_later {
+            bail!(
+                "manifest {} of job `{}` has step {k} missing a later step",
+                manifest.version,
+                self.name
+            );
+        }
+        let done = self.recover(ctx, manifest, k).await?;
+        let recovered = done.len() as u64;
+        {
+            let mut st = self.lock();
+            inputs(&mut st);
+            table_of::<P>(&mut st.table)?.start_step(k, tasks, done);
+            self.record_done(&mut st, k, recovered);
+            st.phase = Phase::Running;
+        }
+        if recovered > 0 {
+            tracing::info!(k, recovered, "resumed step from checkpoints");
+        }
+        self.run_step::<P>(manifest, k).await
+    }
+
+    /// A step is committed: count it, and lease nothing until the next.
+    fn step_done(&self) {
+        let mut st = self.lock();
+        st.steps_done += 1;
+        st.table.idle();
+    }
+
     /// Runs the job to the end: every step leased out, checkpointed and
     /// committed, then the policy. Returns the policy digest.
     pub async fn drive(self: &Arc<Self>, mut manifest: Manifest) -> Result<String> {
@@ -876,35 +947,15 @@ impl Job {
             if steps.contains_key(&k) {
                 continue;
             }
-            if (k + 1..horizon).any(|t| !manifest.steps.contains_key(&t)) {
-                bail!(
-                    "manifest {} of job `{}` has step {k} missing a later step",
-                    manifest.version,
-                    self.name
-                );
-            }
-            let done = self.recover(&ctx, manifest, k).await?;
-            let recovered = done.len() as u64;
-            {
-                let mut st = self.lock();
-                st.later = (k + 1..horizon)
-                    .map(|t| (t, manifest.steps[&t].clone()))
-                    .collect();
-                let Table::Cells(t) = &mut st.table else {
-                    bail!("internal: a coordinated job without a cell table");
-                };
-                t.start_step(k, &ctx.tasks(k), done);
-                self.record_done(&mut st, k, recovered);
-                st.phase = Phase::Running;
-            }
-            if recovered > 0 {
-                tracing::info!(k, recovered, "resumed step from checkpoints");
-            }
-            self.run_step(manifest, k).await?;
-            let fits = match &self.lock().table {
-                Table::Cells(t) => t.fits(),
-                Table::Chunks(_) => bail!("internal: a coordinated job without a cell table"),
-            };
+            let have_later = (k + 1..horizon).all(|t| manifest.steps.contains_key(&t));
+            let later: Vec<(usize, String)> = (k + 1..horizon)
+                .filter_map(|t| Some((t, manifest.steps.get(&t)?.clone())))
+                .collect();
+            self.train_step(&*ctx, manifest, k, have_later, &ctx.tasks(k), |st| {
+                st.later = later
+            })
+            .await?;
+            let fits = table_of::<TrainingContext>(&mut self.lock().table)?.fits();
             let ctx2 = Arc::clone(&ctx);
             let (q, summary) = tokio::task::spawn_blocking(move || ctx2.assemble(k, &fits))
                 .await
@@ -925,11 +976,7 @@ impl Job {
                 manifest = manifest.version,
                 "step committed"
             );
-            {
-                let mut st = self.lock();
-                st.steps_done += 1;
-                st.table.idle();
-            }
+            self.step_done();
             steps.insert(k, blob);
         }
         let (qs, summaries): (Vec<StepQ>, Vec<_>) = steps.into_values().map(|b| (b.q, b.summary)).unzip();
@@ -989,43 +1036,23 @@ impl Job {
             if index.contains_key(&k) {
                 continue;
             }
-            if (k + 1..horizon).any(|t| !index.contains_key(&t)) {
-                bail!(
-                    "manifest {} of job `{}` has step {k} missing a later step",
-                    manifest.version,
-                    self.name
-                );
-            }
-            let done = self.recover_chunks(&ctx, manifest, k).await?;
-            let recovered = done.len() as u64;
+            let have_later = (k + 1..horizon).all(|t| index.contains_key(&t));
             let tasks: Vec<UncoordinatedTask> = ctx.tasks(0, k).into_iter().chain(ctx.tasks(1, k)).collect();
-            {
-                let mut st = self.lock();
-                st.next_tables = index
-                    .get(&(k + 1))
-                    .map(|s| {
-                        s.tables
-                            .iter()
-                            .enumerate()
-                            .map(|(a, h)| (a, k + 1, h.clone()))
-                            .collect()
-                    })
-                    .unwrap_or_default();
-                let Table::Chunks(t) = &mut st.table else {
-                    bail!("internal: an uncoordinated job without a chunk table");
-                };
-                t.start_step(k, &tasks, done);
-                self.record_done(&mut st, k, recovered);
-                st.phase = Phase::Running;
-            }
-            if recovered > 0 {
-                tracing::info!(k, recovered, "resumed step from checkpoints");
-            }
-            self.run_step(manifest, k).await?;
-            let results = match &mut self.lock().table {
-                Table::Chunks(t) => t.take_fits(),
-                Table::Cells(_) => bail!("internal: an uncoordinated job without a chunk table"),
-            };
+            let next_tables = index
+                .get(&(k + 1))
+                .map(|s| {
+                    s.tables
+                        .iter()
+                        .enumerate()
+                        .map(|(a, h)| (a, k + 1, h.clone()))
+                        .collect()
+                })
+                .unwrap_or_default();
+            self.train_step(&*ctx, manifest, k, have_later, &tasks, |st| {
+                st.next_tables = next_tables
+            })
+            .await?;
+            let results = table_of::<UncoordinatedContext>(&mut self.lock().table)?.take_fits();
             let ctx2 = Arc::clone(&ctx);
             let (tables, bytes) = tokio::task::spawn_blocking(move || {
                 let mut per: [Vec<ChunkResult>; 2] = [Vec::new(), Vec::new()];
@@ -1061,11 +1088,7 @@ impl Job {
                 manifest = manifest.version,
                 "step committed"
             );
-            {
-                let mut st = self.lock();
-                st.steps_done += 1;
-                st.table.idle();
-            }
+            self.step_done();
             index.insert(k, idx);
             if k == 0 {
                 v0 = Some(tables);

@@ -2,15 +2,15 @@
 //! sent, then makes one call on the lease table under the job's lock. No
 //! handler does CPU work or I/O while holding the lock.
 
-use crate::job::{Job, JobInputs, JobState, JobStatus, Model, Phase, Table};
+use crate::job::{Job, JobInputs, JobState, JobStatus, Model, Phase, StepKind, Table};
 use crate::lease::{FailureKind, Grant, LeaseOutcome, TableError};
 use std::collections::BTreeSet;
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Instant;
 use tandem::lasso::CellFit;
-use tandem::training::TaskKey;
-use tandem::uncoordinated::{ChunkResult, UncoordinatedTask};
+use tandem::training::{TaskKey, TrainingContext};
+use tandem::uncoordinated::{ChunkResult, UncoordinatedContext, UncoordinatedTask};
 use tandem_proto::pb::coordinator_server::{Coordinator, CoordinatorServer};
 use tandem_proto::{pb, CheckToken, TaskId, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use tonic::transport::{Identity, Server, ServerTlsConfig};
@@ -107,6 +107,77 @@ impl CoordinatorService {
     }
 }
 
+impl CoordinatorService {
+    /// A submission to a job of kind `P`: checked against the lease
+    /// holder, validated outside the lock, then one call on the table.
+    fn submit_as<P: WireKind>(&self, ctx: &P, r: &pb::SubmitRequest) -> Result<pb::SubmitReply, Status> {
+        let now = Instant::now();
+        let k = {
+            let st = self.job.lock();
+            st.table
+                .check_holder(r.worker_id, r.lease_id)
+                .map_err(table_err)?;
+            st.table.step()
+        };
+        let n_sent = (r.fits.len() + r.chunks.len() + r.failures.len()) as u32;
+        // Validate outside the lock; a malformed result voids the lease
+        // (its tasks are leased again) and is reported to the worker.
+        let validated = k.map(|k| validate(ctx, k, r));
+        let mut st = self.job.lock();
+        let (results, failures) = match validated {
+            Some(Ok(v)) => v,
+            Some(Err(status)) => {
+                tracing::warn!(worker = r.worker_id, lease = r.lease_id, error = %status.message(), "malformed result rejected");
+                st.table
+                    .release(r.worker_id, r.lease_id, now)
+                    .map_err(table_err)?;
+                drop(st);
+                self.job.kick_leasers();
+                return Err(status);
+            }
+            // Between steps every lease is stale.
+            None => {
+                return Ok(pb::SubmitReply {
+                    accepted: 0,
+                    ignored: n_sent,
+                })
+            }
+        };
+        if st.table.step() != k {
+            return Ok(pb::SubmitReply {
+                accepted: 0,
+                ignored: n_sent,
+            });
+        }
+        let n_results = results.len();
+        let table = P::table(&mut st.table)
+            .ok_or_else(|| Status::internal("the job's table and its results differ in kind"))?;
+        let out = table
+            .submit(r.worker_id, r.lease_id, results, failures, now)
+            .map_err(table_err)?;
+        if r.release {
+            st.table
+                .release(r.worker_id, r.lease_id, now)
+                .map_err(table_err)?;
+        }
+        if let Some(k) = k {
+            // Only accepted results count toward throughput.
+            let accepted = (out.accepted as usize).min(n_results) as u64;
+            self.job.record_done(&mut st, k, accepted);
+        }
+        drop(st);
+        self.job.wake.notify_one();
+        // Failures and voided leases put tasks back.
+        if !r.failures.is_empty() || r.release {
+            self.job.kick_leasers();
+        }
+        Ok(pb::SubmitReply {
+            accepted: out.accepted,
+            ignored: out.ignored,
+        })
+    }
+}
+
 #[tonic::async_trait]
 impl Coordinator for CoordinatorService {
     async fn register(
@@ -178,70 +249,11 @@ impl Coordinator for CoordinatorService {
 
     async fn submit(&self, req: Request<pb::SubmitRequest>) -> Result<Response<pb::SubmitReply>, Status> {
         let r = req.into_inner();
-        let now = Instant::now();
-        let k = {
-            let st = self.job.lock();
-            st.table
-                .check_holder(r.worker_id, r.lease_id)
-                .map_err(table_err)?;
-            st.table.step()
+        let reply = match &self.job.model {
+            Model::Coordinated(ctx) => self.submit_as(&**ctx, &r)?,
+            Model::Uncoordinated(ctx) => self.submit_as(&**ctx, &r)?,
         };
-        // Validate outside the lock; a malformed result voids the lease
-        // (its tasks are leased again) and is reported to the worker.
-        let validated = k.map(|k| validate(&self.job, k, &r));
-        let mut st = self.job.lock();
-        let validated = match validated {
-            Some(Ok(v)) => v,
-            Some(Err(status)) => {
-                tracing::warn!(worker = r.worker_id, lease = r.lease_id, error = %status.message(), "malformed result rejected");
-                st.table
-                    .release(r.worker_id, r.lease_id, now)
-                    .map_err(table_err)?;
-                drop(st);
-                self.job.kick_leasers();
-                return Err(status);
-            }
-            // Between steps every lease is stale.
-            None => {
-                let ignored = (r.fits.len() + r.chunks.len() + r.failures.len()) as u32;
-                return Ok(Response::new(pb::SubmitReply { accepted: 0, ignored }));
-            }
-        };
-        if st.table.step() != k {
-            let ignored = (r.fits.len() + r.chunks.len() + r.failures.len()) as u32;
-            return Ok(Response::new(pb::SubmitReply { accepted: 0, ignored }));
-        }
-        let n_fits = r.fits.len() + r.chunks.len();
-        let out = match (&mut st.table, validated) {
-            (Table::Cells(t), Validated::Cells(fits, failures)) => {
-                t.submit(r.worker_id, r.lease_id, fits, failures, now)
-            }
-            (Table::Chunks(t), Validated::Chunks(fits, failures)) => {
-                t.submit(r.worker_id, r.lease_id, fits, failures, now)
-            }
-            _ => return Err(Status::internal("the job's table and its results differ in kind")),
-        }
-        .map_err(table_err)?;
-        if r.release {
-            st.table
-                .release(r.worker_id, r.lease_id, now)
-                .map_err(table_err)?;
-        }
-        if let Some(k) = k {
-            // Only accepted fits count toward throughput.
-            let accepted_fits = (out.accepted as usize).min(n_fits) as u64;
-            self.job.record_done(&mut st, k, accepted_fits);
-        }
-        drop(st);
-        self.job.wake.notify_one();
-        // Failures and voided leases put tasks back.
-        if !r.failures.is_empty() || r.release {
-            self.job.kick_leasers();
-        }
-        Ok(Response::new(pb::SubmitReply {
-            accepted: out.accepted,
-            ignored: out.ignored,
-        }))
+        Ok(Response::new(reply))
     }
 
     async fn status(&self, _req: Request<pb::StatusRequest>) -> Result<Response<pb::StatusReply>, Status> {
@@ -316,14 +328,70 @@ fn wire_lease<K: Copy>(g: &Grant<K>, ttl_ms: u32, id: impl Fn(K) -> TaskId) -> p
 }
 
 type Failures<K> = Vec<(K, u32, FailureKind, String)>;
-
+/// A submission's results with their attempts.
+type Results<K, R> = Vec<(K, u32, R)>;
 /// A submission checked against the job's kind and step.
-enum Validated {
-    Cells(Vec<(TaskKey, u32, CellFit)>, Failures<TaskKey>),
-    Chunks(
-        Vec<(UncoordinatedTask, u32, Arc<ChunkResult>)>,
-        Failures<UncoordinatedTask>,
-    ),
+type Validated<P> = (
+    Results<<P as StepKind>::Task, <P as StepKind>::Result>,
+    Failures<<P as StepKind>::Task>,
+);
+
+/// The wire side of a job kind: its results and failed task keys in a
+/// submission (the other kind's result field must be empty).
+trait WireKind: StepKind {
+    /// This kind's results of step `k` in `r`, each validated.
+    fn results(&self, k: usize, r: &pb::SubmitRequest) -> Result<Results<Self::Task, Self::Result>, Status>;
+    /// The task a failure names.
+    fn failed_task(id: Option<TaskId>) -> Result<Self::Task, Status>;
+}
+
+fn malformed(e: impl std::fmt::Display) -> Status {
+    Status::invalid_argument(format!("malformed result: {e}"))
+}
+
+impl WireKind for TrainingContext {
+    fn results(&self, k: usize, r: &pb::SubmitRequest) -> Result<Results<TaskKey, CellFit>, Status> {
+        if !r.chunks.is_empty() {
+            return Err(Status::invalid_argument(
+                "chunks: this is a coordinated job; its results are cell fits",
+            ));
+        }
+        r.fits
+            .iter()
+            .map(|f| {
+                let (rec, attempt) = f.to_record()?;
+                Ok((rec.key, attempt, rec.to_fit(self, k).map_err(malformed)?))
+            })
+            .collect()
+    }
+    fn failed_task(id: Option<TaskId>) -> Result<TaskKey, Status> {
+        Ok(TaskId::cell(id, "failures.id")?)
+    }
+}
+
+impl WireKind for UncoordinatedContext {
+    fn results(
+        &self,
+        k: usize,
+        r: &pb::SubmitRequest,
+    ) -> Result<Results<UncoordinatedTask, Arc<ChunkResult>>, Status> {
+        if !r.fits.is_empty() {
+            return Err(Status::invalid_argument(
+                "fits: this is an uncoordinated job; its results are chunk results",
+            ));
+        }
+        r.chunks
+            .iter()
+            .map(|c| {
+                let (res, attempt) = c.to_result()?;
+                self.check_result(&res, k).map_err(malformed)?;
+                Ok((res.task, attempt, Arc::new(res)))
+            })
+            .collect()
+    }
+    fn failed_task(id: Option<TaskId>) -> Result<UncoordinatedTask, Status> {
+        Ok(TaskId::chunk(id, "failures.id")?)
+    }
 }
 
 fn failure_kind(kind: i32) -> Result<FailureKind, Status> {
@@ -336,51 +404,24 @@ fn failure_kind(kind: i32) -> Result<FailureKind, Status> {
     }
 }
 
-fn validate(job: &Job, k: usize, r: &pb::SubmitRequest) -> Result<Validated, Status> {
-    let message = |f: &pb::TaskFailure| -> String { f.message.chars().take(2000).collect() };
-    match &job.model {
-        Model::Coordinated(ctx) => {
-            if !r.chunks.is_empty() {
-                return Err(Status::invalid_argument(
-                    "chunks: this is a coordinated job; its results are cell fits",
-                ));
-            }
-            let mut fits = Vec::with_capacity(r.fits.len());
-            for f in &r.fits {
-                let (rec, attempt) = f.to_record()?;
-                let fit = rec
-                    .to_fit(ctx, k)
-                    .map_err(|e| Status::invalid_argument(format!("malformed result: {e}")))?;
-                fits.push((rec.key, attempt, fit));
-            }
-            let mut failures = Vec::with_capacity(r.failures.len());
-            for f in &r.failures {
-                let key = TaskId::cell(f.task_id(), "failures.id")?;
-                failures.push((key, f.attempt, failure_kind(f.kind)?, message(f)));
-            }
-            Ok(Validated::Cells(fits, failures))
-        }
-        Model::Uncoordinated(ctx) => {
-            if !r.fits.is_empty() {
-                return Err(Status::invalid_argument(
-                    "fits: this is an uncoordinated job; its results are chunk results",
-                ));
-            }
-            let mut chunks = Vec::with_capacity(r.chunks.len());
-            for c in &r.chunks {
-                let (res, attempt) = c.to_result()?;
-                ctx.check_result(&res, k)
-                    .map_err(|e| Status::invalid_argument(format!("malformed result: {e}")))?;
-                chunks.push((res.task, attempt, Arc::new(res)));
-            }
-            let mut failures = Vec::with_capacity(r.failures.len());
-            for f in &r.failures {
-                let key = TaskId::chunk(f.task_id(), "failures.id")?;
-                failures.push((key, f.attempt, failure_kind(f.kind)?, message(f)));
-            }
-            Ok(Validated::Chunks(chunks, failures))
-        }
-    }
+/// A submission's results and failures, checked against the job's kind
+/// and step.
+fn validate<P: WireKind>(ctx: &P, k: usize, r: &pb::SubmitRequest) -> Result<Validated<P>, Status> {
+    let results = ctx.results(k, r)?;
+    let failures = r
+        .failures
+        .iter()
+        .map(|f| {
+            let message = f.message.chars().take(2000).collect();
+            Ok((
+                P::failed_task(f.task_id())?,
+                f.attempt,
+                failure_kind(f.kind)?,
+                message,
+            ))
+        })
+        .collect::<Result<_, Status>>()?;
+    Ok((results, failures))
 }
 
 /// TLS material for the coordinator (PEM files).

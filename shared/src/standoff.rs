@@ -144,7 +144,12 @@ fn phi_max(cfg: &Config) -> f64 {
 /// need not build a strategy.
 pub fn max_commanded_radius(cfg: &Config) -> f64 {
     let nominal = cfg.standoff.radius.unwrap_or_else(|| {
-        min_feasible_radius(cfg.target.v_max, cfg.uav.airspeed_mean, cfg.uav.gravity, phi_max(cfg))
+        min_feasible_radius(
+            cfg.target.v_max,
+            cfg.uav.airspeed_mean,
+            cfg.uav.gravity,
+            phi_max(cfg),
+        )
     });
     nominal * (1.0 + cfg.standoff.max_radius_change)
 }
@@ -170,7 +175,6 @@ impl StandoffStrategy {
         self.fixed_radius
             .unwrap_or_else(|| min_feasible_radius(v, self.airspeed, self.gravity, self.phi_max))
     }
-
 
     /// Unit field direction `ĝ` at relative position (x, y) for radius `rd`.
     fn field_direction(x: f64, y: f64, rd: f64) -> (f64, f64) {
@@ -363,7 +367,10 @@ mod tests {
         cfg.standoff.radius = Some(90.0);
         assert_eq!(StandoffStrategy::new(&cfg).radius(12.0), 90.0);
         // The config-level bound is the strategy's own widest command.
-        assert_eq!(max_commanded_radius(&cfg), 90.0 * (1.0 + cfg.standoff.max_radius_change));
+        assert_eq!(
+            max_commanded_radius(&cfg),
+            90.0 * (1.0 + cfg.standoff.max_radius_change)
+        );
     }
 
     #[test]

@@ -70,7 +70,11 @@ fn memory_reference_ns() -> f64 {
     // i -> (a i + c) mod 2^24 with a = 1 (mod 4) and c odd: one cycle
     // through every entry (Hull-Dobell).
     let table: Vec<u32> = (0..MEMORY_ENTRIES as u64)
-        .map(|i| (i.wrapping_mul(0x5851_f42d_4c95_7f2d).wrapping_add(0x1405_7b7e_f767_814f) & mask) as u32)
+        .map(|i| {
+            (i.wrapping_mul(0x5851_f42d_4c95_7f2d)
+                .wrapping_add(0x1405_7b7e_f767_814f)
+                & mask) as u32
+        })
         .collect();
     let t0 = Instant::now();
     let mut at = 0u32;
