@@ -635,6 +635,73 @@ impl Worker {
         }
     }
 
+    /// Runs a lease's tasks on the pool, each with `run` (given a fit
+    /// workspace, which grid chunks leave unused): what both kinds share.
+    /// Tasks of a lease the coordinator took back are skipped, the test
+    /// pause applies, and a panic fails every task deterministically.
+    async fn run_tasks<K, R>(
+        &self,
+        tasks: &[(K, u32)],
+        lost: &Arc<AtomicBool>,
+        run: impl Fn(&mut LassoWorkspace, K) -> Result<R, (pb::FailureKind, String)> + Send + Sync + 'static,
+    ) -> Vec<Outcome<K, R>>
+    where
+        K: Copy + Send + Sync + 'static,
+        R: Send + 'static,
+    {
+        let lost2 = Arc::clone(lost);
+        let tasks2 = tasks.to_vec();
+        let delay = self.opts.task_delay;
+        let computed = on_pool(&self.pool, move || {
+            tasks2
+                .par_iter()
+                .map_init(LassoWorkspace::default, |ws, &(t, a)| {
+                    if lost2.load(Ordering::Relaxed) {
+                        return (t, a, None);
+                    }
+                    pace(delay);
+                    (t, a, Some(run(ws, t)))
+                })
+                .collect::<Vec<_>>()
+        })
+        .await;
+        match computed {
+            Ok(v) => v.into_iter().filter_map(|(t, a, r)| Some((t, a, r?))).collect(),
+            Err(e) => panicked(tasks, &e),
+        }
+    }
+
+    /// A lease's outcomes as what to send: a result with its attempt, or a
+    /// failure. This process's chaos applies to the first success (a
+    /// reported failure, or the result broken by `malform`).
+    fn outcomes_to_send<K: Copy, R>(
+        &mut self,
+        results: Vec<Outcome<K, R>>,
+        id: impl Fn(K) -> TaskId,
+        malform: impl Fn(&mut R),
+    ) -> Vec<Result<(R, u32), pb::TaskFailure>> {
+        let mut out = Vec::with_capacity(results.len());
+        for (i, (t, a, r)) in results.into_iter().enumerate() {
+            let chaos = if i == 0 && r.is_ok() {
+                self.chaos_now()
+            } else {
+                Chaos::None
+            };
+            out.push(match (r, chaos) {
+                (Ok(_), Chaos::FailOnce) => Err(chaos_failure(id(t), a)),
+                (Ok(mut res), c) => {
+                    if c == Chaos::Malformed {
+                        tracing::warn!("chaos: sending a malformed result");
+                        malform(&mut res);
+                    }
+                    Ok((res, a))
+                }
+                (Err((kind, message)), _) => Err(pb::TaskFailure::new(id(t), a, kind, message)),
+            });
+        }
+        out
+    }
+
     /// A coordinated lease's cell tasks, as one submission.
     async fn cells(
         &mut self,
@@ -643,65 +710,27 @@ impl Worker {
         lease: &pb::Lease,
         lost: &Arc<AtomicBool>,
     ) -> Result<Vec<pb::SubmitRequest>> {
-        let tasks: Vec<(TaskKey, u32)> = lease
-            .tasks
-            .iter()
-            .map(|t| Ok((TaskId::cell(t.task_id(), "tasks.id")?, t.attempt)))
-            .collect::<Result<_, tandem_proto::ConvertError>>()?;
+        let tasks = lease_tasks(lease, TaskId::cell)?;
         let results: Vec<Outcome<TaskKey, FitRecord>> = match self.later(store, lease).await {
             // The store being unreachable is transient: hand the tasks back.
             Err(e) => retryable(&tasks, &format!("{e:#}")),
             Ok(later) => {
                 let ctx = Arc::clone(ctx);
-                let lost2 = Arc::clone(lost);
-                let tasks2 = tasks.clone();
-                let delay = self.opts.task_delay;
-                let computed = on_pool(&self.pool, move || {
-                    tasks2
-                        .par_iter()
-                        .map_init(LassoWorkspace::default, |ws, &(t, a)| {
-                            if lost2.load(Ordering::Relaxed) {
-                                return (t, a, None);
-                            }
-                            pace(delay);
-                            let r = ctx.run_task_with(ws, t, &later);
-                            (t, a, Some(r))
-                        })
-                        .collect::<Vec<_>>()
+                self.run_tasks(&tasks, lost, move |ws, t| {
+                    ctx.run_task_with(ws, t, &later)
+                        .map(|f| FitRecord::new(t, &f))
+                        .map_err(classify)
                 })
-                .await;
-                match computed {
-                    Ok(v) => v
-                        .into_iter()
-                        .filter_map(|(t, a, r)| {
-                            let r = r?;
-                            Some((t, a, r.map(|f| FitRecord::new(t, &f)).map_err(classify)))
-                        })
-                        .collect(),
-                    Err(e) => panicked(&tasks, &e),
-                }
+                .await
             }
         };
         let mut req = pb::SubmitRequest::default();
-        for (i, (t, a, r)) in results.into_iter().enumerate() {
-            let chaos = if i == 0 && r.is_ok() {
-                self.chaos_now()
-            } else {
-                Chaos::None
-            };
-            match (r, chaos) {
-                (Ok(_), Chaos::FailOnce) => req.failures.push(chaos_failure(TaskId::Cell(t), a)),
-                (Ok(mut rec), c) => {
-                    if c == Chaos::Malformed {
-                        tracing::warn!("chaos: sending a malformed result");
-                        rec.coef.pop();
-                    }
-                    req.fits.push(pb::CellFit::from_record(&rec, a));
-                }
-                (Err((kind, message)), _) => {
-                    req.failures
-                        .push(pb::TaskFailure::new(TaskId::Cell(t), a, kind, message))
-                }
+        for item in self.outcomes_to_send(results, TaskId::Cell, |rec| {
+            rec.coef.pop();
+        }) {
+            match item {
+                Ok((rec, a)) => req.fits.push(pb::CellFit::from_record(&rec, a)),
+                Err(f) => req.failures.push(f),
             }
         }
         Ok(vec![req])
@@ -717,11 +746,7 @@ impl Worker {
         lease: &pb::Lease,
         lost: &Arc<AtomicBool>,
     ) -> Result<Vec<pb::SubmitRequest>> {
-        let tasks: Vec<(UncoordinatedTask, u32)> = lease
-            .tasks
-            .iter()
-            .map(|t| Ok((TaskId::chunk(t.task_id(), "tasks.id")?, t.attempt)))
-            .collect::<Result<_, tandem_proto::ConvertError>>()?;
+        let tasks = lease_tasks(lease, TaskId::chunk)?;
         let mut altitudes: Vec<usize> = tasks.iter().map(|(t, _)| t.altitude).collect();
         altitudes.sort_unstable();
         altitudes.dedup();
@@ -730,61 +755,30 @@ impl Worker {
                 Err(e) => retryable(&tasks, &format!("{e:#}")),
                 Ok(tables) => {
                     let ctx = Arc::clone(ctx);
-                    let lost2 = Arc::clone(lost);
-                    let tasks2 = tasks.clone();
-                    let delay = self.opts.task_delay;
-                    let computed = on_pool(&self.pool, move || {
-                        tasks2
-                            .par_iter()
-                            .map(|&(t, a)| {
-                                if lost2.load(Ordering::Relaxed) {
-                                    return (t, a, None);
-                                }
-                                pace(delay);
-                                let r = match tables.get(&t.altitude) {
-                                    Some(v) => run_chunk(&ctx, t, v)
-                                        .map_err(|e| (pb::FailureKind::Deterministic, e.to_string())),
-                                    None => Err((
-                                        pb::FailureKind::Deterministic,
-                                        format!(
-                                            "the lease names no V_{} table for altitude index {}",
-                                            t.k + 1,
-                                            t.altitude
-                                        ),
-                                    )),
-                                };
-                                (t, a, Some(r))
-                            })
-                            .collect::<Vec<_>>()
+                    self.run_tasks(&tasks, lost, move |_, t| match tables.get(&t.altitude) {
+                        Some(v) => {
+                            run_chunk(&ctx, t, v).map_err(|e| (pb::FailureKind::Deterministic, e.to_string()))
+                        }
+                        None => Err((
+                            pb::FailureKind::Deterministic,
+                            format!(
+                                "the lease names no V_{} table for altitude index {}",
+                                t.k + 1,
+                                t.altitude
+                            ),
+                        )),
                     })
-                    .await;
-                    match computed {
-                        Ok(v) => v.into_iter().filter_map(|(t, a, r)| Some((t, a, r?))).collect(),
-                        Err(e) => panicked(&tasks, &e),
-                    }
+                    .await
                 }
             };
         let mut out = vec![pb::SubmitRequest::default()];
         let mut bytes = 0usize;
-        for (i, (t, a, r)) in results.into_iter().enumerate() {
-            let chaos = if i == 0 && r.is_ok() {
-                self.chaos_now()
-            } else {
-                Chaos::None
-            };
-            let item = match (r, chaos) {
-                (Ok(_), Chaos::FailOnce) => Err(chaos_failure(TaskId::Chunk(t), a)),
-                (Ok(mut res), c) => {
-                    if c == Chaos::Malformed {
-                        tracing::warn!("chaos: sending a malformed result");
-                        res.values.pop();
-                    }
-                    Ok(pb::ChunkResult::from_result(&res, a))
-                }
-                (Err((kind, message)), _) => Err(pb::TaskFailure::new(TaskId::Chunk(t), a, kind, message)),
-            };
+        for item in self.outcomes_to_send(results, TaskId::Chunk, |res| {
+            res.values.pop();
+        }) {
             match item {
-                Ok(c) => {
+                Ok((res, a)) => {
+                    let c = pb::ChunkResult::from_result(&res, a);
                     if bytes > 0 && bytes + c.payload_bytes() > MAX_RESULT_BYTES {
                         out.push(pb::SubmitRequest::default());
                         bytes = 0;
@@ -803,6 +797,18 @@ impl Worker {
         }
         Ok(out)
     }
+}
+
+/// A lease's tasks with their attempts, each id read as the job's kind.
+fn lease_tasks<K>(
+    lease: &pb::Lease,
+    key: impl Fn(Option<TaskId>, &'static str) -> Result<K, tandem_proto::ConvertError>,
+) -> Result<Vec<(K, u32)>> {
+    Ok(lease
+        .tasks
+        .iter()
+        .map(|t| Ok((key(t.task_id(), "tasks.id")?, t.attempt)))
+        .collect::<Result<_, tandem_proto::ConvertError>>()?)
 }
 
 /// The leases this worker holds, each with the flag its heartbeats set
