@@ -15,6 +15,7 @@
 use crate::lease::{Counts, Key, LeaseConfig, LeaseTable, TableError, WorkerEntry};
 use anyhow::{anyhow, bail, Context, Result};
 use std::collections::{BTreeMap, HashSet, VecDeque};
+use std::future::Future;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 use tandem::job_lease::{JobLease, JobLeaseError};
@@ -173,6 +174,290 @@ impl StepKind for UncoordinatedContext {
                 Ok((r.task, Arc::new(r)))
             })
             .collect()
+    }
+}
+
+/// What a job kind does around the step loop [`Job::drive_kind`] shares:
+/// read its committed steps back, turn a finished step's results into
+/// stored blobs, and build the policy from every step.
+pub trait DriveKind: StepKind + Sized {
+    /// A committed step as the driver keeps it until the policy.
+    type Committed: Send + 'static;
+    fn horizon(&self) -> usize;
+    /// Every task of step `k`.
+    fn step_tasks(&self, k: usize) -> Vec<Self::Task>;
+    /// The manifest's committed steps that are intact; a damaged one is
+    /// left out, so it is trained again (bit for bit, same name).
+    fn load(
+        job: &Job,
+        ctx: &Arc<Self>,
+        m: &Manifest,
+    ) -> impl Future<Output = Result<BTreeMap<usize, Self::Committed>>> + Send;
+    /// What workers fetch for step `k`, set on the job's state when the
+    /// step starts.
+    fn step_inputs(
+        &self,
+        k: usize,
+        m: &Manifest,
+        steps: &BTreeMap<usize, Self::Committed>,
+    ) -> impl FnOnce(&mut JobState) + Send + 'static;
+    /// Step `k` from its results: the blobs it needs stored, and the bytes
+    /// of the step blob the manifest names.
+    fn commit(
+        job: &Job,
+        ctx: &Arc<Self>,
+        k: usize,
+        results: BTreeMap<Self::Task, Self::Result>,
+    ) -> impl Future<Output = Result<(Self::Committed, Vec<u8>)>> + Send;
+    fn log_committed(k: usize, c: &Self::Committed, version: u64);
+    /// The policy's digest and bytes.
+    fn policy(
+        job: &Job,
+        ctx: &Arc<Self>,
+        steps: BTreeMap<usize, Self::Committed>,
+    ) -> impl Future<Output = Result<(String, Vec<u8>)>> + Send;
+}
+
+impl DriveKind for TrainingContext {
+    type Committed = StepBlob;
+
+    fn horizon(&self) -> usize {
+        self.config.timing.horizon
+    }
+
+    fn step_tasks(&self, k: usize) -> Vec<TaskKey> {
+        self.tasks(k)
+    }
+
+    async fn load(job: &Job, ctx: &Arc<Self>, m: &Manifest) -> Result<BTreeMap<usize, StepBlob>> {
+        let (n_rp, n_cells) = (ctx.roll_pairs().len(), ctx.n_cells());
+        let mut steps = BTreeMap::new();
+        for (&k, hex) in &m.steps {
+            let Some(bytes) = job.step_blob(k, hex).await? else {
+                continue;
+            };
+            let b = StepBlob::from_bytes(&bytes, k, n_rp, n_cells)
+                .with_context(|| format!("step {k} of job `{}` (blob {hex})", job.name))?;
+            steps.insert(k, b);
+        }
+        Ok(steps)
+    }
+
+    fn step_inputs(
+        &self,
+        k: usize,
+        m: &Manifest,
+        _: &BTreeMap<usize, StepBlob>,
+    ) -> impl FnOnce(&mut JobState) + Send + 'static {
+        let later: Vec<(usize, String)> = m
+            .steps
+            .range(k + 1..self.config.timing.horizon)
+            .map(|(&t, hex)| (t, hex.clone()))
+            .collect();
+        move |st: &mut JobState| st.later = later
+    }
+
+    async fn commit(
+        _: &Job,
+        ctx: &Arc<Self>,
+        k: usize,
+        fits: BTreeMap<TaskKey, CellFit>,
+    ) -> Result<(StepBlob, Vec<u8>)> {
+        let ctx2 = Arc::clone(ctx);
+        let fits: Vec<(TaskKey, CellFit)> = fits.into_iter().collect();
+        let (q, summary) = tokio::task::spawn_blocking(move || ctx2.assemble(k, &fits))
+            .await
+            .context("assembling the step")?;
+        let blob = StepBlob { q, summary };
+        let bytes = blob.to_bytes()?;
+        Ok((blob, bytes))
+    }
+
+    fn log_committed(k: usize, blob: &StepBlob, version: u64) {
+        let s = &blob.summary;
+        tracing::info!(
+            k,
+            fits = s.fits,
+            mean_r2 = s.mean_r2,
+            min_r2 = s.min_r2,
+            mean_nnz = s.mean_nnz,
+            resid_sd = s.mean_resid_sd,
+            manifest = version,
+            "step committed"
+        );
+    }
+
+    async fn policy(_: &Job, ctx: &Arc<Self>, steps: BTreeMap<usize, StepBlob>) -> Result<(String, Vec<u8>)> {
+        let (qs, summaries): (Vec<StepQ>, Vec<_>) = steps.into_values().map(|b| (b.q, b.summary)).unzip();
+        let ctx2 = Arc::clone(ctx);
+        let policy = tokio::task::spawn_blocking(move || ctx2.policy(qs, summaries))
+            .await
+            .context("assembling the policy")?;
+        Ok((policy.digest(), policy.to_bytes()?))
+    }
+}
+
+/// A committed uncoordinated step: its index of table blobs, and `V_0`
+/// itself when step 0 was computed in this run (the policy needs it).
+pub struct UncoordinatedStep {
+    index: StepTables,
+    v0: Option<[ValueTable; 2]>,
+}
+
+/// The uncoordinated baseline: step k's tasks are both altitudes' chunks
+/// (one lease phase for both); the committed step is one table blob per
+/// altitude plus the index naming them; after step 0 the policy is built
+/// from `V_0` / `pi_0` exactly as `solve` builds it.
+impl DriveKind for UncoordinatedContext {
+    type Committed = UncoordinatedStep;
+
+    fn horizon(&self) -> usize {
+        self.horizon
+    }
+
+    fn step_tasks(&self, k: usize) -> Vec<UncoordinatedTask> {
+        self.tasks(0, k).into_iter().chain(self.tasks(1, k)).collect()
+    }
+
+    async fn load(job: &Job, ctx: &Arc<Self>, m: &Manifest) -> Result<BTreeMap<usize, UncoordinatedStep>> {
+        let horizon = ctx.horizon;
+        // Only the lowest committed step's tables are read again (by the
+        // workers of the next step, or for V_0): higher ones need no check.
+        let lowest = m.steps.keys().next().copied();
+        let mut steps = BTreeMap::new();
+        for (&k, hex) in &m.steps {
+            if k >= horizon {
+                bail!(
+                    "manifest {} of job `{}` names step {k}, beyond the horizon {horizon}",
+                    m.version,
+                    job.name
+                );
+            }
+            let Some(bytes) = job.step_blob(k, hex).await? else {
+                continue;
+            };
+            let s = StepTables::from_bytes(&bytes, k)
+                .with_context(|| format!("step {k} of job `{}` (blob {hex})", job.name))?;
+            // A damaged table that will be read is recomputed here rather
+            // than failing every worker that reads it.
+            let mut intact = true;
+            if Some(k) == lowest {
+                for t in &s.tables {
+                    intact &= job.step_blob(k, t).await?.is_some();
+                }
+            }
+            if intact {
+                steps.insert(k, UncoordinatedStep { index: s, v0: None });
+            }
+        }
+        Ok(steps)
+    }
+
+    fn step_inputs(
+        &self,
+        k: usize,
+        _: &Manifest,
+        steps: &BTreeMap<usize, UncoordinatedStep>,
+    ) -> impl FnOnce(&mut JobState) + Send + 'static {
+        let next_tables: Vec<(usize, usize, String)> = steps
+            .get(&(k + 1))
+            .map(|s| {
+                s.index
+                    .tables
+                    .iter()
+                    .enumerate()
+                    .map(|(a, h)| (a, k + 1, h.clone()))
+                    .collect()
+            })
+            .unwrap_or_default();
+        move |st: &mut JobState| st.next_tables = next_tables
+    }
+
+    async fn commit(
+        job: &Job,
+        ctx: &Arc<Self>,
+        k: usize,
+        results: BTreeMap<UncoordinatedTask, Arc<ChunkResult>>,
+    ) -> Result<(UncoordinatedStep, Vec<u8>)> {
+        let ctx2 = Arc::clone(ctx);
+        let (tables, bytes) = tokio::task::spawn_blocking(move || {
+            let mut per: [Vec<ChunkResult>; 2] = [Vec::new(), Vec::new()];
+            for (t, r) in results {
+                // Validated on arrival: the altitude index is 0 or 1.
+                per[t.altitude.min(1)].push(Arc::unwrap_or_clone(r));
+            }
+            let [a, b] = per;
+            let tables = [assemble(&ctx2, 0, k, a)?, assemble(&ctx2, 1, k, b)?];
+            let bytes = [tables[0].to_bytes()?, tables[1].to_bytes()?];
+            Ok::<_, tandem::uncoordinated::UncoordinatedError>((tables, bytes))
+        })
+        .await
+        .context("assembling the step")?
+        .with_context(|| format!("assembling step {k}"))?;
+        let mut names = Vec::with_capacity(2);
+        for b in &bytes {
+            names.push(job.store.put_blob(b).await?);
+        }
+        drop(bytes);
+        let [t0, t1]: [String; 2] = names
+            .try_into()
+            .map_err(|_| anyhow!("internal: two table blobs expected"))?;
+        let index = StepTables { k, tables: [t0, t1] };
+        let bytes = index.to_bytes()?;
+        let v0 = (k == 0).then_some(tables);
+        Ok((UncoordinatedStep { index, v0 }, bytes))
+    }
+
+    fn log_committed(k: usize, s: &UncoordinatedStep, version: u64) {
+        tracing::info!(
+            k,
+            table0 = s.index.tables[0],
+            table1 = s.index.tables[1],
+            manifest = version,
+            "step committed"
+        );
+    }
+
+    async fn policy(
+        job: &Job,
+        ctx: &Arc<Self>,
+        mut steps: BTreeMap<usize, UncoordinatedStep>,
+    ) -> Result<(String, Vec<u8>)> {
+        let step0 = steps
+            .remove(&0)
+            .ok_or_else(|| anyhow!("internal: step 0 of job `{}` is not committed", job.name))?;
+        let tables = match step0.v0 {
+            Some(t) => t,
+            // Step 0 was committed by an earlier run that stopped before
+            // the policy: read V_0 back (verified like every blob).
+            None => {
+                let mut out = Vec::with_capacity(2);
+                for (a, hex) in step0.index.tables.iter().enumerate() {
+                    let bytes = job.store.get_blob(hex).await?;
+                    let ctx2 = Arc::clone(ctx);
+                    let t = tokio::task::spawn_blocking(move || ctx2.decode_table(&bytes, a, 0))
+                        .await
+                        .context("decoding V_0")?
+                        .with_context(|| format!("V_0 table blob {hex} of job `{}`", job.name))?;
+                    out.push(t);
+                }
+                out.try_into()
+                    .map_err(|_| anyhow!("internal: two V_0 tables expected"))?
+            }
+        };
+        let ctx2 = Arc::clone(ctx);
+        let (digest, bytes) = tokio::task::spawn_blocking(move || {
+            let alts = tables.map(|t| AltitudePolicy {
+                altitude_m: ctx2.config.uav.altitudes[t.altitude],
+                actions: t.actions,
+                values: t.values,
+            });
+            let policy = UncoordinatedPolicy::new(&ctx2, alts);
+            Ok::<_, tandem::uncoordinated::UncoordinatedError>((policy.digest(), policy.to_bytes()?))
+        })
+        .await
+        .context("assembling the policy")??;
+        Ok((digest, bytes))
     }
 }
 
@@ -917,8 +1202,8 @@ impl Job {
             return Ok(d.clone());
         }
         let digest = match &self.model {
-            Model::Coordinated(ctx) => self.drive_cells(Arc::clone(ctx), manifest).await?,
-            Model::Uncoordinated(ctx) => self.drive_chunks(Arc::clone(ctx), manifest).await?,
+            Model::Coordinated(ctx) => self.drive_kind(Arc::clone(ctx), manifest).await?,
+            Model::Uncoordinated(ctx) => self.drive_kind(Arc::clone(ctx), manifest).await?,
         };
         self.lock().phase = Phase::Complete {
             digest: digest.clone(),
@@ -927,207 +1212,36 @@ impl Job {
         Ok(digest)
     }
 
-    async fn drive_cells(
+    /// The step loop of a kind-`P` job, written once: the committed steps
+    /// read back (damaged ones left out, so they are trained again), every
+    /// missing step trained from the later ones, leased out, checkpointed
+    /// and committed, then the policy. Returns its digest.
+    async fn drive_kind<P: DriveKind>(
         self: &Arc<Self>,
-        ctx: Arc<TrainingContext>,
+        ctx: Arc<P>,
         manifest: &mut Manifest,
     ) -> Result<String> {
-        let horizon = ctx.config.timing.horizon;
-        let (n_rp, n_cells) = (ctx.roll_pairs().len(), ctx.n_cells());
-        let mut steps: BTreeMap<usize, StepBlob> = BTreeMap::new();
-        for (&k, hex) in &manifest.steps {
-            let Some(bytes) = self.step_blob(k, hex).await? else {
-                continue;
-            };
-            let b = StepBlob::from_bytes(&bytes, k, n_rp, n_cells)
-                .with_context(|| format!("step {k} of job `{}` (blob {hex})", self.name))?;
-            steps.insert(k, b);
-        }
+        let horizon = ctx.horizon();
+        let mut steps = P::load(self, &ctx, manifest).await?;
         for k in (0..horizon).rev() {
             if steps.contains_key(&k) {
                 continue;
             }
-            let have_later = (k + 1..horizon).all(|t| manifest.steps.contains_key(&t));
-            let later: Vec<(usize, String)> = (k + 1..horizon)
-                .filter_map(|t| Some((t, manifest.steps.get(&t)?.clone())))
-                .collect();
-            self.train_step(&*ctx, manifest, k, have_later, &ctx.tasks(k), |st| {
-                st.later = later
-            })
-            .await?;
-            let fits = table_of::<TrainingContext>(&mut self.lock().table)?.fits();
-            let ctx2 = Arc::clone(&ctx);
-            let (q, summary) = tokio::task::spawn_blocking(move || ctx2.assemble(k, &fits))
-                .await
-                .context("assembling the step")?;
-            let blob = StepBlob { q, summary };
-            let hex = self.store.put_blob(&blob.to_bytes()?).await?;
+            let have_later = (k + 1..horizon).all(|t| steps.contains_key(&t));
+            let inputs = ctx.step_inputs(k, manifest, &steps);
+            self.train_step(&*ctx, manifest, k, have_later, &ctx.step_tasks(k), inputs)
+                .await?;
+            let results = table_of::<P>(&mut self.lock().table)?.take_fits();
+            let (committed, step_bytes) = P::commit(self, &ctx, k, results).await?;
+            let hex = self.store.put_blob(&step_bytes).await?;
             manifest.steps.insert(k, hex);
             manifest.in_progress = None;
             self.commit(manifest).await?;
-            let s = &blob.summary;
-            tracing::info!(
-                k,
-                fits = s.fits,
-                mean_r2 = s.mean_r2,
-                min_r2 = s.min_r2,
-                mean_nnz = s.mean_nnz,
-                resid_sd = s.mean_resid_sd,
-                manifest = manifest.version,
-                "step committed"
-            );
+            P::log_committed(k, &committed, manifest.version);
             self.step_done();
-            steps.insert(k, blob);
+            steps.insert(k, committed);
         }
-        let (qs, summaries): (Vec<StepQ>, Vec<_>) = steps.into_values().map(|b| (b.q, b.summary)).unzip();
-        let ctx2 = Arc::clone(&ctx);
-        let policy = tokio::task::spawn_blocking(move || ctx2.policy(qs, summaries))
-            .await
-            .context("assembling the policy")?;
-        let digest = policy.digest();
-        let hex = self.store.put_blob(&policy.to_bytes()?).await?;
-        manifest.policy_blob = Some(hex);
-        manifest.policy_digest = Some(digest.clone());
-        self.commit(manifest).await?;
-        Ok(digest)
-    }
-
-    /// The uncoordinated baseline: step k's tasks are both altitudes'
-    /// chunks (one lease phase for both); the committed step is one table
-    /// blob per altitude plus the index naming them; after step 0 the
-    /// policy is built from `V_0` / `pi_0` exactly as `solve` builds it.
-    async fn drive_chunks(
-        self: &Arc<Self>,
-        ctx: Arc<UncoordinatedContext>,
-        manifest: &mut Manifest,
-    ) -> Result<String> {
-        let horizon = ctx.horizon;
-        // Only the lowest committed step's tables are read again (by the
-        // workers of the next step, or for V_0): higher ones need no check.
-        let lowest = manifest.steps.keys().next().copied();
-        let mut index: BTreeMap<usize, StepTables> = BTreeMap::new();
-        for (&k, hex) in &manifest.steps {
-            if k >= horizon {
-                bail!(
-                    "manifest {} of job `{}` names step {k}, beyond the horizon {horizon}",
-                    manifest.version,
-                    self.name
-                );
-            }
-            let Some(bytes) = self.step_blob(k, hex).await? else {
-                continue;
-            };
-            let s = StepTables::from_bytes(&bytes, k)
-                .with_context(|| format!("step {k} of job `{}` (blob {hex})", self.name))?;
-            // A damaged table that will be read is recomputed here rather
-            // than failing every worker that reads it.
-            let mut intact = true;
-            if Some(k) == lowest {
-                for t in &s.tables {
-                    intact &= self.step_blob(k, t).await?.is_some();
-                }
-            }
-            if intact {
-                index.insert(k, s);
-            }
-        }
-        let mut v0: Option<[ValueTable; 2]> = None;
-        for k in (0..horizon).rev() {
-            if index.contains_key(&k) {
-                continue;
-            }
-            let have_later = (k + 1..horizon).all(|t| index.contains_key(&t));
-            let tasks: Vec<UncoordinatedTask> = ctx.tasks(0, k).into_iter().chain(ctx.tasks(1, k)).collect();
-            let next_tables = index
-                .get(&(k + 1))
-                .map(|s| {
-                    s.tables
-                        .iter()
-                        .enumerate()
-                        .map(|(a, h)| (a, k + 1, h.clone()))
-                        .collect()
-                })
-                .unwrap_or_default();
-            self.train_step(&*ctx, manifest, k, have_later, &tasks, |st| {
-                st.next_tables = next_tables
-            })
-            .await?;
-            let results = table_of::<UncoordinatedContext>(&mut self.lock().table)?.take_fits();
-            let ctx2 = Arc::clone(&ctx);
-            let (tables, bytes) = tokio::task::spawn_blocking(move || {
-                let mut per: [Vec<ChunkResult>; 2] = [Vec::new(), Vec::new()];
-                for (t, r) in results {
-                    // Validated on arrival: the altitude index is 0 or 1.
-                    per[t.altitude.min(1)].push(Arc::unwrap_or_clone(r));
-                }
-                let [a, b] = per;
-                let tables = [assemble(&ctx2, 0, k, a)?, assemble(&ctx2, 1, k, b)?];
-                let bytes = [tables[0].to_bytes()?, tables[1].to_bytes()?];
-                Ok::<_, tandem::uncoordinated::UncoordinatedError>((tables, bytes))
-            })
-            .await
-            .context("assembling the step")?
-            .with_context(|| format!("assembling step {k}"))?;
-            let mut names = Vec::with_capacity(2);
-            for b in &bytes {
-                names.push(self.store.put_blob(b).await?);
-            }
-            drop(bytes);
-            let [t0, t1]: [String; 2] = names
-                .try_into()
-                .map_err(|_| anyhow!("internal: two table blobs expected"))?;
-            let idx = StepTables { k, tables: [t0, t1] };
-            let hex = self.store.put_blob(&idx.to_bytes()?).await?;
-            manifest.steps.insert(k, hex);
-            manifest.in_progress = None;
-            self.commit(manifest).await?;
-            tracing::info!(
-                k,
-                table0 = idx.tables[0],
-                table1 = idx.tables[1],
-                manifest = manifest.version,
-                "step committed"
-            );
-            self.step_done();
-            index.insert(k, idx);
-            if k == 0 {
-                v0 = Some(tables);
-            }
-        }
-        let tables = match v0 {
-            Some(t) => t,
-            // Step 0 was committed by an earlier run that stopped before
-            // the policy: read V_0 back (verified like every blob).
-            None => {
-                let idx = index
-                    .get(&0)
-                    .ok_or_else(|| anyhow!("internal: step 0 of job `{}` is not committed", self.name))?;
-                let mut out = Vec::with_capacity(2);
-                for (a, hex) in idx.tables.iter().enumerate() {
-                    let bytes = self.store.get_blob(hex).await?;
-                    let ctx2 = Arc::clone(&ctx);
-                    let t = tokio::task::spawn_blocking(move || ctx2.decode_table(&bytes, a, 0))
-                        .await
-                        .context("decoding V_0")?
-                        .with_context(|| format!("V_0 table blob {hex} of job `{}`", self.name))?;
-                    out.push(t);
-                }
-                out.try_into()
-                    .map_err(|_| anyhow!("internal: two V_0 tables expected"))?
-            }
-        };
-        let ctx2 = Arc::clone(&ctx);
-        let (digest, bytes) = tokio::task::spawn_blocking(move || {
-            let alts = tables.map(|t| AltitudePolicy {
-                altitude_m: ctx2.config.uav.altitudes[t.altitude],
-                actions: t.actions,
-                values: t.values,
-            });
-            let policy = UncoordinatedPolicy::new(&ctx2, alts);
-            Ok::<_, tandem::uncoordinated::UncoordinatedError>((policy.digest(), policy.to_bytes()?))
-        })
-        .await
-        .context("assembling the policy")??;
+        let (digest, bytes) = P::policy(self, &ctx, steps).await?;
         let hex = self.store.put_blob(&bytes).await?;
         manifest.policy_blob = Some(hex);
         manifest.policy_digest = Some(digest.clone());
