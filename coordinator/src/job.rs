@@ -60,8 +60,8 @@ impl Model {
 
     pub fn horizon(&self) -> usize {
         match self {
-            Model::Coordinated(c) => c.config.timing.horizon,
-            Model::Uncoordinated(c) => c.horizon,
+            Model::Coordinated(c) => c.horizon(),
+            Model::Uncoordinated(c) => c.horizon(),
         }
     }
 
@@ -193,14 +193,15 @@ pub trait DriveKind: StepKind + Sized {
         ctx: &Arc<Self>,
         m: &Manifest,
     ) -> impl Future<Output = Result<BTreeMap<usize, Self::Committed>>> + Send;
-    /// What workers fetch for step `k`, set on the job's state when the
-    /// step starts.
-    fn step_inputs(
+    /// Sets what workers fetch for step `k` (the later `Q`s, or the next
+    /// step's tables) on the job's state as the step starts.
+    fn set_step_inputs(
         &self,
+        st: &mut JobState,
         k: usize,
         m: &Manifest,
         steps: &BTreeMap<usize, Self::Committed>,
-    ) -> impl FnOnce(&mut JobState) + Send + 'static;
+    );
     /// Step `k` from its results: the blobs it needs stored, and the bytes
     /// of the step blob the manifest names.
     fn commit(
@@ -243,18 +244,12 @@ impl DriveKind for TrainingContext {
         Ok(steps)
     }
 
-    fn step_inputs(
-        &self,
-        k: usize,
-        m: &Manifest,
-        _: &BTreeMap<usize, StepBlob>,
-    ) -> impl FnOnce(&mut JobState) + Send + 'static {
-        let later: Vec<(usize, String)> = m
+    fn set_step_inputs(&self, st: &mut JobState, k: usize, m: &Manifest, _: &BTreeMap<usize, StepBlob>) {
+        st.later = m
             .steps
             .range(k + 1..self.config.timing.horizon)
             .map(|(&t, hex)| (t, hex.clone()))
             .collect();
-        move |st: &mut JobState| st.later = later
     }
 
     async fn commit(
@@ -353,13 +348,14 @@ impl DriveKind for UncoordinatedContext {
         Ok(steps)
     }
 
-    fn step_inputs(
+    fn set_step_inputs(
         &self,
+        st: &mut JobState,
         k: usize,
         _: &Manifest,
         steps: &BTreeMap<usize, UncoordinatedStep>,
-    ) -> impl FnOnce(&mut JobState) + Send + 'static {
-        let next_tables: Vec<(usize, usize, String)> = steps
+    ) {
+        st.next_tables = steps
             .get(&(k + 1))
             .map(|s| {
                 s.index
@@ -370,7 +366,6 @@ impl DriveKind for UncoordinatedContext {
                     .collect()
             })
             .unwrap_or_default();
-        move |st: &mut JobState| st.next_tables = next_tables
     }
 
     async fn commit(
@@ -1142,41 +1137,6 @@ impl Job {
         anyhow!(error)
     }
 
-    /// Step `k` of a kind-`P` job from its checkpoints to every task done:
-    /// the part of the step loop both kinds share. `have_later`: every
-    /// later step is committed; `inputs` sets what workers fetch for the
-    /// step (the later `Q`s, or the next step's tables).
-    async fn train_step<P: StepKind>(
-        &self,
-        ctx: &P,
-        manifest: &mut Manifest,
-        k: usize,
-        have_later: bool,
-        tasks: &[P::Task],
-        inputs: impl FnOnce(&mut JobState),
-    ) -> Result<()> {
-        if !have_later {
-            bail!(
-                "manifest {} of job `{}` has step {k} missing a later step",
-                manifest.version,
-                self.name
-            );
-        }
-        let done = self.recover(ctx, manifest, k).await?;
-        let recovered = done.len() as u64;
-        {
-            let mut st = self.lock();
-            inputs(&mut st);
-            table_of::<P>(&mut st.table)?.start_step(k, tasks, done);
-            self.record_done(&mut st, k, recovered);
-            st.phase = Phase::Running;
-        }
-        if recovered > 0 {
-            tracing::info!(k, recovered, "resumed step from checkpoints");
-        }
-        self.run_step::<P>(manifest, k).await
-    }
-
     /// A step is committed: count it, and lease nothing until the next.
     fn step_done(&self) {
         let mut st = self.lock();
@@ -1227,10 +1187,26 @@ impl Job {
             if steps.contains_key(&k) {
                 continue;
             }
-            let have_later = (k + 1..horizon).all(|t| steps.contains_key(&t));
-            let inputs = ctx.step_inputs(k, manifest, &steps);
-            self.train_step(&*ctx, manifest, k, have_later, &ctx.step_tasks(k), inputs)
-                .await?;
+            if (k + 1..horizon).any(|t| !steps.contains_key(&t)) {
+                bail!(
+                    "manifest {} of job `{}` has step {k} missing a later step",
+                    manifest.version,
+                    self.name
+                );
+            }
+            let done = self.recover(&*ctx, manifest, k).await?;
+            let recovered = done.len() as u64;
+            {
+                let mut st = self.lock();
+                ctx.set_step_inputs(&mut st, k, manifest, &steps);
+                table_of::<P>(&mut st.table)?.start_step(k, &ctx.step_tasks(k), done);
+                self.record_done(&mut st, k, recovered);
+                st.phase = Phase::Running;
+            }
+            if recovered > 0 {
+                tracing::info!(k, recovered, "resumed step from checkpoints");
+            }
+            self.run_step::<P>(manifest, k).await?;
             let results = table_of::<P>(&mut self.lock().table)?.take_fits();
             let (committed, step_bytes) = P::commit(self, &ctx, k, results).await?;
             let hex = self.store.put_blob(&step_bytes).await?;
