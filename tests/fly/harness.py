@@ -86,6 +86,10 @@ class Harness:
         self.port = port
         self.commands = []     # (sim_t, uav index, roll deg, time_boot_ms, type_mask, target_system)
         self.truth = []        # (unix time, sim_t, [rel1, rel2], v)
+        # Each burst's true poses by its sender timestamp (ms of flight
+        # time), so a logged state can be checked against the exact fixes
+        # it was built from: {ms: ([uav1, uav2], target)}.
+        self.sent = {}
         self.garbage_sent = 0
         self.frozen_fix = None
 
@@ -140,6 +144,7 @@ class Harness:
             [0.0] * 4, [0.0] * 3, [0.0] * 3, 0)
         rels = [relative_state(u, t) for u in self.uavs]
         self.truth.append((time.time(), sim_t, rels, t["v"]))
+        self.sent[ms] = ([dict(u) for u in self.uavs], dict(t))
 
     def send_garbage(self):
         kind = self.garbage_sent % 4

@@ -19,7 +19,7 @@ import tomllib
 import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
-from harness import Harness, wrap  # noqa: E402
+from harness import Harness, relative_state, wrap  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 SCALE = 10.0
@@ -148,28 +148,32 @@ def test_commands_received_are_the_decisions(flight):
 
 
 def test_logged_states_are_the_aircrafts_true_states(flight):
-    """The runtime's frames and signs agree with the harness's truth."""
-    truth = flight["harness"].truth
-    k = 0
+    """The runtime's frames and signs agree with the harness's truth: each
+    logged state is checked against the true poses of the very fixes it
+    names (`fix_ms`, the senders' timestamps), so how old a fix was or
+    how the host scheduled the harness does not enter the comparison."""
+    sent = flight["harness"].sent
+    # The senders' clocks (harness.py): UAV 2 boots 3e9 ms ahead, the
+    # tracker stamps 1e12 + ms.
+    offsets = {"uav1": 0, "uav2": 3_000_000_000, "target": 10**12}
     checked = 0
     for d in flight["decisions"]:
-        # Only states made of current fixes (a policy decision may use a
-        # fix up to --stale-s old, which the truth has moved on from).
-        if d["mode"] != "policy" or max(d["ages_s"].values()) > 0.2:
+        if d["mode"] != "policy":
             continue
-        while k + 1 < len(truth) and truth[k + 1][0] <= d["unix_time"]:
-            k += 1
-        best = math.inf
-        for _, _, rels, v in truth[max(0, k - 2):k + 2]:
-            s = d["state"]
-            err = max(
-                max(abs(s[0] - rels[0][0]), abs(s[1] - rels[0][1]), abs(s[4] - rels[1][0]), abs(s[5] - rels[1][1])),
-                math.degrees(abs(wrap(math.radians(s[2] - rels[0][2])))),
-                math.degrees(abs(wrap(math.radians(s[6] - rels[1][2])))),
-                abs(s[8] - v) * 10,
-            )
-            best = min(best, err)
-        assert best < 3.0, f"seq {d['seq']}: state {d['state']} is {best:.2f} from the harness's truth"
+        at = {src: sent[d["fix_ms"][src] - off] for src, off in offsets.items()}
+        target = at["target"][1]
+        s = d["state"]
+        err = 0.0
+        for j, src in enumerate(("uav1", "uav2")):
+            x, y, psi = relative_state(at[src][0][j], target)
+            err = max(err, abs(s[4 * j] - x), abs(s[4 * j + 1] - y),
+                      math.degrees(abs(wrap(math.radians(s[4 * j + 2] - psi)))))
+        err = max(err, abs(s[8] - target["v"]) * 10)
+        # Metres, degrees and decimetres per second. Quantisation on the
+        # wire (1e-7 deg positions, cm/s velocities, centidegree compass)
+        # leaves about 0.02 (measured); a frame, sign or projection
+        # mistake is metres to tens of metres.
+        assert err < 0.5, f"seq {d['seq']}: state {s} is {err:.2f} from the truth of fixes {d['fix_ms']}"
         checked += 1
     assert checked >= 40
 

@@ -126,6 +126,12 @@ impl<T: Copy> Track<T> {
         self.latest.as_ref()
     }
 
+    /// The sender's timestamp (ms) of the latest fix, so a log names the
+    /// exact fix a decision used; `None` before the first.
+    pub fn sender_ms(&self) -> Option<u64> {
+        self.latest.as_ref().map(|a| a.sender_ms)
+    }
+
     /// Seconds since the latest fix arrived; `None` before the first.
     pub fn age(&self, t: f64) -> Option<f64> {
         self.latest.as_ref().map(|a| (t - a.t).max(0.0))

@@ -92,6 +92,10 @@ pub struct Decision {
     pub clamped: Vec<OutOfDomain>,
     /// Age of each source's latest fix (s), `None` before the first.
     pub ages: [Option<f64>; 3],
+    /// Each source's latest position fix by its sender's timestamp (ms,
+    /// the sender's clock; 0 for a sender without one), so a logged state
+    /// can be traced to the messages it was built from.
+    pub fix_ms: [Option<u64>; 3],
     pub fallback: Option<[Fallback; 2]>,
     /// Reported height above the target minus the config's, m.
     pub alt_error: [Option<f64>; 2],
@@ -356,6 +360,11 @@ impl Runtime {
             q_margin: None,
             clamped: Vec::new(),
             ages,
+            fix_ms: [
+                self.uav_pos[0].sender_ms(),
+                self.uav_pos[1].sender_ms(),
+                self.target.sender_ms(),
+            ],
             fallback: None,
             alt_error: self.alt_errors(),
             roll_source: [None; 2],
@@ -506,6 +515,11 @@ impl Decision {
             .zip(self.ages)
             .map(|(n, a)| (n.to_string(), a.map_or(Value::Null, |a| json!(r6(a)))))
             .collect();
+        let fix_ms: serde_json::Map<String, Value> = SOURCES
+            .iter()
+            .zip(self.fix_ms)
+            .map(|(n, ms)| (n.to_string(), ms.map_or(Value::Null, |ms| json!(ms))))
+            .collect();
         json!({
             "seq": self.seq,
             "t": r6(self.t),
@@ -518,6 +532,7 @@ impl Decision {
                 "field": c.field, "value": c.value, "lo": c.lo, "hi": c.hi, "clamped": c.clamped,
             })).collect::<Vec<_>>(),
             "ages_s": ages,
+            "fix_ms": fix_ms,
             "fallback": self.fallback.map(|f| f.map(|k| match k {
                 Fallback::Standoff => "standoff",
                 Fallback::Loiter => "loiter",
