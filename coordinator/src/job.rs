@@ -12,28 +12,41 @@
 //! another coordinator is writing the same job, and the job stops rather
 //! than interleave.
 
-use crate::lease::{Counts, Key, LeaseConfig, LeaseTable, TableError, WorkerEntry};
+use crate::lease::{Counts, LeaseConfig, LeaseTable, TableError, WorkerEntry};
 use anyhow::{anyhow, bail, Context, Result};
 use std::collections::{BTreeMap, HashSet, VecDeque};
-use std::future::Future;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 use tandem::job_lease::{JobLease, JobLeaseError};
 use tandem::lasso::CellFit;
-use tandem::policy::{config_hash, StepBlob, StepQ};
+use tandem::policy::{config_hash, StepBlob};
+use tandem::problem::BackwardProblem;
 use tandem::store::{JobKind, Manifest, PolicyStore, StepProgress, MANIFEST_SCHEMA};
-use tandem::training::{FitBatch, FitRecord, TaskKey, TrainingContext};
-use tandem::uncoordinated::{
-    assemble, AltitudePolicy, ChunkBatch, ChunkResult, StepTables, UncoordinatedContext, UncoordinatedPolicy,
-    UncoordinatedTask, ValueTable,
-};
+use tandem::training::{TaskKey, TrainingContext};
+use tandem::uncoordinated::{ChunkResult, UncoordinatedContext, UncoordinatedStep, UncoordinatedTask};
 use tandem::{Config, RollLibrary};
-use tandem_proto::MAX_RESULT_BYTES;
+use tandem_proto::{WireProblem, MAX_RESULT_BYTES};
 
 /// What a job trains, with the context its tasks run in.
 pub enum Model {
     Coordinated(Arc<TrainingContext>),
     Uncoordinated(Arc<UncoordinatedContext>),
+}
+
+/// `$e` on the model's context, whatever its kind: the one place a job's
+/// kind is matched (each arm is the same generic code, typed by its kind).
+macro_rules! with_model {
+    ($model:expr, $ctx:ident => $e:expr) => {
+        match $model {
+            $crate::job::Model::Coordinated($ctx) => $e,
+            $crate::job::Model::Uncoordinated($ctx) => $e,
+        }
+    };
+}
+pub(crate) use with_model;
+
+fn kind_of<P: BackwardProblem>(_: &P) -> JobKind {
+    P::KIND
 }
 
 impl Model {
@@ -52,25 +65,16 @@ impl Model {
     }
 
     pub fn kind(&self) -> JobKind {
-        match self {
-            Model::Coordinated(_) => JobKind::Coordinated,
-            Model::Uncoordinated(_) => JobKind::Uncoordinated,
-        }
+        with_model!(self, c => kind_of(&**c))
     }
 
     pub fn horizon(&self) -> usize {
-        match self {
-            Model::Coordinated(c) => c.horizon(),
-            Model::Uncoordinated(c) => c.horizon(),
-        }
+        with_model!(self, c => BackwardProblem::horizon(&**c))
     }
 
     /// Work of step `k` (transitions, or grid lookups) and its task count.
     fn step_work(&self, k: usize) -> (u64, u64) {
-        match self {
-            Model::Coordinated(c) => (c.transitions(k), c.tasks(k).len() as u64),
-            Model::Uncoordinated(c) => (2 * c.lookups_per_step(), 2 * c.n_chunks() as u64),
-        }
+        with_model!(self, c => c.step_work(k))
     }
 }
 
@@ -83,165 +87,33 @@ pub enum Table {
     Chunks(ChunkTable),
 }
 
-/// What the driver and the service need of a job kind beyond the lease
-/// table's generic machinery: its table inside [`Table`] and its
-/// checkpoint blobs. The kind is matched here, once per kind, so the step
-/// loop, checkpoints and recovery are written once.
-pub trait StepKind: Send + Sync + 'static {
-    type Task: Key + Send + Sync + 'static;
-    type Result: Clone + Send + Sync + 'static;
-    /// The kind's name in errors ("coordinated", "uncoordinated").
-    const NAME: &'static str;
+/// A job kind where it meets the coordinator: the library's problem
+/// ([`BackwardProblem`]: tasks, checks, checkpoints, commits, the policy)
+/// with its wire form ([`WireProblem`]), its lease table inside [`Table`],
+/// and what its workers fetch for a step. Everything else of the driver
+/// and the service is written once over it.
+pub trait StepKind: WireProblem {
     /// This kind's lease table (`None`: the job's table is another kind's).
     fn table(t: &mut Table) -> Option<&mut LeaseTable<Self::Task, Self::Result>>;
-    /// A checkpoint blob of step `k`'s finished results (CPU work: run off
-    /// the RPC runtime).
-    fn encode_checkpoint(k: usize, results: Vec<(Self::Task, Self::Result)>) -> Result<Vec<u8>>;
-    /// A checkpoint blob's results, validated exactly like a worker's.
-    fn decode_checkpoint(&self, bytes: &[u8], k: usize) -> Result<Vec<(Self::Task, Self::Result)>>;
+    /// Sets what workers fetch for step `k` (the later `Q`s, or the next
+    /// step's tables) on the job's state as the step starts.
+    fn set_step_inputs(&self, st: &mut JobState, k: usize, m: &Manifest, steps: &BTreeMap<usize, Self::Step>);
+    fn log_committed(k: usize, step: &Self::Step, version: u64);
 }
 
 /// This kind's table of the job, or the internal error that the job's
 /// model and table differ in kind (they are built together in [`Job::new`]).
 fn table_of<P: StepKind>(t: &mut Table) -> Result<&mut LeaseTable<P::Task, P::Result>> {
-    P::table(t).ok_or_else(|| anyhow!("internal: a {} job without its lease table", P::NAME))
+    P::table(t).ok_or_else(|| anyhow!("internal: a {} job without its lease table", P::KIND))
 }
 
+/// The coordinated policy: workers fetch the later steps' `Q`s.
 impl StepKind for TrainingContext {
-    type Task = TaskKey;
-    type Result = CellFit;
-    const NAME: &'static str = "coordinated";
     fn table(t: &mut Table) -> Option<&mut CellTable> {
         match t {
             Table::Cells(t) => Some(t),
             Table::Chunks(_) => None,
         }
-    }
-    fn encode_checkpoint(k: usize, fits: Vec<(TaskKey, CellFit)>) -> Result<Vec<u8>> {
-        Ok(FitBatch {
-            k,
-            fits: fits.iter().map(|(t, f)| FitRecord::new(*t, f)).collect(),
-        }
-        .to_bytes()?)
-    }
-    fn decode_checkpoint(&self, bytes: &[u8], k: usize) -> Result<Vec<(TaskKey, CellFit)>> {
-        let batch = FitBatch::from_bytes(bytes)?;
-        if batch.k != k {
-            bail!("it is for step {}, not {k}", batch.k);
-        }
-        batch
-            .fits
-            .iter()
-            .map(|r| Ok((r.key, r.to_fit(self, k)?)))
-            .collect()
-    }
-}
-
-impl StepKind for UncoordinatedContext {
-    type Task = UncoordinatedTask;
-    type Result = Arc<ChunkResult>;
-    const NAME: &'static str = "uncoordinated";
-    fn table(t: &mut Table) -> Option<&mut ChunkTable> {
-        match t {
-            Table::Chunks(t) => Some(t),
-            Table::Cells(_) => None,
-        }
-    }
-    fn encode_checkpoint(k: usize, results: Vec<(UncoordinatedTask, Arc<ChunkResult>)>) -> Result<Vec<u8>> {
-        Ok(ChunkBatch {
-            k,
-            results: results
-                .into_iter()
-                .map(|(_, r)| Arc::unwrap_or_clone(r))
-                .collect(),
-        }
-        .to_bytes()?)
-    }
-    fn decode_checkpoint(
-        &self,
-        bytes: &[u8],
-        k: usize,
-    ) -> Result<Vec<(UncoordinatedTask, Arc<ChunkResult>)>> {
-        let batch = ChunkBatch::from_bytes(bytes)?;
-        if batch.k != k {
-            bail!("it is for step {}, not {k}", batch.k);
-        }
-        batch
-            .results
-            .into_iter()
-            .map(|r| {
-                self.check_result(&r, k)?;
-                Ok((r.task, Arc::new(r)))
-            })
-            .collect()
-    }
-}
-
-/// What a job kind does around the step loop [`Job::drive_kind`] shares:
-/// read its committed steps back, turn a finished step's results into
-/// stored blobs, and build the policy from every step.
-pub trait DriveKind: StepKind + Sized {
-    /// A committed step as the driver keeps it until the policy.
-    type Committed: Send + 'static;
-    fn horizon(&self) -> usize;
-    /// Every task of step `k`.
-    fn step_tasks(&self, k: usize) -> Vec<Self::Task>;
-    /// The manifest's committed steps that are intact; a damaged one is
-    /// left out, so it is trained again (bit for bit, same name).
-    fn load(
-        job: &Job,
-        ctx: &Arc<Self>,
-        m: &Manifest,
-    ) -> impl Future<Output = Result<BTreeMap<usize, Self::Committed>>> + Send;
-    /// Sets what workers fetch for step `k` (the later `Q`s, or the next
-    /// step's tables) on the job's state as the step starts.
-    fn set_step_inputs(
-        &self,
-        st: &mut JobState,
-        k: usize,
-        m: &Manifest,
-        steps: &BTreeMap<usize, Self::Committed>,
-    );
-    /// Step `k` from its results: the blobs it needs stored, and the bytes
-    /// of the step blob the manifest names.
-    fn commit(
-        job: &Job,
-        ctx: &Arc<Self>,
-        k: usize,
-        results: BTreeMap<Self::Task, Self::Result>,
-    ) -> impl Future<Output = Result<(Self::Committed, Vec<u8>)>> + Send;
-    fn log_committed(k: usize, c: &Self::Committed, version: u64);
-    /// The policy's digest and bytes.
-    fn policy(
-        job: &Job,
-        ctx: &Arc<Self>,
-        steps: BTreeMap<usize, Self::Committed>,
-    ) -> impl Future<Output = Result<(String, Vec<u8>)>> + Send;
-}
-
-impl DriveKind for TrainingContext {
-    type Committed = StepBlob;
-
-    fn horizon(&self) -> usize {
-        self.config.timing.horizon
-    }
-
-    fn step_tasks(&self, k: usize) -> Vec<TaskKey> {
-        self.tasks(k)
-    }
-
-    async fn load(job: &Job, ctx: &Arc<Self>, m: &Manifest) -> Result<BTreeMap<usize, StepBlob>> {
-        let (n_rp, n_cells) = (ctx.roll_pairs().len(), ctx.n_cells());
-        let mut steps = BTreeMap::new();
-        for (&k, hex) in &m.steps {
-            let Some(bytes) = job.step_blob(k, hex).await? else {
-                continue;
-            };
-            let b = StepBlob::from_bytes(&bytes, k, n_rp, n_cells)
-                .with_context(|| format!("step {k} of job `{}` (blob {hex})", job.name))?;
-            steps.insert(k, b);
-        }
-        Ok(steps)
     }
 
     fn set_step_inputs(&self, st: &mut JobState, k: usize, m: &Manifest, _: &BTreeMap<usize, StepBlob>) {
@@ -250,22 +122,6 @@ impl DriveKind for TrainingContext {
             .range(k + 1..self.config.timing.horizon)
             .map(|(&t, hex)| (t, hex.clone()))
             .collect();
-    }
-
-    async fn commit(
-        _: &Job,
-        ctx: &Arc<Self>,
-        k: usize,
-        fits: BTreeMap<TaskKey, CellFit>,
-    ) -> Result<(StepBlob, Vec<u8>)> {
-        let ctx2 = Arc::clone(ctx);
-        let fits: Vec<(TaskKey, CellFit)> = fits.into_iter().collect();
-        let (q, summary) = tokio::task::spawn_blocking(move || ctx2.assemble(k, &fits))
-            .await
-            .context("assembling the step")?;
-        let blob = StepBlob { q, summary };
-        let bytes = blob.to_bytes()?;
-        Ok((blob, bytes))
     }
 
     fn log_committed(k: usize, blob: &StepBlob, version: u64) {
@@ -281,71 +137,16 @@ impl DriveKind for TrainingContext {
             "step committed"
         );
     }
-
-    async fn policy(_: &Job, ctx: &Arc<Self>, steps: BTreeMap<usize, StepBlob>) -> Result<(String, Vec<u8>)> {
-        let (qs, summaries): (Vec<StepQ>, Vec<_>) = steps.into_values().map(|b| (b.q, b.summary)).unzip();
-        let ctx2 = Arc::clone(ctx);
-        let policy = tokio::task::spawn_blocking(move || ctx2.policy(qs, summaries))
-            .await
-            .context("assembling the policy")?;
-        Ok((policy.digest(), policy.to_bytes()?))
-    }
 }
 
-/// A committed uncoordinated step: its index of table blobs, and `V_0`
-/// itself when step 0 was computed in this run (the policy needs it).
-pub struct UncoordinatedStep {
-    index: StepTables,
-    v0: Option<[ValueTable; 2]>,
-}
-
-/// The uncoordinated baseline: step k's tasks are both altitudes' chunks
-/// (one lease phase for both); the committed step is one table blob per
-/// altitude plus the index naming them; after step 0 the policy is built
-/// from `V_0` / `pi_0` exactly as `solve` builds it.
-impl DriveKind for UncoordinatedContext {
-    type Committed = UncoordinatedStep;
-
-    fn horizon(&self) -> usize {
-        self.horizon
-    }
-
-    fn step_tasks(&self, k: usize) -> Vec<UncoordinatedTask> {
-        self.tasks(0, k).into_iter().chain(self.tasks(1, k)).collect()
-    }
-
-    async fn load(job: &Job, ctx: &Arc<Self>, m: &Manifest) -> Result<BTreeMap<usize, UncoordinatedStep>> {
-        let horizon = ctx.horizon;
-        // Only the lowest committed step's tables are read again (by the
-        // workers of the next step, or for V_0): higher ones need no check.
-        let lowest = m.steps.keys().next().copied();
-        let mut steps = BTreeMap::new();
-        for (&k, hex) in &m.steps {
-            if k >= horizon {
-                bail!(
-                    "manifest {} of job `{}` names step {k}, beyond the horizon {horizon}",
-                    m.version,
-                    job.name
-                );
-            }
-            let Some(bytes) = job.step_blob(k, hex).await? else {
-                continue;
-            };
-            let s = StepTables::from_bytes(&bytes, k)
-                .with_context(|| format!("step {k} of job `{}` (blob {hex})", job.name))?;
-            // A damaged table that will be read is recomputed here rather
-            // than failing every worker that reads it.
-            let mut intact = true;
-            if Some(k) == lowest {
-                for t in &s.tables {
-                    intact &= job.step_blob(k, t).await?.is_some();
-                }
-            }
-            if intact {
-                steps.insert(k, UncoordinatedStep { index: s, v0: None });
-            }
+/// The uncoordinated baseline: workers fetch the next step's value tables
+/// (step `K-1`'s, `V_K`, they compute).
+impl StepKind for UncoordinatedContext {
+    fn table(t: &mut Table) -> Option<&mut ChunkTable> {
+        match t {
+            Table::Chunks(t) => Some(t),
+            Table::Cells(_) => None,
         }
-        Ok(steps)
     }
 
     fn set_step_inputs(
@@ -368,41 +169,6 @@ impl DriveKind for UncoordinatedContext {
             .unwrap_or_default();
     }
 
-    async fn commit(
-        job: &Job,
-        ctx: &Arc<Self>,
-        k: usize,
-        results: BTreeMap<UncoordinatedTask, Arc<ChunkResult>>,
-    ) -> Result<(UncoordinatedStep, Vec<u8>)> {
-        let ctx2 = Arc::clone(ctx);
-        let (tables, bytes) = tokio::task::spawn_blocking(move || {
-            let mut per: [Vec<ChunkResult>; 2] = [Vec::new(), Vec::new()];
-            for (t, r) in results {
-                // Validated on arrival: the altitude index is 0 or 1.
-                per[t.altitude.min(1)].push(Arc::unwrap_or_clone(r));
-            }
-            let [a, b] = per;
-            let tables = [assemble(&ctx2, 0, k, a)?, assemble(&ctx2, 1, k, b)?];
-            let bytes = [tables[0].to_bytes()?, tables[1].to_bytes()?];
-            Ok::<_, tandem::uncoordinated::UncoordinatedError>((tables, bytes))
-        })
-        .await
-        .context("assembling the step")?
-        .with_context(|| format!("assembling step {k}"))?;
-        let mut names = Vec::with_capacity(2);
-        for b in &bytes {
-            names.push(job.store.put_blob(b).await?);
-        }
-        drop(bytes);
-        let [t0, t1]: [String; 2] = names
-            .try_into()
-            .map_err(|_| anyhow!("internal: two table blobs expected"))?;
-        let index = StepTables { k, tables: [t0, t1] };
-        let bytes = index.to_bytes()?;
-        let v0 = (k == 0).then_some(tables);
-        Ok((UncoordinatedStep { index, v0 }, bytes))
-    }
-
     fn log_committed(k: usize, s: &UncoordinatedStep, version: u64) {
         tracing::info!(
             k,
@@ -411,48 +177,6 @@ impl DriveKind for UncoordinatedContext {
             manifest = version,
             "step committed"
         );
-    }
-
-    async fn policy(
-        job: &Job,
-        ctx: &Arc<Self>,
-        mut steps: BTreeMap<usize, UncoordinatedStep>,
-    ) -> Result<(String, Vec<u8>)> {
-        let step0 = steps
-            .remove(&0)
-            .ok_or_else(|| anyhow!("internal: step 0 of job `{}` is not committed", job.name))?;
-        let tables = match step0.v0 {
-            Some(t) => t,
-            // Step 0 was committed by an earlier run that stopped before
-            // the policy: read V_0 back (verified like every blob).
-            None => {
-                let mut out = Vec::with_capacity(2);
-                for (a, hex) in step0.index.tables.iter().enumerate() {
-                    let bytes = job.store.get_blob(hex).await?;
-                    let ctx2 = Arc::clone(ctx);
-                    let t = tokio::task::spawn_blocking(move || ctx2.decode_table(&bytes, a, 0))
-                        .await
-                        .context("decoding V_0")?
-                        .with_context(|| format!("V_0 table blob {hex} of job `{}`", job.name))?;
-                    out.push(t);
-                }
-                out.try_into()
-                    .map_err(|_| anyhow!("internal: two V_0 tables expected"))?
-            }
-        };
-        let ctx2 = Arc::clone(ctx);
-        let (digest, bytes) = tokio::task::spawn_blocking(move || {
-            let alts = tables.map(|t| AltitudePolicy {
-                altitude_m: ctx2.config.uav.altitudes[t.altitude],
-                actions: t.actions,
-                values: t.values,
-            });
-            let policy = UncoordinatedPolicy::new(&ctx2, alts);
-            Ok::<_, tandem::uncoordinated::UncoordinatedError>((policy.digest(), policy.to_bytes()?))
-        })
-        .await
-        .context("assembling the policy")??;
-        Ok((digest, bytes))
     }
 }
 
@@ -795,9 +519,10 @@ pub struct Job {
     pub store: PolicyStore,
     pub model: Model,
     pub inputs: JobInputs,
-    /// Most chunk tasks in one lease, so that their results stay within
-    /// `MAX_RESULT_BYTES` (uncoordinated jobs; at least 1, see `Model::uncoordinated`).
-    pub max_chunks_per_lease: usize,
+    /// Most tasks in one lease, so that their results stay within
+    /// `MAX_RESULT_BYTES` (binding for uncoordinated chunks; at least 1,
+    /// see `Model::uncoordinated`).
+    pub max_tasks_per_lease: usize,
     pub opts: JobOptions,
     state: Mutex<JobState>,
     /// Wakes the driver when results arrive.
@@ -821,10 +546,8 @@ impl Job {
         let per_task: Vec<u64> = work.iter().map(|&(w, n)| w / n.max(1)).collect();
         let done: u64 = m.steps.keys().filter_map(|&k| work.get(k)).map(|w| w.0).sum();
         let kind = model.kind();
-        let max_chunks_per_lease = match &model {
-            Model::Uncoordinated(c) => (MAX_RESULT_BYTES / c.max_chunk_bytes().max(1)).max(1),
-            Model::Coordinated(_) => usize::MAX,
-        };
+        let max_tasks_per_lease =
+            with_model!(&model, c => (MAX_RESULT_BYTES / c.max_payload_bytes().max(1)).max(1));
         let inputs = JobInputs {
             job: m.job.clone(),
             store_url: opts.store_url.clone(),
@@ -840,7 +563,7 @@ impl Job {
             per_task,
             model,
             inputs,
-            max_chunks_per_lease,
+            max_tasks_per_lease,
             state: Mutex::new(JobState {
                 table: Table::new(kind, opts.lease.clone()),
                 phase: Phase::Starting,
@@ -1161,10 +884,7 @@ impl Job {
             self.lock().phase = Phase::Complete { digest: d.clone() };
             return Ok(d.clone());
         }
-        let digest = match &self.model {
-            Model::Coordinated(ctx) => self.drive_kind(Arc::clone(ctx), manifest).await?,
-            Model::Uncoordinated(ctx) => self.drive_kind(Arc::clone(ctx), manifest).await?,
-        };
+        let digest = with_model!(&self.model, ctx => self.drive_kind(Arc::clone(ctx), manifest).await?);
         self.lock().phase = Phase::Complete {
             digest: digest.clone(),
         };
@@ -1176,13 +896,13 @@ impl Job {
     /// read back (damaged ones left out, so they are trained again), every
     /// missing step trained from the later ones, leased out, checkpointed
     /// and committed, then the policy. Returns its digest.
-    async fn drive_kind<P: DriveKind>(
+    async fn drive_kind<P: StepKind>(
         self: &Arc<Self>,
         ctx: Arc<P>,
         manifest: &mut Manifest,
     ) -> Result<String> {
         let horizon = ctx.horizon();
-        let mut steps = P::load(self, &ctx, manifest).await?;
+        let mut steps = self.load(&ctx, manifest).await?;
         for k in (0..horizon).rev() {
             if steps.contains_key(&k) {
                 continue;
@@ -1208,8 +928,7 @@ impl Job {
             }
             self.run_step::<P>(manifest, k).await?;
             let results = table_of::<P>(&mut self.lock().table)?.take_fits();
-            let (committed, step_bytes) = P::commit(self, &ctx, k, results).await?;
-            let hex = self.store.put_blob(&step_bytes).await?;
+            let (committed, hex) = self.commit_step(&ctx, k, results).await?;
             manifest.steps.insert(k, hex);
             manifest.in_progress = None;
             self.commit(manifest).await?;
@@ -1217,12 +936,78 @@ impl Job {
             self.step_done();
             steps.insert(k, committed);
         }
-        let (digest, bytes) = P::policy(self, &ctx, steps).await?;
+        let ctx2 = Arc::clone(&ctx);
+        let (digest, bytes) = tokio::task::spawn_blocking(move || ctx2.policy(steps))
+            .await
+            .context("assembling the policy")??;
         let hex = self.store.put_blob(&bytes).await?;
         manifest.policy_blob = Some(hex);
         manifest.policy_digest = Some(digest.clone());
         self.commit(manifest).await?;
         Ok(digest)
+    }
+
+    /// The manifest's committed steps that are intact; a damaged one is
+    /// left out, so it is trained again (bit for bit, same name). Only the
+    /// lowest committed step's parts are read again (by the next step's
+    /// workers, or for the policy), so only theirs are checked here.
+    async fn load<P: StepKind>(&self, ctx: &Arc<P>, m: &Manifest) -> Result<BTreeMap<usize, P::Step>> {
+        let horizon = ctx.horizon();
+        let lowest = m.steps.keys().next().copied();
+        let mut steps = BTreeMap::new();
+        'steps: for (&k, hex) in &m.steps {
+            if k >= horizon {
+                bail!(
+                    "manifest {} of job `{}` names step {k}, beyond the horizon {horizon}",
+                    m.version,
+                    self.name
+                );
+            }
+            let Some(bytes) = self.step_blob(k, hex).await? else {
+                continue;
+            };
+            let mut step = ctx
+                .decode_step(k, &bytes)
+                .with_context(|| format!("step {k} of job `{}` (blob {hex})", self.name))?;
+            if Some(k) == lowest {
+                let mut parts = Vec::new();
+                for part in P::step_parts(&step) {
+                    // A damaged part is recomputed with its step rather
+                    // than failing every worker that reads it.
+                    let Some(b) = self.step_blob(k, &part).await? else {
+                        continue 'steps;
+                    };
+                    parts.push(b);
+                }
+                let ctx2 = Arc::clone(ctx);
+                step = tokio::task::spawn_blocking(move || ctx2.with_parts(k, step, parts))
+                    .await
+                    .context("reading a step back")?
+                    .with_context(|| format!("step {k} of job `{}`", self.name))?;
+            }
+            steps.insert(k, step);
+        }
+        Ok(steps)
+    }
+
+    /// Step `k` from its results (assembled off the RPC runtime): its parts
+    /// stored, then its blob. Returns the step and the blob's name.
+    async fn commit_step<P: StepKind>(
+        &self,
+        ctx: &Arc<P>,
+        k: usize,
+        results: BTreeMap<P::Task, P::Result>,
+    ) -> Result<(P::Step, String)> {
+        let ctx2 = Arc::clone(ctx);
+        let c = tokio::task::spawn_blocking(move || ctx2.commit_step(k, results))
+            .await
+            .context("assembling the step")?
+            .with_context(|| format!("assembling step {k}"))?;
+        for part in &c.parts {
+            self.store.put_blob(part).await?;
+        }
+        let hex = self.store.put_blob(&c.blob).await?;
+        Ok((c.step, hex))
     }
 
     /// After the job ends, waits (up to `max`) until every live worker has

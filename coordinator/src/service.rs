@@ -2,15 +2,15 @@
 //! sent, then makes one call on the lease table under the job's lock. No
 //! handler does CPU work or I/O while holding the lock.
 
-use crate::job::{Job, JobInputs, JobState, JobStatus, Model, Phase, StepKind, Table};
+use crate::job::{with_model, Job, JobInputs, JobState, JobStatus, Phase, StepKind};
 use crate::lease::{FailureKind, Grant, LeaseOutcome, TableError};
 use std::collections::BTreeSet;
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Instant;
-use tandem::lasso::CellFit;
+use tandem::problem::BackwardProblem;
 use tandem::training::{TaskKey, TrainingContext};
-use tandem::uncoordinated::{ChunkResult, UncoordinatedContext, UncoordinatedTask};
+use tandem::uncoordinated::{UncoordinatedContext, UncoordinatedTask};
 use tandem_proto::pb::coordinator_server::{Coordinator, CoordinatorServer};
 use tandem_proto::{pb, CheckToken, TaskId, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use tonic::transport::{Identity, Server, ServerTlsConfig};
@@ -55,62 +55,79 @@ impl CoordinatorService {
                 outcome: Some(pb::lease_reply::Outcome::Done(done)),
             }));
         }
-        let ttl_ms = st.table.config().lease_ttl.as_millis() as u32;
-        let (now, max) = (Instant::now(), r.max_tasks as usize);
-        let JobState {
-            table,
-            later,
-            next_tables,
-            ..
-        } = &mut *st;
-        let lease = match table {
-            Table::Cells(t) => match t.lease(r.worker_id, max, now).map_err(table_err)? {
-                LeaseOutcome::Granted(g) => Some(pb::Lease {
-                    later: later
-                        .iter()
-                        .map(|(k, blob)| pb::LaterStep {
-                            k: *k as u32,
-                            blob: blob.clone(),
-                        })
-                        .collect(),
-                    ..wire_lease(&g, ttl_ms, TaskId::Cell)
-                }),
-                LeaseOutcome::Wait => None,
-            },
-            // Capped so the lease's results fit in one submission.
-            Table::Chunks(t) => match t
-                .lease(r.worker_id, max.min(self.job.max_chunks_per_lease), now)
-                .map_err(table_err)?
-            {
-                LeaseOutcome::Granted(g) => {
-                    // Only the tables of the altitudes this lease touches.
-                    let altitudes: BTreeSet<usize> = g.tasks.iter().map(|(t, _)| t.altitude).collect();
-                    Some(pb::Lease {
-                        next_tables: next_tables
-                            .iter()
-                            .filter(|(a, _, _)| altitudes.contains(a))
-                            .map(|(a, k, blob)| pb::ValueTableRef {
-                                altitude: *a as u32,
-                                k: *k as u32,
-                                blob: blob.clone(),
-                            })
-                            .collect(),
-                        ..wire_lease(&g, ttl_ms, TaskId::Chunk)
-                    })
-                }
-                LeaseOutcome::Wait => None,
-            },
-        };
+        let lease = with_model!(&self.job.model, ctx => self.lease_as(&**ctx, &mut st, r)?);
         Ok(lease.map(|l| pb::LeaseReply {
             outcome: Some(pb::lease_reply::Outcome::Lease(l)),
         }))
     }
 }
 
+/// What a kind's lease carries besides its tasks: the step inputs its
+/// workers fetch.
+trait ServeKind: StepKind {
+    fn step_inputs(st: &JobState, tasks: &[(Self::Task, u32)], lease: &mut pb::Lease);
+}
+
+/// The later steps' `Q` blobs.
+impl ServeKind for TrainingContext {
+    fn step_inputs(st: &JobState, _: &[(TaskKey, u32)], lease: &mut pb::Lease) {
+        lease.later = st
+            .later
+            .iter()
+            .map(|(k, blob)| pb::LaterStep {
+                k: *k as u32,
+                blob: blob.clone(),
+            })
+            .collect();
+    }
+}
+
+/// The next step's value tables, only those of the altitudes the lease
+/// touches.
+impl ServeKind for UncoordinatedContext {
+    fn step_inputs(st: &JobState, tasks: &[(UncoordinatedTask, u32)], lease: &mut pb::Lease) {
+        let altitudes: BTreeSet<usize> = tasks.iter().map(|(t, _)| t.altitude).collect();
+        lease.next_tables = st
+            .next_tables
+            .iter()
+            .filter(|(a, _, _)| altitudes.contains(a))
+            .map(|(a, k, blob)| pb::ValueTableRef {
+                altitude: *a as u32,
+                k: *k as u32,
+                blob: blob.clone(),
+            })
+            .collect();
+    }
+}
+
+impl CoordinatorService {
+    /// A lease of a kind-`P` job's tasks, capped so its results fit in
+    /// one submission; `None`: nothing to lease now.
+    fn lease_as<P: ServeKind>(
+        &self,
+        _: &P,
+        st: &mut JobState,
+        r: &pb::LeaseRequest,
+    ) -> Result<Option<pb::Lease>, Status> {
+        let ttl_ms = st.table.config().lease_ttl.as_millis() as u32;
+        let max = (r.max_tasks as usize).min(self.job.max_tasks_per_lease);
+        let table = P::table(&mut st.table)
+            .ok_or_else(|| Status::internal("the job's table and model differ in kind"))?;
+        match table.lease(r.worker_id, max, Instant::now()).map_err(table_err)? {
+            LeaseOutcome::Granted(g) => {
+                let mut lease = wire_lease(&g, ttl_ms, P::task_id);
+                P::step_inputs(st, &g.tasks, &mut lease);
+                Ok(Some(lease))
+            }
+            LeaseOutcome::Wait => Ok(None),
+        }
+    }
+}
+
 impl CoordinatorService {
     /// A submission to a job of kind `P`: checked against the lease
     /// holder, validated outside the lock, then one call on the table.
-    fn submit_as<P: WireKind>(&self, ctx: &P, r: &pb::SubmitRequest) -> Result<pb::SubmitReply, Status> {
+    fn submit_as<P: StepKind>(&self, ctx: &P, r: &pb::SubmitRequest) -> Result<pb::SubmitReply, Status> {
         let now = Instant::now();
         let k = {
             let st = self.job.lock();
@@ -249,10 +266,7 @@ impl Coordinator for CoordinatorService {
 
     async fn submit(&self, req: Request<pb::SubmitRequest>) -> Result<Response<pb::SubmitReply>, Status> {
         let r = req.into_inner();
-        let reply = match &self.job.model {
-            Model::Coordinated(ctx) => self.submit_as(&**ctx, &r)?,
-            Model::Uncoordinated(ctx) => self.submit_as(&**ctx, &r)?,
-        };
+        let reply = with_model!(&self.job.model, ctx => self.submit_as(&**ctx, &r)?);
         Ok(Response::new(reply))
     }
 
@@ -332,66 +346,12 @@ type Failures<K> = Vec<(K, u32, FailureKind, String)>;
 type Results<K, R> = Vec<(K, u32, R)>;
 /// A submission checked against the job's kind and step.
 type Validated<P> = (
-    Results<<P as StepKind>::Task, <P as StepKind>::Result>,
-    Failures<<P as StepKind>::Task>,
+    Results<<P as BackwardProblem>::Task, <P as BackwardProblem>::Result>,
+    Failures<<P as BackwardProblem>::Task>,
 );
-
-/// The wire side of a job kind: its results and failed task keys in a
-/// submission (the other kind's result field must be empty).
-trait WireKind: StepKind {
-    /// This kind's results of step `k` in `r`, each validated.
-    fn results(&self, k: usize, r: &pb::SubmitRequest) -> Result<Results<Self::Task, Self::Result>, Status>;
-    /// The task a failure names.
-    fn failed_task(id: Option<TaskId>) -> Result<Self::Task, Status>;
-}
 
 fn malformed(e: impl std::fmt::Display) -> Status {
     Status::invalid_argument(format!("malformed result: {e}"))
-}
-
-impl WireKind for TrainingContext {
-    fn results(&self, k: usize, r: &pb::SubmitRequest) -> Result<Results<TaskKey, CellFit>, Status> {
-        if !r.chunks.is_empty() {
-            return Err(Status::invalid_argument(
-                "chunks: this is a coordinated job; its results are cell fits",
-            ));
-        }
-        r.fits
-            .iter()
-            .map(|f| {
-                let (rec, attempt) = f.to_record()?;
-                Ok((rec.key, attempt, rec.to_fit(self, k).map_err(malformed)?))
-            })
-            .collect()
-    }
-    fn failed_task(id: Option<TaskId>) -> Result<TaskKey, Status> {
-        Ok(TaskId::cell(id, "failures.id")?)
-    }
-}
-
-impl WireKind for UncoordinatedContext {
-    fn results(
-        &self,
-        k: usize,
-        r: &pb::SubmitRequest,
-    ) -> Result<Results<UncoordinatedTask, Arc<ChunkResult>>, Status> {
-        if !r.fits.is_empty() {
-            return Err(Status::invalid_argument(
-                "fits: this is an uncoordinated job; its results are chunk results",
-            ));
-        }
-        r.chunks
-            .iter()
-            .map(|c| {
-                let (res, attempt) = c.to_result()?;
-                self.check_result(&res, k).map_err(malformed)?;
-                Ok((res.task, attempt, Arc::new(res)))
-            })
-            .collect()
-    }
-    fn failed_task(id: Option<TaskId>) -> Result<UncoordinatedTask, Status> {
-        Ok(TaskId::chunk(id, "failures.id")?)
-    }
 }
 
 fn failure_kind(kind: i32) -> Result<FailureKind, Status> {
@@ -406,15 +366,21 @@ fn failure_kind(kind: i32) -> Result<FailureKind, Status> {
 
 /// A submission's results and failures, checked against the job's kind
 /// and step.
-fn validate<P: WireKind>(ctx: &P, k: usize, r: &pb::SubmitRequest) -> Result<Validated<P>, Status> {
-    let results = ctx.results(k, r)?;
+fn validate<P: StepKind>(ctx: &P, k: usize, r: &pb::SubmitRequest) -> Result<Validated<P>, Status> {
+    let results = P::records(r)?
+        .into_iter()
+        .map(|(rec, attempt)| {
+            let (task, result) = ctx.check(k, rec).map_err(malformed)?;
+            Ok((task, attempt, result))
+        })
+        .collect::<Result<_, Status>>()?;
     let failures = r
         .failures
         .iter()
         .map(|f| {
             let message = f.message.chars().take(2000).collect();
             Ok((
-                P::failed_task(f.task_id())?,
+                P::task(f.task_id(), "failures.id")?,
                 f.attempt,
                 failure_kind(f.kind)?,
                 message,

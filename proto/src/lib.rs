@@ -7,9 +7,10 @@ pub mod pb {
     tonic::include_proto!("tandem.v1");
 }
 
+use tandem::problem::BackwardProblem;
 use tandem::store::JobKind;
-use tandem::training::{FitRecord, TaskKey};
-use tandem::uncoordinated::{ChunkResult, UncoordinatedTask};
+use tandem::training::{FitRecord, TaskKey, TrainingContext};
+use tandem::uncoordinated::{ChunkResult, UncoordinatedContext, UncoordinatedTask};
 use tonic::metadata::MetadataValue;
 use tonic::{Request, Status};
 
@@ -407,6 +408,80 @@ impl pb::CellFit {
             },
             self.attempt,
         ))
+    }
+}
+
+/// The wire side of a job kind ([`BackwardProblem`]): how its tasks are
+/// named in the `id` oneofs and where its records travel in a submission.
+/// The worker and the service are written once over it.
+pub trait WireProblem: BackwardProblem {
+    fn task_id(task: Self::Task) -> TaskId;
+    /// The task a message's id names, refused (by field name) if it is the
+    /// other kind's.
+    fn task(id: Option<TaskId>, field: &'static str) -> Result<Self::Task, ConvertError>;
+    /// This kind's records in a submission with their attempts; the other
+    /// kind's result field must be empty.
+    fn records(r: &pb::SubmitRequest) -> Result<Vec<(Self::Record, u32)>, ConvertError>;
+    /// A record's payload bytes on the wire (what `MAX_RESULT_BYTES`
+    /// bounds).
+    fn payload_bytes(record: &Self::Record) -> usize;
+    /// The largest record's payload bytes in this job: what caps the
+    /// tasks of one lease.
+    fn max_payload_bytes(&self) -> usize;
+    fn push(req: &mut pb::SubmitRequest, record: &Self::Record, attempt: u32);
+}
+
+impl WireProblem for TrainingContext {
+    fn task_id(task: TaskKey) -> TaskId {
+        TaskId::Cell(task)
+    }
+    fn task(id: Option<TaskId>, field: &'static str) -> Result<TaskKey, ConvertError> {
+        TaskId::cell(id, field)
+    }
+    fn records(r: &pb::SubmitRequest) -> Result<Vec<(FitRecord, u32)>, ConvertError> {
+        if !r.chunks.is_empty() {
+            return Err(ConvertError::new(
+                "chunks",
+                "this is a coordinated job; its results are cell fits",
+            ));
+        }
+        r.fits.iter().map(pb::CellFit::to_record).collect()
+    }
+    fn payload_bytes(record: &FitRecord) -> usize {
+        8 * record.coef.len()
+    }
+    fn max_payload_bytes(&self) -> usize {
+        8 * self.n_terms()
+    }
+    fn push(req: &mut pb::SubmitRequest, record: &FitRecord, attempt: u32) {
+        req.fits.push(pb::CellFit::from_record(record, attempt));
+    }
+}
+
+impl WireProblem for UncoordinatedContext {
+    fn task_id(task: UncoordinatedTask) -> TaskId {
+        TaskId::Chunk(task)
+    }
+    fn task(id: Option<TaskId>, field: &'static str) -> Result<UncoordinatedTask, ConvertError> {
+        TaskId::chunk(id, field)
+    }
+    fn records(r: &pb::SubmitRequest) -> Result<Vec<(ChunkResult, u32)>, ConvertError> {
+        if !r.fits.is_empty() {
+            return Err(ConvertError::new(
+                "fits",
+                "this is an uncoordinated job; its results are chunk results",
+            ));
+        }
+        r.chunks.iter().map(pb::ChunkResult::to_result).collect()
+    }
+    fn payload_bytes(record: &ChunkResult) -> usize {
+        4 * record.values.len() + record.actions.len()
+    }
+    fn max_payload_bytes(&self) -> usize {
+        self.max_chunk_bytes()
+    }
+    fn push(req: &mut pb::SubmitRequest, record: &ChunkResult, attempt: u32) {
+        req.chunks.push(pb::ChunkResult::from_result(record, attempt));
     }
 }
 

@@ -39,6 +39,7 @@ pub mod lasso;
 pub mod mesh;
 pub mod partition;
 pub mod policy;
+pub mod problem;
 pub mod provenance;
 pub mod rng;
 pub mod roll;

@@ -19,11 +19,16 @@ use crate::lasso::{
 };
 use crate::mesh::{combo_index, Mesh};
 use crate::partition::Partition;
-use crate::policy::{slot_action, PolicyData, Provenance, QEvaluator, StepFitSummary, StepQ, ACTION_SLOTS};
+use crate::policy::{
+    slot_action, PolicyData, Provenance, QEvaluator, StepBlob, StepFitSummary, StepQ, ACTION_SLOTS,
+};
+use crate::problem::{BackwardProblem, CommittedStep};
 use crate::rng::{Purpose, Stream, StreamKey};
 use crate::roll::{RollLibrary, RollLibraryError};
 use crate::state::{JointAction, RollPair, State, UavRel};
+use crate::store::JobKind;
 use rayon::prelude::*;
+use std::collections::BTreeMap;
 use std::sync::Arc;
 
 /// Identity of one task; also the key of its random streams. The derived
@@ -58,6 +63,12 @@ pub enum TrainingError {
     MissingSteps(usize),
     #[error("regression.decoupled_values: {0}")]
     Decoupled(String),
+    #[error(transparent)]
+    Record(#[from] FitRecordError),
+    #[error(transparent)]
+    Blob(#[from] crate::policy::PolicyError),
+    #[error("it is for step {found}, not {k}")]
+    WrongStep { found: usize, k: usize },
 }
 
 /// Everything a task needs, derived deterministically from (config, roll
@@ -440,6 +451,103 @@ impl TrainingContext {
             // The controller decides with Q_0 alone: step 0's tables.
             decoupled: self.decoupled.as_ref().map(|d| Arc::new(d.first_step())),
         }
+    }
+}
+
+/// The coordinated policy as a backward-step problem: a task is a cell
+/// fit, a step is `Q_k` with its fit summary in one `StepBlob`.
+impl BackwardProblem for TrainingContext {
+    type Task = TaskKey;
+    type Record = FitRecord;
+    type Result = CellFit;
+    type Later = Vec<StepQ>;
+    type Step = StepBlob;
+    type Error = TrainingError;
+    const KIND: JobKind = JobKind::Coordinated;
+
+    fn horizon(&self) -> usize {
+        self.config.timing.horizon
+    }
+
+    fn step_tasks(&self, k: usize) -> Vec<TaskKey> {
+        self.tasks(k)
+    }
+
+    fn step_work(&self, k: usize) -> (u64, u64) {
+        (self.transitions(k), self.tasks(k).len() as u64)
+    }
+
+    fn run_task(
+        &self,
+        ws: &mut LassoWorkspace,
+        later: &Vec<StepQ>,
+        task: TaskKey,
+    ) -> Result<FitRecord, TrainingError> {
+        self.run_task_with(ws, task, later)
+            .map(|f| FitRecord::new(task, &f))
+    }
+
+    fn malform(record: &mut FitRecord) {
+        record.coef.pop();
+    }
+
+    fn check(&self, k: usize, record: FitRecord) -> Result<(TaskKey, CellFit), TrainingError> {
+        Ok((record.key, record.to_fit(self, k)?))
+    }
+
+    fn encode_checkpoint(k: usize, fits: Vec<(TaskKey, CellFit)>) -> Result<Vec<u8>, TrainingError> {
+        Ok(FitBatch {
+            k,
+            fits: fits.iter().map(|(t, f)| FitRecord::new(*t, f)).collect(),
+        }
+        .to_bytes()?)
+    }
+
+    fn decode_checkpoint(&self, bytes: &[u8], k: usize) -> Result<Vec<(TaskKey, CellFit)>, TrainingError> {
+        let batch = FitBatch::from_bytes(bytes)?;
+        if batch.k != k {
+            return Err(TrainingError::WrongStep { found: batch.k, k });
+        }
+        batch.fits.into_iter().map(|r| self.check(k, r)).collect()
+    }
+
+    fn commit_step(
+        &self,
+        k: usize,
+        fits: BTreeMap<TaskKey, CellFit>,
+    ) -> Result<CommittedStep<StepBlob>, TrainingError> {
+        let fits: Vec<(TaskKey, CellFit)> = fits.into_iter().collect();
+        let (q, summary) = self.assemble(k, &fits);
+        let step = StepBlob { q, summary };
+        let blob = step.to_bytes()?;
+        Ok(CommittedStep {
+            step,
+            blob,
+            parts: Vec::new(),
+        })
+    }
+
+    fn decode_step(&self, k: usize, bytes: &[u8]) -> Result<StepBlob, TrainingError> {
+        Ok(StepBlob::from_bytes(
+            bytes,
+            k,
+            self.roll_pairs().len(),
+            self.n_cells(),
+        )?)
+    }
+
+    fn step_parts(_: &StepBlob) -> Vec<String> {
+        Vec::new()
+    }
+
+    fn with_parts(&self, _: usize, step: StepBlob, _: Vec<Vec<u8>>) -> Result<StepBlob, TrainingError> {
+        Ok(step)
+    }
+
+    fn policy(&self, steps: BTreeMap<usize, StepBlob>) -> Result<(String, Vec<u8>), TrainingError> {
+        let (qs, summaries): (Vec<StepQ>, Vec<_>) = steps.into_values().map(|b| (b.q, b.summary)).unzip();
+        let policy = TrainingContext::policy(self, qs, summaries);
+        Ok((policy.digest(), policy.to_bytes()?))
     }
 }
 

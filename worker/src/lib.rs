@@ -18,6 +18,7 @@
 use anyhow::{anyhow, bail, Context, Result};
 use rayon::prelude::*;
 use std::collections::HashMap;
+use std::future::Future;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -25,10 +26,10 @@ use tandem::decoupled::DecoupledValues;
 use tandem::lasso::LassoWorkspace;
 use tandem::policy::{StepBlob, StepQ};
 use tandem::store::{JobKind, PolicyStore, StoreError};
-use tandem::training::{FitRecord, TaskKey, TrainingContext, TrainingError};
-use tandem::uncoordinated::{run_chunk, ChunkResult, UncoordinatedContext, UncoordinatedTask, ValueTable};
+use tandem::training::{TaskKey, TrainingContext};
+use tandem::uncoordinated::{NextTables, UncoordinatedContext, UncoordinatedTask, ValueTable};
 use tandem::{Config, RollLibrary};
-use tandem_proto::{pb, Client, TaskId, MAX_RESULT_BYTES, PROTOCOL_VERSION};
+use tandem_proto::{pb, Client, TaskId, WireProblem, MAX_RESULT_BYTES, PROTOCOL_VERSION};
 use tokio::sync::watch;
 use tonic::transport::Endpoint;
 use tonic::Code;
@@ -361,7 +362,12 @@ impl Worker {
     }
 
     /// `Q_{k+1..K-1}` for a lease, from cache or store.
-    async fn later(&mut self, store: &PolicyStore, lease: &pb::Lease) -> Result<Arc<Vec<StepQ>>> {
+    async fn later(
+        &mut self,
+        store: &PolicyStore,
+        ctx: &TrainingContext,
+        lease: &pb::Lease,
+    ) -> Result<Arc<Vec<StepQ>>> {
         let k = lease.k as usize;
         let hexes: Vec<String> = lease.later.iter().map(|l| l.blob.clone()).collect();
         let Some(cache) = self.cache.as_mut() else {
@@ -372,9 +378,6 @@ impl Worker {
                 return Ok(Arc::clone(v));
             }
         }
-        let JobModel::Cells(ctx) = &cache.model else {
-            bail!("internal: cell tasks for an uncoordinated job");
-        };
         let (n_rp, n_cells) = (ctx.roll_pairs().len(), ctx.n_cells());
         let mut out = Vec::with_capacity(lease.later.len());
         for (i, l) in lease.later.iter().enumerate() {
@@ -472,148 +475,205 @@ impl Worker {
     /// thread idle 1 ms in every 5 on quick, and stalled 41 ms a lease
     /// without TCP_NODELAY). At most two leases are held at once.
     pub async fn run(&mut self, mut stop: watch::Receiver<bool>) -> Result<Exit> {
-        'session: loop {
+        loop {
             let Some((client, reg)) = self.register(&mut stop).await? else {
                 return Ok(Exit::Shutdown);
             };
             let inputs = reg
                 .inputs
+                .as_ref()
                 .ok_or_else(|| anyhow!("coordinator sent no job inputs"))?;
-            let worker_id = reg.worker_id;
-            let hb = Duration::from_millis(reg.heartbeat_interval_ms.clamp(50, 60_000) as u64);
-            tracing::info!(worker_id, job = inputs.job, "registered");
-            let store = self.store(&inputs).await?;
-            let model = self.context(&store, &inputs).await?;
-            let mut sizer = LeaseSizer::new(self.opts.max_tasks, self.opts.threads);
-            let held = Held::default();
-            let heartbeats = AbortOnDrop(spawn_heartbeats(client.clone(), worker_id, hb, held.clone()));
-            let mut ask = LeaseAsk {
-                client: client.clone(),
-                worker_id,
-                max_tasks: sizer.tasks(),
+            tracing::info!(worker_id = reg.worker_id, job = inputs.job, "registered");
+            let store = self.store(inputs).await?;
+            // The job's kind is matched here, once per registration.
+            let end = match self.context(&store, inputs).await? {
+                JobModel::Cells(ctx) => self.session(&ctx, &client, &reg, &store, &mut stop).await?,
+                JobModel::Chunks(ctx) => self.session(&ctx, &client, &reg, &store, &mut stop).await?,
             };
-            // A granted lease not yet started, and the submission in flight.
-            let mut next: Option<pb::Lease> = None;
-            let mut submitting: Option<tokio::task::JoinHandle<Result<()>>> = None;
-            loop {
-                let lease = match next.take() {
-                    Some(l) => l,
-                    None => {
-                        // Nothing prefetched: settle the last submission first
-                        // (its results may be what completes the step).
-                        if let Some(h) = submitting.take() {
-                            if let Some(lost) = settle(h).await? {
-                                tracing::warn!(error = lost, "lost the coordinator; registering again");
-                                continue 'session;
-                            }
-                        }
-                        if *stop.borrow() {
-                            return Ok(Exit::Shutdown);
-                        }
-                        match ask.lease().await? {
-                            Reply::Lease(l) => l,
-                            Reply::Done(exit) => return Ok(exit),
-                            Reply::Lost(e) => {
-                                tracing::warn!(error = e, "lost the coordinator; registering again");
-                                continue 'session;
-                            }
-                            Reply::Wait(d) => {
-                                tokio::select! {
-                                    _ = tokio::time::sleep(d) => {}
-                                    _ = stop.changed() => {}
-                                }
-                                continue;
-                            }
+            if let Some(exit) = end {
+                return Ok(exit);
+            }
+        }
+    }
+
+    /// One registration's lease loop for a job of kind `P`: `None` when
+    /// the coordinator was lost (register again).
+    async fn session<P: LeaseKind>(
+        &mut self,
+        ctx: &Arc<P>,
+        client: &Client,
+        reg: &pb::RegisterReply,
+        store: &PolicyStore,
+        stop: &mut watch::Receiver<bool>,
+    ) -> Result<Option<Exit>> {
+        let worker_id = reg.worker_id;
+        let hb = Duration::from_millis(reg.heartbeat_interval_ms.clamp(50, 60_000) as u64);
+        let mut sizer = LeaseSizer::new(self.opts.max_tasks, self.opts.threads);
+        let held = Held::default();
+        let heartbeats = AbortOnDrop(spawn_heartbeats(client.clone(), worker_id, hb, held.clone()));
+        let mut ask = LeaseAsk {
+            client: client.clone(),
+            worker_id,
+            max_tasks: sizer.tasks(),
+        };
+        // A granted lease not yet started, and the submission in flight.
+        let mut next: Option<pb::Lease> = None;
+        let mut submitting: Option<tokio::task::JoinHandle<Result<()>>> = None;
+        loop {
+            let lease = match next.take() {
+                Some(l) => l,
+                None => {
+                    // Nothing prefetched: settle the last submission first
+                    // (its results may be what completes the step).
+                    if let Some(h) = submitting.take() {
+                        if let Some(lost) = settle(h).await? {
+                            tracing::warn!(error = lost, "lost the coordinator; registering again");
+                            return Ok(None);
                         }
                     }
-                };
-                if self.opts.chaos == Chaos::Hang {
-                    tracing::warn!("chaos: hanging with a lease");
-                    self.hung = true;
-                    heartbeats.0.abort();
-                    std::future::pending::<()>().await;
-                }
-                let lost = Arc::new(AtomicBool::new(false));
-                lock(&held).insert(lease.lease_id, Arc::clone(&lost));
-                // Compute this lease; meanwhile finish the previous
-                // submission and, unless stopping, ask for the next lease.
-                let prev = submitting.take();
-                let prefetch = !*stop.borrow();
-                let t0 = Instant::now();
-                let (submitted, (prev, reply)) = tokio::join!(
-                    async {
-                        let r = self.compute(&store, &model, &lease, &lost).await;
-                        sizer.observe(lease.tasks.len(), t0.elapsed());
-                        // Submit at once, not after the prefetch: near a
-                        // step's end the prefetch long-polls until these
-                        // very results complete the step.
-                        match r {
-                            Ok(requests) => Ok(tokio::spawn(submit(
-                                client.clone(),
-                                worker_id,
-                                (lease.lease_id, lease.k),
-                                requests,
-                                Arc::clone(&lost),
-                                held.clone(),
-                            ))),
-                            Err(e) => {
-                                lock(&held).remove(&lease.lease_id);
-                                Err(e)
-                            }
-                        }
-                    },
-                    async {
-                        let prev = match prev {
-                            Some(h) => Some(settle(h).await),
-                            None => None,
-                        };
-                        let reply = if prefetch { Some(ask.lease().await) } else { None };
-                        (prev, reply)
+                    if *stop.borrow() {
+                        return Ok(Some(Exit::Shutdown));
                     }
-                );
-                submitting = Some(submitted?);
-                if let Some(p) = prev {
-                    if let Some(e) = p? {
-                        tracing::warn!(error = e, "lost the coordinator; registering again");
-                        continue 'session;
+                    match ask.lease().await? {
+                        Reply::Lease(l) => l,
+                        Reply::Done(exit) => return Ok(Some(exit)),
+                        Reply::Lost(e) => {
+                            tracing::warn!(error = e, "lost the coordinator; registering again");
+                            return Ok(None);
+                        }
+                        Reply::Wait(d) => {
+                            tokio::select! {
+                                _ = tokio::time::sleep(d) => {}
+                                _ = stop.changed() => {}
+                            }
+                            continue;
+                        }
                     }
                 }
-                ask.max_tasks = sizer.tasks();
-                match reply.transpose()? {
-                    None => {}
-                    Some(Reply::Lease(l)) => next = Some(l),
-                    Some(Reply::Wait(_)) => {}
-                    Some(Reply::Done(exit)) => {
-                        if let Some(h) = submitting.take() {
-                            let _ = settle(h).await;
+            };
+            if self.opts.chaos == Chaos::Hang {
+                tracing::warn!("chaos: hanging with a lease");
+                self.hung = true;
+                heartbeats.0.abort();
+                std::future::pending::<()>().await;
+            }
+            let lost = Arc::new(AtomicBool::new(false));
+            lock(&held).insert(lease.lease_id, Arc::clone(&lost));
+            // Compute this lease; meanwhile finish the previous
+            // submission and, unless stopping, ask for the next lease.
+            let prev = submitting.take();
+            let prefetch = !*stop.borrow();
+            let t0 = Instant::now();
+            let (submitted, (prev, reply)) = tokio::join!(
+                async {
+                    let r = self.compute(store, ctx, &lease, &lost).await;
+                    sizer.observe(lease.tasks.len(), t0.elapsed());
+                    // Submit at once, not after the prefetch: near a
+                    // step's end the prefetch long-polls until these
+                    // very results complete the step.
+                    match r {
+                        Ok(requests) => Ok(tokio::spawn(submit(
+                            client.clone(),
+                            worker_id,
+                            (lease.lease_id, lease.k),
+                            requests,
+                            Arc::clone(&lost),
+                            held.clone(),
+                        ))),
+                        Err(e) => {
+                            lock(&held).remove(&lease.lease_id);
+                            Err(e)
                         }
-                        return Ok(exit);
                     }
-                    Some(Reply::Lost(e)) => {
-                        if let Some(h) = submitting.take() {
-                            let _ = settle(h).await;
-                        }
-                        tracing::warn!(error = e, "lost the coordinator; registering again");
-                        continue 'session;
+                },
+                async {
+                    let prev = match prev {
+                        Some(h) => Some(settle(h).await),
+                        None => None,
+                    };
+                    let reply = if prefetch { Some(ask.lease().await) } else { None };
+                    (prev, reply)
+                }
+            );
+            submitting = Some(submitted?);
+            if let Some(p) = prev {
+                if let Some(e) = p? {
+                    tracing::warn!(error = e, "lost the coordinator; registering again");
+                    return Ok(None);
+                }
+            }
+            ask.max_tasks = sizer.tasks();
+            match reply.transpose()? {
+                None => {}
+                Some(Reply::Lease(l)) => next = Some(l),
+                Some(Reply::Wait(_)) => {}
+                Some(Reply::Done(exit)) => {
+                    if let Some(h) = submitting.take() {
+                        let _ = settle(h).await;
                     }
+                    return Ok(Some(exit));
+                }
+                Some(Reply::Lost(e)) => {
+                    if let Some(h) = submitting.take() {
+                        let _ = settle(h).await;
+                    }
+                    tracing::warn!(error = e, "lost the coordinator; registering again");
+                    return Ok(None);
                 }
             }
         }
     }
 
-    /// One lease's results (or classified failures), computed on the pool.
-    async fn compute(
+    /// One lease's results (or classified failures), computed on the pool,
+    /// as submissions of at most `MAX_RESULT_BYTES` of results each (the
+    /// coordinator already caps a chunk lease at that; splitting keeps the
+    /// limit whatever it grants).
+    async fn compute<P: LeaseKind>(
         &mut self,
         store: &PolicyStore,
-        model: &JobModel,
+        ctx: &Arc<P>,
         lease: &pb::Lease,
         lost: &Arc<AtomicBool>,
     ) -> Result<Vec<pb::SubmitRequest>> {
         let t0 = Instant::now();
-        let r = match model {
-            JobModel::Cells(ctx) => self.cells(store, ctx, lease, lost).await,
-            JobModel::Chunks(ctx) => self.chunks(store, ctx, lease, lost).await,
+        let tasks = lease
+            .tasks
+            .iter()
+            .map(|t| Ok((P::task(t.task_id(), "tasks.id")?, t.attempt)))
+            .collect::<Result<Vec<_>, tandem_proto::ConvertError>>()?;
+        let results = match P::later(self, store, ctx, lease, &tasks).await {
+            // The store being unreachable is transient: hand the tasks back.
+            Err(e) => retryable(&tasks, &format!("{e:#}")),
+            Ok(later) => {
+                let ctx = Arc::clone(ctx);
+                // Every task error is a property of the task's inputs (a
+                // fit that does not converge, a task outside the job):
+                // retrying the same pure function gives the same error,
+                // so the coordinator bounds these. Transient trouble
+                // (store reads) is classified retryable above.
+                self.run_tasks(&tasks, lost, move |ws, t| {
+                    ctx.run_task(ws, &later, t)
+                        .map_err(|e| (pb::FailureKind::Deterministic, e.to_string()))
+                })
+                .await
+            }
         };
+        let mut out = vec![pb::SubmitRequest::default()];
+        let mut bytes = 0usize;
+        for item in self.outcomes_to_send(results, P::task_id, P::malform) {
+            let n = item.as_ref().map_or(0, |(rec, _)| P::payload_bytes(rec));
+            if bytes > 0 && bytes + n > MAX_RESULT_BYTES {
+                out.push(pb::SubmitRequest::default());
+                bytes = 0;
+            }
+            bytes += n;
+            if let Some(req) = out.last_mut() {
+                match item {
+                    Ok((rec, a)) => P::push(req, &rec, a),
+                    Err(f) => req.failures.push(f),
+                }
+            }
+        }
         tracing::debug!(
             k = lease.k,
             lease = lease.lease_id,
@@ -621,7 +681,7 @@ impl Worker {
             ms = t0.elapsed().as_secs_f64() * 1e3,
             "computed"
         );
-        r
+        Ok(out)
     }
 
     /// The chaos to apply to the first result of a lease, once per process.
@@ -701,114 +761,48 @@ impl Worker {
         }
         out
     }
+}
 
-    /// A coordinated lease's cell tasks, as one submission.
-    async fn cells(
-        &mut self,
-        store: &PolicyStore,
-        ctx: &Arc<TrainingContext>,
-        lease: &pb::Lease,
-        lost: &Arc<AtomicBool>,
-    ) -> Result<Vec<pb::SubmitRequest>> {
-        let tasks = lease_tasks(lease, TaskId::cell)?;
-        let results: Vec<Outcome<TaskKey, FitRecord>> = match self.later(store, lease).await {
-            // The store being unreachable is transient: hand the tasks back.
-            Err(e) => retryable(&tasks, &format!("{e:#}")),
-            Ok(later) => {
-                let ctx = Arc::clone(ctx);
-                self.run_tasks(&tasks, lost, move |ws, t| {
-                    ctx.run_task_with(ws, t, &later)
-                        .map(|f| FitRecord::new(t, &f))
-                        .map_err(classify)
-                })
-                .await
-            }
-        };
-        let mut req = pb::SubmitRequest::default();
-        for item in self.outcomes_to_send(results, TaskId::Cell, |rec| {
-            rec.coef.pop();
-        }) {
-            match item {
-                Ok((rec, a)) => req.fits.push(pb::CellFit::from_record(&rec, a)),
-                Err(f) => req.failures.push(f),
-            }
-        }
-        Ok(vec![req])
-    }
+/// A job kind as a worker runs it: the library's problem with its wire
+/// form, and what a lease's tasks read of the later steps (from the
+/// worker's caches or the store).
+trait LeaseKind: WireProblem {
+    fn later<'a>(
+        w: &'a mut Worker,
+        store: &'a PolicyStore,
+        ctx: &'a Arc<Self>,
+        lease: &'a pb::Lease,
+        tasks: &'a [(Self::Task, u32)],
+    ) -> impl Future<Output = Result<Arc<Self::Later>>> + Send + 'a;
+}
 
-    /// An uncoordinated lease's chunk tasks, in submissions of at most
-    /// `MAX_RESULT_BYTES` of results each (the coordinator already caps a
-    /// lease at that; splitting keeps the limit whatever it grants).
-    async fn chunks(
-        &mut self,
-        store: &PolicyStore,
-        ctx: &Arc<UncoordinatedContext>,
-        lease: &pb::Lease,
-        lost: &Arc<AtomicBool>,
-    ) -> Result<Vec<pb::SubmitRequest>> {
-        let tasks = lease_tasks(lease, TaskId::chunk)?;
-        let mut altitudes: Vec<usize> = tasks.iter().map(|(t, _)| t.altitude).collect();
-        altitudes.sort_unstable();
-        altitudes.dedup();
-        let results: Vec<Outcome<UncoordinatedTask, ChunkResult>> =
-            match self.tables(store, ctx, lease, &altitudes).await {
-                Err(e) => retryable(&tasks, &format!("{e:#}")),
-                Ok(tables) => {
-                    let ctx = Arc::clone(ctx);
-                    self.run_tasks(&tasks, lost, move |_, t| match tables.get(&t.altitude) {
-                        Some(v) => {
-                            run_chunk(&ctx, t, v).map_err(|e| (pb::FailureKind::Deterministic, e.to_string()))
-                        }
-                        None => Err((
-                            pb::FailureKind::Deterministic,
-                            format!(
-                                "the lease names no V_{} table for altitude index {}",
-                                t.k + 1,
-                                t.altitude
-                            ),
-                        )),
-                    })
-                    .await
-                }
-            };
-        let mut out = vec![pb::SubmitRequest::default()];
-        let mut bytes = 0usize;
-        for item in self.outcomes_to_send(results, TaskId::Chunk, |res| {
-            res.values.pop();
-        }) {
-            match item {
-                Ok((res, a)) => {
-                    let c = pb::ChunkResult::from_result(&res, a);
-                    if bytes > 0 && bytes + c.payload_bytes() > MAX_RESULT_BYTES {
-                        out.push(pb::SubmitRequest::default());
-                        bytes = 0;
-                    }
-                    bytes += c.payload_bytes();
-                    if let Some(req) = out.last_mut() {
-                        req.chunks.push(c);
-                    }
-                }
-                Err(f) => {
-                    if let Some(req) = out.last_mut() {
-                        req.failures.push(f);
-                    }
-                }
-            }
-        }
-        Ok(out)
+/// Cell tasks read `Q_{k+1..K-1}`.
+impl LeaseKind for TrainingContext {
+    fn later<'a>(
+        w: &'a mut Worker,
+        store: &'a PolicyStore,
+        ctx: &'a Arc<Self>,
+        lease: &'a pb::Lease,
+        _: &'a [(TaskKey, u32)],
+    ) -> impl Future<Output = Result<Arc<Vec<StepQ>>>> + Send + 'a {
+        w.later(store, ctx, lease)
     }
 }
 
-/// A lease's tasks with their attempts, each id read as the job's kind.
-fn lease_tasks<K>(
-    lease: &pb::Lease,
-    key: impl Fn(Option<TaskId>, &'static str) -> Result<K, tandem_proto::ConvertError>,
-) -> Result<Vec<(K, u32)>> {
-    Ok(lease
-        .tasks
-        .iter()
-        .map(|t| Ok((key(t.task_id(), "tasks.id")?, t.attempt)))
-        .collect::<Result<_, tandem_proto::ConvertError>>()?)
+/// Grid chunks read `V_{k+1}` of their altitudes.
+impl LeaseKind for UncoordinatedContext {
+    fn later<'a>(
+        w: &'a mut Worker,
+        store: &'a PolicyStore,
+        ctx: &'a Arc<Self>,
+        lease: &'a pb::Lease,
+        tasks: &'a [(UncoordinatedTask, u32)],
+    ) -> impl Future<Output = Result<Arc<NextTables>>> + Send + 'a {
+        let mut altitudes: Vec<usize> = tasks.iter().map(|(t, _)| t.altitude).collect();
+        altitudes.sort_unstable();
+        altitudes.dedup();
+        async move { Ok(Arc::new(w.tables(store, ctx, lease, &altitudes).await?)) }
+    }
 }
 
 /// The leases this worker holds, each with the flag its heartbeats set
@@ -1077,14 +1071,6 @@ fn coordinator_lost(s: &tonic::Status) -> bool {
         s.code(),
         Code::NotFound | Code::Unavailable | Code::Unknown | Code::Cancelled
     )
-}
-
-/// Every training error is a property of the task's inputs (a fit that
-/// does not converge, a task outside the job): retrying the same pure
-/// function gives the same error, so the coordinator bounds these.
-/// Transient trouble (store reads) is classified retryable where it occurs.
-fn classify(e: TrainingError) -> (pb::FailureKind, String) {
-    (pb::FailureKind::Deterministic, e.to_string())
 }
 
 /// Sets up tracing for a binary (plain or JSON lines, filter from RUST_LOG).

@@ -200,6 +200,7 @@ pub struct UncoordinatedContext {
 mod blob;
 mod grid;
 mod policy;
+mod problem;
 mod sampler;
 mod solve;
 mod strategy;
@@ -210,6 +211,7 @@ use blob::{decode_blob, encode_blob};
 pub use blob::{ChunkBatch, StepTables};
 pub use grid::{GridPoint, GridSpec};
 pub use policy::UncoordinatedPolicy;
+pub use problem::{NextTables, UncoordinatedStep};
 use sampler::*;
 pub use solve::{action_values, assemble, run_chunk, solve, solve_altitude, AltitudePolicy};
 pub use strategy::UncoordinatedStrategy;
