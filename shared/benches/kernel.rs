@@ -1,7 +1,7 @@
 //! Transitions per second per core of the batched kernel (2 UAVs + target
 //! + fused cost), at the paper preset's models.
 //!
-//! Run: `cargo bench -p tandem-shared --bench kernel`. Criterion reports
+//! Run: `cargo bench -p tandem --bench kernel`. Criterion reports
 //! elements/s: one element = one full transition of one state.
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};

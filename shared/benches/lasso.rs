@@ -1,7 +1,7 @@
 //! Cost of one per-cell regression (SPEC.md section 6 "Fit") at the paper
 //! preset's cell size, m = 10,000 points x 36 basis functions.
 //!
-//! Run: `cargo bench -p tandem-shared --bench lasso`. Groups:
+//! Run: `cargo bench -p tandem --bench lasso`. Groups:
 //! - `fit`: whole fit (`fit_cell_with`, reused workspace), lambda = 3 and 0,
 //!   and `fit_cell` (fresh workspace each call);
 //! - `prepare`: the O(n) part alone (basis, centring, Gram, LS refinement);

@@ -7,7 +7,7 @@
 //!   of the backward pass's inner loop.
 //!
 //! Coefficients are random: timing does not depend on their values.
-//! Run: `cargo bench -p tandem-shared --bench policy`.
+//! Run: `cargo bench -p tandem --bench policy`.
 
 mod common;
 

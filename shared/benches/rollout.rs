@@ -3,7 +3,7 @@
 //! quick preset with a coordinated base policy of random coefficients
 //! (timing does not depend on their values; a decoupled base is cheaper per
 //! base decision). One decision simulates about `|U(r)| N H` transitions.
-//! Run: `cargo bench -p tandem-shared --bench rollout`.
+//! Run: `cargo bench -p tandem --bench rollout`.
 
 mod common;
 

@@ -2,7 +2,7 @@
 //! action, sample) lookups per second per core for one task at the paper
 //! grid (SPEC 7).
 //!
-//! Run: `cargo bench -p tandem-shared --bench uncoordinated`. Criterion
+//! Run: `cargo bench -p tandem --bench uncoordinated`. Criterion
 //! reports elements/s: one element = one sampled successor of one grid
 //! state under one action, mapped to the grid and looked up in `V_{k+1}`.
 //! Paper-size time on `c` cores ~ `2 * K * lookups_per_step / (c * rate)`.

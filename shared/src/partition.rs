@@ -782,7 +782,7 @@ mod tests {
         assert!(Partition::from_spec(good).is_ok());
     }
 
-    /// Timings; run with `cargo test --release -p tandem-shared --lib
+    /// Timings; run with `cargo test --release -p tandem --lib
     /// partition::tests::timing -- --ignored --nocapture`.
     #[test]
     #[ignore]

@@ -698,7 +698,7 @@ fn closed_loop_keeps_the_uavs_near_the_target() {
     assert!(um + 5.0 * se < 95.0, "{um} (se {se})");
 }
 
-/// The quick preset end to end, timed (`cargo test -p tandem-shared --lib
+/// The quick preset end to end, timed (`cargo test -p tandem --lib
 /// --release quick_preset_solve -- --ignored --nocapture`): solve time,
 /// throughput, and the closed-loop cost of the policy on the preset's
 /// steady-state protocol.
