@@ -363,22 +363,23 @@ mod tests {
         assert_eq!(t.tan_integral, 0.0);
     }
 
+    /// The pose at the origin heading east with roll `r`.
+    fn at_origin(r: RollIndex) -> UavPose {
+        UavPose {
+            x: 0.0,
+            y: 0.0,
+            psi: 0.0,
+            roll: r,
+        }
+    }
+
     /// Mean and covariance of the one-step (x, y, psi) distribution.
     fn moments(m: &UavModel, r: RollIndex, u: RollIndex, n: usize, seed: u64) -> ([f64; 3], [f64; 3]) {
         let mut rng = Stream::new(seed, Purpose::Test, &[]);
         let mut s = [0.0; 3];
         let mut s2 = [0.0; 3];
         for _ in 0..n {
-            let p = m.step(
-                UavPose {
-                    x: 0.0,
-                    y: 0.0,
-                    psi: 0.0,
-                    roll: r,
-                },
-                u,
-                &mut rng,
-            );
+            let p = m.step(at_origin(r), u, &mut rng);
             for (k, v) in [p.x, p.y, p.psi].into_iter().enumerate() {
                 s[k] += v;
                 s2[k] += v * v;
@@ -452,26 +453,8 @@ mod tests {
             let mut a = Stream::new(9, Purpose::Test, &[]);
             let mut b = Stream::new(9, Purpose::Test, &[]);
             for _ in 0..100 {
-                let p = m.step(
-                    UavPose {
-                        x: 0.0,
-                        y: 0.0,
-                        psi: 0.0,
-                        roll: r,
-                    },
-                    u,
-                    &mut a,
-                );
-                let q = m.step(
-                    UavPose {
-                        x: 0.0,
-                        y: 0.0,
-                        psi: 0.0,
-                        roll: rolls.mirror(r),
-                    },
-                    rolls.mirror(u),
-                    &mut b,
-                );
+                let p = m.step(at_origin(r), u, &mut a);
+                let q = m.step(at_origin(rolls.mirror(r)), rolls.mirror(u), &mut b);
                 assert!(
                     (p.x - q.x).abs() < 1e-9 && (p.y + q.y).abs() < 1e-9 && (p.psi + q.psi).abs() < 1e-12
                 );

@@ -52,6 +52,20 @@ def relative_state(uav, target):
     return (c * dx + s * dy, -s * dx + c * dy, math.degrees(wrap(uav["psi"] - target["psi"])))
 
 
+def model_of(cfg, v=8.5):
+    """The harness's model from a config (its TOML as a dict): the UAVs'
+    airspeed, period and altitudes; the target at speed `v` (m/s) with the
+    config's turn limits."""
+    return {
+        "airspeed": cfg["uav"]["airspeed_mean"],
+        "ts": cfg["timing"]["ts"],
+        "altitudes": cfg["uav"]["altitudes"],
+        "v": v,
+        "turn_radius_min": cfg["target"]["turn_radius_min"],
+        "turn_rate_max": cfg["target"]["turn_rate_max"],
+    }
+
+
 class Harness:
     def __init__(self, port, cfg, origin=(47.0, 8.0), seed=7, scale=10.0,
                  sysids=(1, 2, 3), uav2_silent=None, target_frozen=None,
@@ -225,15 +239,7 @@ def main():
     a = ap.parse_args()
     with open(a.config, "rb") as f:
         cfg = tomllib.load(f)
-    model = {
-        "airspeed": cfg["uav"]["airspeed_mean"],
-        "ts": cfg["timing"]["ts"],
-        "altitudes": cfg["uav"]["altitudes"],
-        "v": 8.5,
-        "turn_radius_min": cfg["target"]["turn_radius_min"],
-        "turn_rate_max": cfg["target"]["turn_rate_max"],
-    }
-    h = Harness(a.port, model, scale=a.scale, garbage_every_s=0.0, telemetry_hz=a.telemetry_hz)
+    h = Harness(a.port, model_of(cfg), scale=a.scale, garbage_every_s=0.0, telemetry_hz=a.telemetry_hz)
     h.run(a.seconds)
     print(f"{len(h.commands)} commands received, {len(h.truth)} telemetry bursts sent")
 

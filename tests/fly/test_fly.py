@@ -19,7 +19,7 @@ import tomllib
 import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
-from harness import Harness, relative_state, wrap  # noqa: E402
+from harness import Harness, model_of, relative_state, wrap  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 SCALE = 10.0
@@ -85,15 +85,7 @@ def flight(tmp_path_factory):
     reader = threading.Thread(target=lambda: stderr.extend(proc.stderr), daemon=True)
     reader.start()
 
-    model = {
-        "airspeed": cfg["uav"]["airspeed_mean"],
-        "ts": cfg["timing"]["ts"],
-        "altitudes": cfg["uav"]["altitudes"],
-        "v": 8.5,
-        "turn_radius_min": cfg["target"]["turn_radius_min"],
-        "turn_rate_max": cfg["target"]["turn_rate_max"],
-    }
-    h = Harness(int(m.group(1)), model, scale=SCALE, uav2_silent=UAV2_SILENT,
+    h = Harness(int(m.group(1)), model_of(cfg), scale=SCALE, uav2_silent=UAV2_SILENT,
                 target_frozen=TARGET_FROZEN, garbage_until=FLIGHT_S - 5.0)
     h.run(FLIGHT_S + 5.0, alive=lambda: proc.poll() is None)
     out, _ = proc.communicate(timeout=30)

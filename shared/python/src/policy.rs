@@ -56,6 +56,30 @@ impl Policy {
         Ok((states::states_from_rows(&r.data, self.rolls())?, r.single))
     }
 
+    /// `states` read and checked against the domain (`strict` as in
+    /// `decide`), each mapped to a row of `width` numbers without the GIL:
+    /// an `(n, width)` array, or `(width,)` for one state.
+    fn per_state<'py, R: IntoIterator<Item = f64> + Send>(
+        &self,
+        py: Python<'py>,
+        states: &Bound<'py, PyAny>,
+        strict: bool,
+        parallel: bool,
+        width: usize,
+        row: impl Fn(&Controller, &State) -> R + Sync + Send,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let (st, single) = self.states(states)?;
+        self.check_domain(py, &st, strict, parallel)?;
+        let ctrl = &self.ctrl;
+        let out: Vec<f64> = py.detach(|| {
+            states::for_rows(st.len(), parallel, |i| row(ctrl, &st[i]))
+                .into_iter()
+                .flatten()
+                .collect()
+        });
+        matrix_or_row(py, out, st.len(), width, single)
+    }
+
     /// `strict`: refuse any state outside the domain; else warn once for
     /// the batch (a `DomainWarning`), as the CLI warns per state.
     fn check_domain(&self, py: Python<'_>, states: &[State], strict: bool, parallel: bool) -> PyResult<()> {
@@ -242,20 +266,10 @@ impl Policy {
         strict: bool,
         parallel: bool,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let (st, single) = self.states(states)?;
-        self.check_domain(py, &st, strict, parallel)?;
-        let ctrl = &self.ctrl;
-        let out: Vec<f64> = py.detach(|| {
-            let rolls = ctrl.rolls();
-            states::for_rows(st.len(), parallel, |i| {
-                let a = ctrl.decide(&st[i]);
-                [rolls.deg(a.0[0]), rolls.deg(a.0[1])]
-            })
-            .into_iter()
-            .flatten()
-            .collect()
-        });
-        matrix_or_row(py, out, st.len(), 2, single)
+        self.per_state(py, states, strict, parallel, 2, |ctrl, s| {
+            let a = ctrl.decide(s);
+            [ctrl.rolls().deg(a.0[0]), ctrl.rolls().deg(a.0[1])]
+        })
     }
 
     /// `Q_0(z, u)` (m^2, expected barrier-augmented cost to go) of every
@@ -272,24 +286,15 @@ impl Policy {
         strict: bool,
         parallel: bool,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let (st, single) = self.states(states)?;
-        self.check_domain(py, &st, strict, parallel)?;
-        let ctrl = &self.ctrl;
         let n_rolls = self.rolls().len();
         let m = n_rolls * n_rolls;
-        let out: Vec<f64> = py.detach(|| {
-            states::for_rows(st.len(), parallel, |i| {
-                let mut row = vec![f64::NAN; m];
-                for (a, q) in ctrl.action_values(&st[i]) {
-                    row[a.0[0] as usize * n_rolls + a.0[1] as usize] = q;
-                }
-                row
-            })
-            .into_iter()
-            .flatten()
-            .collect()
-        });
-        matrix_or_row(py, out, st.len(), m, single)
+        self.per_state(py, states, strict, parallel, m, |ctrl, s| {
+            let mut row = vec![f64::NAN; m];
+            for (a, q) in ctrl.action_values(s) {
+                row[a.0[0] as usize * n_rolls + a.0[1] as usize] = q;
+            }
+            row
+        })
     }
 
     /// The coordinates of the states outside the policy's domain (the hull

@@ -67,8 +67,39 @@ pub(super) fn accumulate(
 /// samples still add in order, so the tile size does not change any bit.
 pub(super) const TILE: usize = 512;
 
-/// [`accumulate`] for every sample of a combination; sample `i` lands in
-/// the plane starting at `v_next[planes[i]]`.
+/// `kernel` (one of the [`accumulate`] builds) for every sample of a
+/// combination, tile by tile; sample `i` lands in the plane starting at
+/// `v_next[planes[i]]`. Inlined into each build, so the AVX2 one runs
+/// with its features.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn tiled(
+    v_next: &[f32],
+    planes: &[usize],
+    samples: &[GridSample],
+    gx: &[f32],
+    gy: &[f32],
+    acc: &mut [f64],
+    half: usize,
+    mut kernel: impl FnMut(&[f32], &GridSample, &[f32], &[f32], &mut [f64]),
+) {
+    let side = 2 * half + 1;
+    let n = acc.len().min(gx.len()).min(gy.len());
+    for t0 in (0..n).step_by(TILE) {
+        let t1 = (t0 + TILE).min(n);
+        for (s, &off) in samples.iter().zip(planes) {
+            kernel(
+                &v_next[off..off + side * side],
+                s,
+                &gx[t0..t1],
+                &gy[t0..t1],
+                &mut acc[t0..t1],
+            );
+        }
+    }
+}
+
+/// [`accumulate`] for every sample of a combination (see [`tiled`]).
 #[inline(always)]
 pub(super) fn accumulate_all(
     v_next: &[f32],
@@ -79,21 +110,9 @@ pub(super) fn accumulate_all(
     acc: &mut [f64],
     half: usize,
 ) {
-    let side = 2 * half + 1;
-    let n = acc.len().min(gx.len()).min(gy.len());
-    for t0 in (0..n).step_by(TILE) {
-        let t1 = (t0 + TILE).min(n);
-        for (s, &off) in samples.iter().zip(planes) {
-            accumulate(
-                &v_next[off..off + side * side],
-                s,
-                &gx[t0..t1],
-                &gy[t0..t1],
-                &mut acc[t0..t1],
-                half,
-            );
-        }
-    }
+    tiled(v_next, planes, samples, gx, gy, acc, half, |plane, s, x, y, a| {
+        accumulate(plane, s, x, y, a, half)
+    })
 }
 
 /// [`accumulate`] with explicit AVX2: eight positions at a time and one
@@ -161,16 +180,11 @@ pub(super) unsafe fn accumulate_all_avx2(
     acc: &mut [f64],
     half: usize,
 ) {
-    let side = 2 * half + 1;
-    let n = acc.len().min(gx.len()).min(gy.len());
-    for t0 in (0..n).step_by(TILE) {
-        let t1 = (t0 + TILE).min(n);
-        for (s, &off) in samples.iter().zip(planes) {
-            let plane = &v_next[off..off + side * side];
-            // SAFETY: this fn has the same target features as the callee.
-            unsafe { accumulate_avx2(plane, s, &gx[t0..t1], &gy[t0..t1], &mut acc[t0..t1], half) };
-        }
-    }
+    tiled(v_next, planes, samples, gx, gy, acc, half, |plane, s, x, y, a| {
+        // SAFETY: only called from this fn, which has the callee's target
+        // features (the CPU has AVX2: `accumulate_dispatch` checked).
+        unsafe { accumulate_avx2(plane, s, x, y, a, half) }
+    })
 }
 
 /// Runs the AVX2 kernel where the CPU has it. Rust never contracts `a*b+c`

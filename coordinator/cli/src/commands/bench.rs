@@ -123,7 +123,7 @@ pub fn workers(args: &BenchWorkersArgs) -> Result<()> {
         "machine reference, before / after the modes (independent of Tandem's code; compare wall times only between runs with similar references): latency {:.3} / {:.3} s ({REFERENCE_ITERS:.0e} dependent multiply-adds), throughput {:.3} / {:.3} s (8 chains of them), memory {:.0} / {:.0} ns per dependent load (64 MiB)",
         before.0 .0, after.0 .0, before.0 .1, after.0 .1, before.1, after.1
     );
-    println!("(each mode ran in a fresh process; cpu: its CPU seconds / wall seconds, 100% = one core busy; efficiency: 1-worker wall (or, without a 1-worker run, the single pass's) / (n x n-worker wall); overhead/task: (1-worker - single) / tasks, incl. the worker's own mesh build)");
+    println!("(each mode ran in a fresh process; cpu: its CPU seconds / wall seconds, 100% = one core busy; efficiency: 1-worker wall (or, without a 1-worker run, the single pass's) / (n x n-worker wall); overhead/task: (1-worker - single) / tasks, incl. the worker's own mesh build; single process xN: the in-process pass on N threads, its efficiency against the 1-thread pass: the ceiling N workers can reach here)");
     Ok(())
 }
 
@@ -141,16 +141,28 @@ struct ModeResult {
     points: usize,
 }
 
-/// Runs `mode` (`single`: the in-process pass on one thread; `N`: N local
-/// workers of one thread over loopback gRPC) in this process.
+/// Runs `mode` (`single`: the in-process pass on one thread, `singleN` on
+/// N threads; `N`: N local workers of one thread over loopback gRPC) in
+/// this process.
 fn run_mode(cfg: &tandem::Config, mode: &str) -> Result<ModeResult> {
     let lib = RollLibrary::for_config(cfg)?;
     let ctx = Arc::new(TrainingContext::new(cfg, &lib)?);
     let horizon = cfg.timing.horizon;
     let tasks: usize = (0..horizon).map(|k| ctx.tasks(k).len()).sum();
     let transitions: u64 = (0..horizon).map(|k| ctx.transitions(k)).sum();
-    let (digest, wall, cpu) = if mode == "single" {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    // `single` / `singleN`: the in-process pass on 1 / N threads.
+    let threads = match mode.strip_prefix("single") {
+        Some("") => Some(1),
+        Some(n) => Some(
+            n.parse::<usize>()
+                .ok()
+                .filter(|&n| n > 0)
+                .ok_or_else(|| anyhow!("--only {mode}: expected `single`, `singleN` or a worker count"))?,
+        ),
+        None => None,
+    };
+    let (digest, wall, cpu) = if let Some(threads) = threads {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
         timed(|| {
             Ok(pool
                 .install(|| ctx.backward_pass(&|_| {}, &mut |_, _| {}))?
@@ -159,7 +171,7 @@ fn run_mode(cfg: &tandem::Config, mode: &str) -> Result<ModeResult> {
     } else {
         let n: u32 = match mode.parse() {
             Ok(n) if n > 0 => n,
-            _ => bail!("--only {mode}: expected `single` or a worker count of at least 1"),
+            _ => bail!("--only {mode}: expected `single`, `singleN` or a worker count of at least 1"),
         };
         let rt = super::server_runtime()?;
         let store = PolicyStore::open("memory://")?;
@@ -285,6 +297,24 @@ fn horizon(args: &BenchWorkersArgs, h: u64, counts: &[u32]) -> Result<()> {
             single / wall,
             base / (n as f64 * wall),
         );
+        if n > 1 {
+            // The same pass in one process on n threads: what the
+            // machine gives n threads of this work with no distribution
+            // at all (shared caches and memory), the ceiling for n workers.
+            let t = child(args, h, &format!("single{n}"))?;
+            if t.digest != reference {
+                bail!("the single process on {n} threads gave digest {}, on 1 {reference}", t.digest);
+            }
+            println!(
+                "{:<18} {:<8.2} {:<14.3e} {:<6} {:<8.2} {:<11.2} -",
+                format!("single process x{n}"),
+                t.wall,
+                s.transitions as f64 / t.wall,
+                format!("{:.0}%", 100.0 * t.cpu / t.wall),
+                single / t.wall,
+                single / (n as f64 * t.wall),
+            );
+        }
     }
     println!("all digests equal the single-process digest {reference}");
     Ok(())
