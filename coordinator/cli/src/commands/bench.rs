@@ -303,7 +303,10 @@ fn horizon(args: &BenchWorkersArgs, h: u64, counts: &[u32]) -> Result<()> {
             // at all (shared caches and memory), the ceiling for n workers.
             let t = child(args, h, &format!("single{n}"))?;
             if t.digest != reference {
-                bail!("the single process on {n} threads gave digest {}, on 1 {reference}", t.digest);
+                bail!(
+                    "the single process on {n} threads gave digest {}, on 1 {reference}",
+                    t.digest
+                );
             }
             println!(
                 "{:<18} {:<8.2} {:<14.3e} {:<6} {:<8.2} {:<11.2} -",
