@@ -96,10 +96,8 @@ pub struct CommittedStep<S> {
     pub parts: Vec<Vec<u8>>,
 }
 
-impl<S> CommittedStep<S> {
-    /// The store names of the parts (content hashes, as `put_blob` names
-    /// them), for the step blob to refer to.
-    pub fn part_names(parts: &[Vec<u8>]) -> Vec<String> {
-        parts.iter().map(|p| sha256_hex(p)).collect()
-    }
+/// The store names of a step's parts (content hashes, as `put_blob` names
+/// them), for the step blob to refer to.
+pub fn part_names(parts: &[Vec<u8>]) -> Vec<String> {
+    parts.iter().map(|p| sha256_hex(p)).collect()
 }

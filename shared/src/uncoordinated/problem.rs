@@ -7,7 +7,7 @@
 
 use super::*;
 use crate::lasso::LassoWorkspace;
-use crate::problem::{BackwardProblem, CommittedStep};
+use crate::problem::{part_names, BackwardProblem, CommittedStep};
 use crate::store::JobKind;
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -117,7 +117,7 @@ impl BackwardProblem for UncoordinatedContext {
         let [a, b] = per;
         let tables = [assemble(self, 0, k, a)?, assemble(self, 1, k, b)?];
         let parts = vec![tables[0].to_bytes()?, tables[1].to_bytes()?];
-        let [t0, t1]: [String; 2] = CommittedStep::<UncoordinatedStep>::part_names(&parts)
+        let [t0, t1]: [String; 2] = part_names(&parts)
             .try_into()
             .map_err(|_| UncoordinatedError::Table("internal: two table blobs expected".into()))?;
         let index = StepTables { k, tables: [t0, t1] };
