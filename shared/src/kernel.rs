@@ -81,6 +81,7 @@ impl StateBatch {
         self.v.is_empty()
     }
 
+    #[inline]
     pub fn push(&mut self, s: &State) {
         let [a, b] = s.uav;
         self.x1.push(a.x);
@@ -94,6 +95,9 @@ impl StateBatch {
         self.v.push(s.v);
     }
 
+    /// State `i` (inlined: the decision loop reads every state this way,
+    /// and as a call its result went through memory).
+    #[inline(always)]
     pub fn get(&self, i: usize) -> State {
         State {
             uav: [

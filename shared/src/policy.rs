@@ -11,7 +11,7 @@
 //! a magic header, a schema number and a postcard body; the content digest
 //! (SHA-256) covers coefficients, config, roll library and seed only.
 
-use crate::basis::{quadratic_basis, N_BASIS};
+use crate::basis::{quadratic_basis, N_BASIS, N_CHI};
 use crate::codec::{self, CodecError, Schema};
 use crate::config::Config;
 use crate::decoupled::{DecoupledValues, N_FEATURES};
@@ -691,10 +691,18 @@ impl QEvaluator {
         // Basis transposed (term, state) and sums as (slot, state): the
         // four states of a term are one 4-lane vector, the nine slots nine
         // independent accumulators.
-        let mut bt = [[0.0f64; 4]; N_BASIS];
-        for (t, l) in ls.iter().enumerate() {
-            for (i, v) in quadratic_basis(&l.x).into_iter().enumerate() {
-                bt[i][t] = v;
+        // Built from the transposed coordinates with 4-lane products (each
+        // lane the product `quadratic_basis` forms, so the same bits), not
+        // as four scalar bases written lane by lane: those 144 scalar
+        // stores were each reloaded as part of a vector.
+        let xt: [[f64; 4]; N_CHI] = std::array::from_fn(|j| std::array::from_fn(|t| ls[t].x[j]));
+        let mut bt = [[1.0f64; 4]; N_BASIS];
+        bt[1..=N_CHI].copy_from_slice(&xt);
+        let mut k = 1 + N_CHI;
+        for a in 0..N_CHI {
+            for b in a..N_CHI {
+                bt[k] = std::array::from_fn(|t| xt[a][t] * xt[b][t]);
+                k += 1;
             }
         }
         let o = ls[0].block as usize * nt * ACTION_SLOTS;

@@ -10,7 +10,7 @@
 use crate::config::Symmetry;
 use crate::mesh::{kept_quadrant_pairs, quadrant};
 use crate::roll::RollSet;
-use crate::state::{JointAction, RollPair, State};
+use crate::state::{reflect_angle, JointAction, RollPair, State, UavRel};
 
 /// An element of `{I, R, S, RS}`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -30,12 +30,36 @@ impl SymmetryMap {
         SymmetryMap::Relabel,
     ];
 
+    /// Whether the map reflects, and whether it relabels.
+    #[inline(always)]
+    fn parts(self) -> (bool, bool) {
+        (
+            matches!(self, SymmetryMap::Reflect | SymmetryMap::ReflectRelabel),
+            matches!(self, SymmetryMap::Relabel | SymmetryMap::ReflectRelabel),
+        )
+    }
+
+    /// The map applied to `s`: [`State::reflect`], then [`State::relabel`],
+    /// each where the map has it. Written as selects over both images, not
+    /// a four-way branch: the map of successive states in the decision
+    /// loop is unpredictable (the branch and the reflection's call were
+    /// about 5% of a training run). The same operations, so the same bits.
+    #[inline(always)]
     pub fn apply(self, s: &State, rolls: &RollSet) -> State {
-        match self {
-            SymmetryMap::Identity => *s,
-            SymmetryMap::Reflect => s.reflect(rolls),
-            SymmetryMap::Relabel => s.relabel(),
-            SymmetryMap::ReflectRelabel => s.reflect(rolls).relabel(),
+        let (reflect, relabel) = self.parts();
+        let m = |u: UavRel| {
+            let (y, psi, roll) = (-u.y, reflect_angle(u.psi), rolls.mirror(u.roll));
+            UavRel {
+                x: u.x,
+                y: if reflect { y } else { u.y },
+                psi: if reflect { psi } else { u.psi },
+                roll: if reflect { roll } else { u.roll },
+            }
+        };
+        let (a, b) = (m(s.uav[0]), m(s.uav[1]));
+        State {
+            uav: if relabel { [b, a] } else { [a, b] },
+            v: s.v,
         }
     }
 
@@ -238,7 +262,57 @@ mod tests {
         }
     }
 
+    /// The four maps by composition: what `apply`'s selects must equal.
+    fn composed(g: SymmetryMap, s: &State, rs: &RollSet) -> State {
+        match g {
+            SymmetryMap::Identity => *s,
+            SymmetryMap::Reflect => s.reflect(rs),
+            SymmetryMap::Relabel => s.relabel(),
+            SymmetryMap::ReflectRelabel => s.reflect(rs).relabel(),
+        }
+    }
+
+    /// Bit for bit, NaN and signed zeros included (`==` on states would
+    /// pass -0.0 for 0.0 and fail NaN).
+    fn bits(s: &State) -> Vec<u64> {
+        let mut v = vec![s.v.to_bits()];
+        for u in s.uav {
+            v.extend([u.x.to_bits(), u.y.to_bits(), u.psi.to_bits(), u.roll as u64]);
+        }
+        v
+    }
+
+    #[test]
+    fn apply_is_the_composition_on_edge_values() {
+        let rs = rolls();
+        let pi = std::f64::consts::PI;
+        let edges = [0.0, -0.0, pi, -pi, f64::NAN, f64::INFINITY, -1e-300];
+        for &e in &edges {
+            let u = |roll| UavRel {
+                x: e,
+                y: e,
+                psi: e,
+                roll,
+            };
+            let s = State {
+                uav: [u(0), u(4)],
+                v: e,
+            };
+            for g in SymmetryMap::ORDER {
+                assert_eq!(bits(&g.apply(&s, &rs)), bits(&composed(g, &s, &rs)), "{g:?} {e}");
+            }
+        }
+    }
+
     proptest! {
+        #[test]
+        fn apply_is_the_composition(s in arb_state()) {
+            let rs = rolls();
+            for g in SymmetryMap::ORDER {
+                prop_assert_eq!(bits(&g.apply(&s, &rs)), bits(&composed(g, &s, &rs)));
+            }
+        }
+
         #[test]
         fn table_equals_search_on_random_states(s in arb_state()) {
             let rs = rolls();
