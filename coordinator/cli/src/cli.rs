@@ -86,6 +86,13 @@ pub struct BenchWorkersArgs {
     /// Worker counts to run, comma-separated.
     #[arg(long, value_name = "N,N,...", value_delimiter = ',', default_values_t = [1u32, 2])]
     pub workers: Vec<u32>,
+    /// Rounds: every mode runs once per round, rounds one after another,
+    /// and each row reports the median (and range) over the rounds, its
+    /// speedup the median of the rounds' own ratios. A virtual machine's
+    /// speed drifts by 10% between minutes (measured here), so a one-round
+    /// ratio under 1.1 is within noise; 3 or 5 rounds pair it.
+    #[arg(long, value_name = "N", default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=99))]
+    pub rounds: u32,
     /// Internal: run one mode (`single` or a worker count) at one horizon
     /// in this process and print its result line. Every mode runs in a
     /// fresh child process this way, so none inherits another's heap.

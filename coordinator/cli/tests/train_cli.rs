@@ -412,3 +412,59 @@ fn query_warns_about_or_refuses_states_outside_the_policy_domain() {
         assert!(e.contains("not finite"), "{e}");
     }
 }
+
+/// `bench workers` over rounds: a row per mode, every run's digest equal to
+/// `tandem train`'s on the same config and horizon (the bench refuses to
+/// print its table otherwise), medians inside each row's range.
+#[test]
+fn bench_workers_rounds_report_every_mode_with_trains_digest() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(dir.path(), 3);
+    let store = dir.path().join("store");
+    let trained = digest(&ok(&tandem(&[
+        "train",
+        "--config",
+        &cfg,
+        "--job",
+        "b",
+        "--store",
+        store.to_str().unwrap(),
+        "--quiet",
+    ])));
+    let out = ok(&tandem(&[
+        "bench",
+        "workers",
+        "--config",
+        &cfg,
+        "--horizon",
+        "3",
+        "--workers",
+        "1,2",
+        "--rounds",
+        "2",
+    ]));
+    assert!(out.contains("2 rounds"), "{out}");
+    assert!(
+        out.contains(&format!("all digests equal the single-process digest {trained}")),
+        "{out}"
+    );
+    for label in [
+        "single process x1",
+        "1 worker(s) x1",
+        "2 worker(s) x1",
+        "single process x2",
+    ] {
+        let row = out
+            .lines()
+            .find(|l| l.starts_with(label))
+            .unwrap_or_else(|| panic!("no row {label}: {out}"));
+        let f: Vec<&str> = row[label.len()..].split_whitespace().collect();
+        let wall: f64 = f[0].parse().unwrap();
+        let (lo, hi) = f[1].split_once('-').unwrap();
+        let (lo, hi): (f64, f64) = (lo.parse().unwrap(), hi.parse().unwrap());
+        assert!(lo <= wall && wall <= hi && lo > 0.0, "{row}");
+    }
+    // Zero rounds is refused, naming the flag.
+    let e = err(&tandem(&["bench", "workers", "--config", &cfg, "--rounds", "0"]));
+    assert!(e.contains("--rounds"), "{e}");
+}

@@ -123,7 +123,7 @@ pub fn workers(args: &BenchWorkersArgs) -> Result<()> {
         "machine reference, before / after the modes (independent of Tandem's code; compare wall times only between runs with similar references): latency {:.3} / {:.3} s ({REFERENCE_ITERS:.0e} dependent multiply-adds), throughput {:.3} / {:.3} s (8 chains of them), memory {:.0} / {:.0} ns per dependent load (64 MiB)",
         before.0 .0, after.0 .0, before.0 .1, after.0 .1, before.1, after.1
     );
-    println!("(each mode ran in a fresh process; cpu: its CPU seconds / wall seconds, 100% = one core busy; efficiency: 1-worker wall (or, without a 1-worker run, the single pass's) / (n x n-worker wall); overhead/task: (1-worker - single) / tasks, incl. the worker's own mesh build; single process xN: the in-process pass on N threads, its efficiency against the 1-thread pass: the ceiling N workers can reach here)");
+    println!("(each mode ran in a fresh process; cpu: its CPU seconds / wall seconds, 100% = one core busy; efficiency: 1-worker wall (or, without a 1-worker run, the single pass's) / (n x n-worker wall); range: fastest-slowest wall over the rounds; overhead/task: (1-worker - single) / tasks, incl. the worker's own mesh build; single process xN: the in-process pass on N threads, its efficiency against the 1-thread pass: the ceiling N workers can reach here)");
     Ok(())
 }
 
@@ -253,73 +253,114 @@ fn child(args: &BenchWorkersArgs, h: u64, mode: &str) -> Result<ModeResult> {
     })
 }
 
+/// The median of `v` (the upper one of an even count).
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+/// One bench mode: its child-process name and its row label.
+struct Mode {
+    name: String,
+    label: String,
+    /// Workers it runs (0 for the in-process pass).
+    workers: u32,
+    /// Threads or workers: the `n` of its efficiency.
+    n: u32,
+}
+
 fn horizon(args: &BenchWorkersArgs, h: u64, counts: &[u32]) -> Result<()> {
-    let s = child(args, h, "single")?;
-    println!(
-        "config: horizon {h}, {} cells x {} points, {} tasks, {:.3e} transitions",
-        s.cells, s.points, s.tasks, s.transitions
-    );
-    let (single, reference) = (s.wall, s.digest.clone());
-    println!("mode               wall_s   transitions/s  cpu    speedup  efficiency  overhead/task");
-    println!(
-        "single process x1  {single:<8.2} {:<14.3e} {:<6} {:<8} {:<11} -",
-        s.transitions as f64 / single,
-        format!("{:.0}%", 100.0 * s.cpu / single),
-        "1.00",
-        "1.00"
-    );
-    let mut one_worker = None;
+    let mut modes = vec![Mode {
+        name: "single".into(),
+        label: "single process x1".into(),
+        workers: 0,
+        n: 1,
+    }];
     for &n in counts {
-        let r = child(args, h, &n.to_string())?;
-        let wall = r.wall;
-        if r.digest != reference {
-            bail!(
-                "{n} workers gave digest {}, the single process {reference}",
-                r.digest
-            );
-        }
-        // Efficiency against one worker where it ran, else the single pass.
-        let base = if n == 1 {
-            *one_worker.insert(wall)
-        } else {
-            one_worker.unwrap_or(single)
-        };
-        let overhead_ms = if n == 1 {
-            format!("{:.3} ms", (wall - single) / s.tasks as f64 * 1e3)
-        } else {
-            "-".into()
-        };
-        println!(
-            "{:<18} {wall:<8.2} {:<14.3e} {:<6} {:<8.2} {:<11.2} {overhead_ms}",
-            format!("{n} worker(s) x1"),
-            s.transitions as f64 / wall,
-            format!("{:.0}%", 100.0 * r.cpu / wall),
-            single / wall,
-            base / (n as f64 * wall),
-        );
+        modes.push(Mode {
+            name: n.to_string(),
+            label: format!("{n} worker(s) x1"),
+            workers: n,
+            n,
+        });
         if n > 1 {
             // The same pass in one process on n threads: what the
             // machine gives n threads of this work with no distribution
             // at all (shared caches and memory), the ceiling for n workers.
-            let t = child(args, h, &format!("single{n}"))?;
-            if t.digest != reference {
-                bail!(
-                    "the single process on {n} threads gave digest {}, on 1 {reference}",
-                    t.digest
-                );
-            }
-            println!(
-                "{:<18} {:<8.2} {:<14.3e} {:<6} {:<8.2} {:<11.2} -",
-                format!("single process x{n}"),
-                t.wall,
-                s.transitions as f64 / t.wall,
-                format!("{:.0}%", 100.0 * t.cpu / t.wall),
-                single / t.wall,
-                single / (n as f64 * t.wall),
-            );
+            modes.push(Mode {
+                name: format!("single{n}"),
+                label: format!("single process x{n}"),
+                workers: 0,
+                n,
+            });
         }
     }
-    println!("all digests equal the single-process digest {reference}");
+    // runs[round][mode]: every mode once a round, so each round's ratios
+    // compare runs minutes apart, not a whole bench apart.
+    let rounds = args.rounds.max(1) as usize;
+    let mut runs: Vec<Vec<ModeResult>> = Vec::with_capacity(rounds);
+    let mut reference: Option<String> = None;
+    for _ in 0..rounds {
+        let mut round = Vec::with_capacity(modes.len());
+        for m in &modes {
+            let r = child(args, h, &m.name)?;
+            match &reference {
+                None => {
+                    println!(
+                        "config: horizon {h}, {} cells x {} points, {} tasks, {:.3e} transitions",
+                        r.cells, r.points, r.tasks, r.transitions
+                    );
+                    reference = Some(r.digest.clone());
+                }
+                Some(d) if *d != r.digest => bail!(
+                    "{} gave digest {}, the first single-process run {d}",
+                    m.label,
+                    r.digest
+                ),
+                Some(_) => {}
+            }
+            round.push(r);
+        }
+        runs.push(round);
+    }
+    let one_worker = modes.iter().position(|m| m.workers == 1);
+    let (tasks, transitions) = (runs[0][0].tasks, runs[0][0].transitions);
+    if rounds > 1 {
+        println!("{rounds} rounds: each row is the median over the rounds (range: fastest-slowest wall), its speedup, efficiency and overhead the medians of the rounds' own values");
+    }
+    println!(
+        "mode               wall_s   range_s        transitions/s  cpu    speedup  efficiency  overhead/task"
+    );
+    for (i, m) in modes.iter().enumerate() {
+        let col = |f: &dyn Fn(&[ModeResult]) -> f64| median(runs.iter().map(|r| f(r)).collect());
+        let wall = col(&|r| r[i].wall);
+        let (lo, hi) = runs.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), r| {
+            (lo.min(r[i].wall), hi.max(r[i].wall))
+        });
+        // Efficiency of workers against one worker where it ran, else
+        // (and for the in-process rows) against the 1-thread pass.
+        let base = match (m.workers, one_worker) {
+            (1.., Some(j)) => j,
+            _ => 0,
+        };
+        let overhead = match (m.workers, i) {
+            (1, _) => format!("{:.3} ms", col(&|r| (r[i].wall - r[0].wall) / tasks as f64 * 1e3)),
+            _ => "-".into(),
+        };
+        println!(
+            "{:<18} {wall:<8.2} {:<14} {:<14.3e} {:<6} {:<8.2} {:<11.2} {overhead}",
+            m.label,
+            format!("{lo:.2}-{hi:.2}"),
+            transitions as f64 / wall,
+            format!("{:.0}%", 100.0 * col(&|r| r[i].cpu / r[i].wall)),
+            col(&|r| r[0].wall / r[i].wall),
+            col(&|r| r[base].wall / (m.n as f64 * r[i].wall)),
+        );
+    }
+    println!(
+        "all digests equal the single-process digest {}",
+        reference.unwrap_or_default()
+    );
     Ok(())
 }
 
