@@ -534,6 +534,8 @@ pub struct Job {
     transitions_total: u64,
     /// Work per task of each step.
     per_task: Vec<u64>,
+    /// Work of each step, by `k`.
+    step_work: Vec<u64>,
     /// This coordinator's hold on the job (None for a complete job).
     lease: tokio::sync::Mutex<Option<JobLease>>,
 }
@@ -561,6 +563,7 @@ impl Job {
             store,
             transitions_total: work.iter().map(|w| w.0).sum(),
             per_task,
+            step_work: work.iter().map(|w| w.0).collect(),
             model,
             inputs,
             max_tasks_per_lease,
@@ -664,6 +667,13 @@ impl Job {
 
     pub fn transitions(&self) -> (u64, u64) {
         (self.lock().transitions_done, self.transitions_total)
+    }
+
+    /// Work (transitions, or grid lookups) of each step, indexed by `k`:
+    /// steps run from `K - 1` down to 0, so after `n` committed steps the
+    /// ones left are `k < K - n`.
+    pub fn step_work(&self) -> &[u64] {
+        &self.step_work
     }
 
     async fn commit(&self, m: &mut Manifest) -> Result<()> {

@@ -192,6 +192,8 @@ async fn show_progress(job: Arc<Job>, quiet: bool) {
     // Per-step wall and CPU: the utilisation line says whether the cores
     // were busy through the whole step (local workers run in this process).
     let (mut step_wall, mut step_cpu, mut step_done) = (Instant::now(), super::cpu_seconds(), done);
+    // (work, wall seconds) of every step this process saw whole.
+    let mut seen: Vec<(f64, f64)> = Vec::new();
     loop {
         tokio::time::sleep(Duration::from_millis(250)).await;
         let s = job.status();
@@ -205,13 +207,19 @@ async fn show_progress(job: Arc<Job>, quiet: bool) {
             s.workers.len()
         ));
         if s.steps_done > steps_seen {
+            // Several steps at once (a fast job) are one point of the fit.
+            let whole = s.steps_done == steps_seen + 1;
             steps_seen = s.steps_done;
             let (wall, cpu) = (step_wall.elapsed().as_secs_f64(), super::cpu_seconds() - step_cpu);
-            let (_, total) = job.transitions();
-            // The last step's rate predicts the rest: steps get longer
-            // (work grows as K - k) but the rate per transition holds.
-            let rate = done.saturating_sub(step_done) as f64 / wall.max(1e-9);
-            let eta = (total.saturating_sub(done)) as f64 / rate.max(1e-9);
+            let work = done.saturating_sub(step_done);
+            let rate = work as f64 / wall.max(1e-9);
+            if whole {
+                seen.push((work as f64, wall));
+            }
+            let left = job.step_work().len().saturating_sub(s.steps_done);
+            let remaining: Vec<f64> = job.step_work()[..left].iter().map(|&w| w as f64).collect();
+            let eta = eta_seconds(&seen, &remaining)
+                .unwrap_or_else(|| remaining.iter().sum::<f64>() / rate.max(1e-9));
             let line = format!(
                 "committed {} of {} steps (step {:.1} s, {:.2e} {}/s, CPU {:.0}% of {} cores; ETA {:.0} s)",
                 s.steps_done,
@@ -239,9 +247,82 @@ async fn show_progress(job: Arc<Job>, quiet: bool) {
     bar.finish_and_clear();
 }
 
+/// Seconds the `remaining` steps (their work) will take, predicted from the
+/// steps seen whole (work, wall seconds) by the least-squares line
+/// `wall = a work + b`; `None` with fewer than two distinct works (the
+/// caller then extrapolates the last step's rate).
+///
+/// A line, not a rate: a coordinated step `k` simulates `(K - k) m`
+/// transitions per task, `K - k - 1` of them after a policy decision, and
+/// fits once, so its wall is `c_t (K - k) m + c_d (K - k - 1) m + c_fit`,
+/// linear in its work with a negative intercept. The last step's rate
+/// alone (what this said before) under-predicted the paper preset's
+/// remaining time by a third after its first step (no decisions), the
+/// share of decisions growing with every step.
+fn eta_seconds(seen: &[(f64, f64)], remaining: &[f64]) -> Option<f64> {
+    let n = seen.len() as f64;
+    let (mx, my) = seen
+        .iter()
+        .fold((0.0, 0.0), |(x, y), &(w, t)| (x + w / n, y + t / n));
+    let (sxx, sxy) = seen.iter().fold((0.0, 0.0), |(xx, xy), &(w, t)| {
+        (xx + (w - mx) * (w - mx), xy + (w - mx) * (t - my))
+    });
+    // Distinct works, by more than rounding (uncoordinated steps are all
+    // alike: their rate is then the whole story).
+    if seen.len() < 2 || sxx <= 1e-12 * mx * mx * n {
+        return None;
+    }
+    let a = sxy / sxx;
+    let b = my - a * mx;
+    // A step never takes negative time; a non-increasing fit (noise on
+    // near-equal steps) is no better than the rate.
+    if a <= 0.0 {
+        return None;
+    }
+    Some(remaining.iter().map(|&w| (a * w + b).max(0.0)).sum())
+}
+
 /// A fresh token for local mode (workers in this process).
 fn random_token() -> Result<String> {
     let mut b = [0u8; 16];
     getrandom::fill(&mut b).map_err(|e| anyhow!("cannot draw a token: {e}"))?;
     Ok(hex::encode(b))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::eta_seconds;
+
+    /// Walls made by the model of a coordinated job (per-transition,
+    /// per-decision and per-task costs): the line recovers them exactly, where
+    /// the last step's rate does not.
+    #[test]
+    fn eta_follows_a_steps_decisions_not_only_its_transitions() {
+        let (horizon, m, tasks) = (15.0, 1e4, 100.0);
+        let (c_t, c_d, c_fit) = (1e-7, 2e-7, 1e-3);
+        let wall =
+            |k: f64| c_t * (horizon - k) * m * tasks + c_d * (horizon - k - 1.0) * m * tasks + c_fit * tasks;
+        let work = |k: f64| (horizon - k) * m * tasks;
+        let seen = [(work(14.0), wall(14.0)), (work(13.0), wall(13.0))];
+        let remaining: Vec<f64> = (0..13).map(|k| work(k as f64)).collect();
+        let truth: f64 = (0..13).map(|k| wall(k as f64)).sum();
+        let eta = eta_seconds(&seen, &remaining).unwrap();
+        assert!((eta - truth).abs() < 1e-9 * truth, "{eta} vs {truth}");
+        // The last step's rate says 13% less here (29.25 s of 33.8).
+        let by_rate = remaining.iter().sum::<f64>() * seen[1].1 / seen[1].0;
+        assert!(by_rate < 0.9 * truth, "{by_rate} vs {truth}");
+    }
+
+    #[test]
+    fn eta_needs_two_distinct_steps_and_a_rising_line() {
+        assert_eq!(eta_seconds(&[], &[1.0]), None);
+        assert_eq!(eta_seconds(&[(10.0, 1.0)], &[1.0]), None);
+        // Equal steps (an uncoordinated job): the rate is the answer.
+        assert_eq!(eta_seconds(&[(10.0, 1.0), (10.0, 1.2)], &[10.0]), None);
+        // Noise that makes the bigger step the faster one.
+        assert_eq!(eta_seconds(&[(10.0, 2.0), (11.0, 1.0)], &[10.0]), None);
+        // Never a negative step.
+        let e = eta_seconds(&[(10.0, 1.0), (20.0, 3.0)], &[1.0, 30.0]).unwrap();
+        assert!((e - 5.0).abs() < 1e-12, "{e}");
+    }
 }
