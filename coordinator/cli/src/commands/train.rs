@@ -256,9 +256,10 @@ async fn show_progress(job: Arc<Job>, quiet: bool) {
 /// transitions per task, `K - k - 1` of them after a policy decision, and
 /// fits once, so its wall is `c_t (K - k) m + c_d (K - k - 1) m + c_fit`,
 /// linear in its work with a negative intercept. The last step's rate
-/// alone (what this said before) under-predicted the paper preset's
-/// remaining time by a third after its first step (no decisions), the
-/// share of decisions growing with every step.
+/// alone (what this said before) put the paper preset's other 14 steps
+/// at 2,395 s after its first (no decisions), where the line through its
+/// first four puts them at 3,380 s: the share of decisions grows with
+/// every step.
 fn eta_seconds(seen: &[(f64, f64)], remaining: &[f64]) -> Option<f64> {
     let n = seen.len() as f64;
     let (mx, my) = seen
