@@ -530,11 +530,9 @@ pub struct Job {
     /// Wakes lease requests waiting for work: a step started, tasks went
     /// back to pending, or the job ended.
     pub leasable: tokio::sync::Notify,
-    /// Work of the whole job: transitions (coordinated) or grid lookups.
-    transitions_total: u64,
     /// Work per task of each step.
     per_task: Vec<u64>,
-    /// Work of each step, by `k`.
+    /// Work of each step, by `k`: transitions (coordinated) or grid lookups.
     step_work: Vec<u64>,
     /// This coordinator's hold on the job (None for a complete job).
     lease: tokio::sync::Mutex<Option<JobLease>>,
@@ -561,7 +559,6 @@ impl Job {
         Arc::new(Job {
             name: m.job.clone(),
             store,
-            transitions_total: work.iter().map(|w| w.0).sum(),
             per_task,
             step_work: work.iter().map(|w| w.0).collect(),
             model,
@@ -613,7 +610,7 @@ impl Job {
         let (t0, d0) = st.rate[0];
         let dt = now.duration_since(t0).as_secs_f64();
         let tps = if dt > 0.5 { (done - d0) as f64 / dt } else { 0.0 };
-        let remaining = self.transitions_total.saturating_sub(done) as f64;
+        let remaining = self.transitions_total().saturating_sub(done) as f64;
         let eta_s = if tps > 0.0 { remaining / tps } else { -1.0 };
         let Counts {
             total,
@@ -666,7 +663,12 @@ impl Job {
     }
 
     pub fn transitions(&self) -> (u64, u64) {
-        (self.lock().transitions_done, self.transitions_total)
+        (self.lock().transitions_done, self.transitions_total())
+    }
+
+    /// Work of the whole job: transitions (coordinated) or grid lookups.
+    fn transitions_total(&self) -> u64 {
+        self.step_work.iter().sum()
     }
 
     /// Work (transitions, or grid lookups) of each step, indexed by `k`:

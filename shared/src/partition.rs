@@ -145,7 +145,7 @@ pub struct Partition {
     per_combo: usize,
     thresholds: [Vec<f64>; 3],
     /// `thresholds` again, each node's run padded to [`PAD`] (see
-    /// [`Padded`]); built from `thresholds` wherever they are set.
+    /// [`Padded`]); built with them in [`Partition::with_cells`].
     padded: Padded,
     boxes: Vec<CellBox>,
 }
@@ -242,7 +242,7 @@ impl Partition {
             return mismatch("seed", cfg.seed.to_string(), mesh.seed().to_string());
         }
 
-        let mut part = Self::skeleton(p.cells, p.points_per_cell, cfg.regression.symmetry)?;
+        let part = Self::skeleton(p.cells, p.points_per_cell, cfg.regression.symmetry)?;
         if mesh.kept_pairs() != part.kept.as_slice() {
             return Err(PartitionError::MeshMismatch(
                 "kept quadrant combinations differ".into(),
@@ -263,10 +263,7 @@ impl Partition {
         for block in mesh.points_mut().chunks_mut(per) {
             split_level(block, 0, &split, &mut thresholds, &mut boxes);
         }
-        part.padded = Padded::new(&part.split, &thresholds);
-        part.thresholds = thresholds;
-        part.boxes = boxes;
-        Ok(part)
+        Ok(part.with_cells(thresholds, boxes))
     }
 
     /// Generates the mesh of `cfg` and partitions it.
@@ -274,6 +271,15 @@ impl Partition {
         let mut mesh = Mesh::generate(cfg)?;
         let part = Self::new(cfg, &mut mesh)?;
         Ok((mesh, part))
+    }
+
+    /// The skeleton with its thresholds (and their padded table, which is
+    /// derived from them and set nowhere else) and boxes.
+    fn with_cells(mut self, thresholds: [Vec<f64>; 3], boxes: Vec<CellBox>) -> Self {
+        self.padded = Padded::new(&self.split, &thresholds);
+        self.thresholds = thresholds;
+        self.boxes = boxes;
+        self
     }
 
     /// Everything but thresholds and boxes, from L, m and the symmetry mode.
@@ -344,13 +350,12 @@ impl Partition {
                 ),
             ));
         }
-        let mut part =
-            Self::skeleton(spec.cells, spec.points_per_cell, spec.symmetry).map_err(|e| match e {
-                PartitionError::Mesh(MeshError::Invalid { field, rule }) => {
-                    spec_err(field.replace("partition.", "").replace("regression.", ""), rule)
-                }
-                other => other,
-            })?;
+        let part = Self::skeleton(spec.cells, spec.points_per_cell, spec.symmetry).map_err(|e| match e {
+            PartitionError::Mesh(MeshError::Invalid { field, rule }) => {
+                spec_err(field.replace("partition.", "").replace("regression.", ""), rule)
+            }
+            other => other,
+        })?;
         if spec.points_per_cell == 0 {
             return Err(spec_err("points_per_cell", "must be at least 1"));
         }
@@ -423,10 +428,7 @@ impl Partition {
                 }
             }
         }
-        part.padded = Padded::new(&part.split, &spec.thresholds);
-        part.thresholds = spec.thresholds;
-        part.boxes = spec.boxes;
-        Ok(part)
+        Ok(part.with_cells(spec.thresholds, spec.boxes))
     }
 
     /// Number of cells, `n_kept * L_2 * L_5 * L_6`.

@@ -297,7 +297,7 @@ fn horizon(args: &BenchWorkersArgs, h: u64, counts: &[u32]) -> Result<()> {
     }
     // runs[round][mode]: every mode once a round, so each round's ratios
     // compare runs minutes apart, not a whole bench apart.
-    let rounds = args.rounds.max(1) as usize;
+    let rounds = args.rounds as usize; // at least 1: clap's range
     let mut runs: Vec<Vec<ModeResult>> = Vec::with_capacity(rounds);
     let mut reference: Option<String> = None;
     for _ in 0..rounds {
@@ -343,8 +343,8 @@ fn horizon(args: &BenchWorkersArgs, h: u64, counts: &[u32]) -> Result<()> {
             (1.., Some(j)) => j,
             _ => 0,
         };
-        let overhead = match (m.workers, i) {
-            (1, _) => format!("{:.3} ms", col(&|r| (r[i].wall - r[0].wall) / tasks as f64 * 1e3)),
+        let overhead = match m.workers {
+            1 => format!("{:.3} ms", col(&|r| (r[i].wall - r[0].wall) / tasks as f64 * 1e3)),
             _ => "-".into(),
         };
         println!(
