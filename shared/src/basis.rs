@@ -19,35 +19,52 @@ pub const fn product_index(a: usize, b: usize) -> usize {
     1 + N_CHI + a * N_CHI - a * (a.saturating_sub(1)) / 2 - a + b
 }
 
+/// The pairs `(a, b)` of the product terms, in basis order (index
+/// `1 + N_CHI + i` is `chi[a] * chi[b]` for `PRODUCT_PAIRS[i] = (a, b)`).
+pub const PRODUCT_PAIRS: [(usize, usize); N_BASIS - 1 - N_CHI] = {
+    let mut p = [(0, 0); N_BASIS - 1 - N_CHI];
+    let (mut a, mut k) = (0, 0);
+    while a < N_CHI {
+        let mut b = a;
+        while b < N_CHI {
+            p[k] = (a, b);
+            k += 1;
+            b += 1;
+        }
+        a += 1;
+    }
+    p
+};
+
 /// The pair `(a, b)` of basis index `k` in `1 + N_CHI..N_BASIS`, or `None`
 /// for the intercept and the linear terms.
 pub fn product_pair(k: usize) -> Option<(usize, usize)> {
-    let mut idx = 1 + N_CHI;
-    for a in 0..N_CHI {
-        for b in a..N_CHI {
-            if idx == k {
-                return Some((a, b));
-            }
-            idx += 1;
-        }
-    }
-    None
+    PRODUCT_PAIRS.get(k.checked_sub(1 + N_CHI)?).copied()
 }
 
 /// The 36 basis values at `chi`.
 #[inline]
 pub fn quadratic_basis(chi: &[f64; N_CHI]) -> [f64; N_BASIS] {
-    let mut out = [0.0; N_BASIS];
-    out[0] = 1.0;
-    out[1..=N_CHI].copy_from_slice(chi);
-    let mut k = 1 + N_CHI;
-    for a in 0..N_CHI {
-        for b in a..N_CHI {
-            out[k] = chi[a] * chi[b];
-            k += 1;
+    let mut out = [[0.0; 1]; N_BASIS];
+    quadratic_basis_lanes(&chi.map(|x| [x]), &mut out);
+    out.map(|[b]| b)
+}
+
+/// [`quadratic_basis`] of `L` points at once, transposed: `xt[j][t]` is
+/// coordinate `j` of point `t`, `out[term][t]` (an out-parameter: the
+/// 1.2 KB array returned by value was copied with `memcpy`). Each lane forms the
+/// products `quadratic_basis` forms, so the bits are the same; written over
+/// lanes so that the compiler emits `L`-lane products (the decision loop
+/// evaluates four states of one cell together).
+#[inline(always)]
+pub fn quadratic_basis_lanes<const L: usize>(xt: &[[f64; L]; N_CHI], out: &mut [[f64; L]; N_BASIS]) {
+    out[0] = [1.0; L];
+    out[1..=N_CHI].copy_from_slice(xt);
+    for (o, &(a, b)) in out[1 + N_CHI..].iter_mut().zip(&PRODUCT_PAIRS) {
+        for t in 0..L {
+            o[t] = xt[a][t] * xt[b][t];
         }
     }
-    out
 }
 
 /// `dot(coef, quadratic_basis(chi))`, evaluated in nested (Horner-like) form
@@ -73,6 +90,31 @@ pub fn eval_quadratic(coef: &[f64; N_BASIS], chi: &[f64; N_CHI]) -> f64 {
 mod tests {
     use super::*;
     use crate::rng::{Purpose, Stream};
+
+    #[test]
+    fn lanes_are_the_one_point_basis_bit_for_bit() {
+        let mut rng = Stream::new(2, Purpose::Test, &[]);
+        for _ in 0..1000 {
+            let pts: [[f64; N_CHI]; 4] =
+                std::array::from_fn(|_| std::array::from_fn(|_| rng.uniform_in(-300.0, 300.0)));
+            let xt: [[f64; 4]; N_CHI] = std::array::from_fn(|j| std::array::from_fn(|t| pts[t][j]));
+            let mut out = [[0.0; 4]; N_BASIS];
+            quadratic_basis_lanes(&xt, &mut out);
+            for (t, p) in pts.iter().enumerate() {
+                let one = quadratic_basis(p);
+                for k in 0..N_BASIS {
+                    assert_eq!(out[k][t].to_bits(), one[k].to_bits(), "term {k} lane {t}");
+                }
+            }
+        }
+        // The table is the lexicographic (a <= b) order the layout documents.
+        for (i, &(a, b)) in PRODUCT_PAIRS.iter().enumerate() {
+            assert_eq!(product_index(a, b), 1 + N_CHI + i);
+            assert_eq!(product_pair(1 + N_CHI + i), Some((a, b)));
+        }
+        assert_eq!(product_pair(N_CHI), None);
+        assert_eq!(product_pair(N_BASIS), None);
+    }
 
     #[test]
     fn layout_matches_spec_order() {

@@ -11,7 +11,7 @@
 //! a magic header, a schema number and a postcard body; the content digest
 //! (SHA-256) covers coefficients, config, roll library and seed only.
 
-use crate::basis::{quadratic_basis, N_BASIS, N_CHI};
+use crate::basis::{quadratic_basis, quadratic_basis_lanes, N_BASIS, N_CHI};
 use crate::codec::{self, CodecError, Schema};
 use crate::config::Config;
 use crate::decoupled::{DecoupledValues, N_FEATURES};
@@ -91,6 +91,32 @@ fn argmin_allowed(acc: &[f64; ACTION_SLOTS], allowed: u16) -> (usize, f64) {
         bv = if take { v } else { bv };
     }
     (bs, bv)
+}
+
+/// [`argmin_allowed`] of four states at once, `sums[slot][state]`: the
+/// same choice per state, as 4-lane bit selects (one state at a time, the
+/// nine slots' scalar selects were 5% of a training run; written with
+/// masks because the compiler leaves boolean selects scalar here). An
+/// unallowed slot competes as `+inf`, which never beats the running
+/// minimum (it starts at `+inf`), exactly as a skipped slot; the value kept
+/// is the slot's own.
+#[inline(always)]
+fn argmin_allowed4(sums: &[[f64; 4]; ACTION_SLOTS], allowed: [u16; 4]) -> [(usize, f64); 4] {
+    let select = |m: u64, a: f64, b: f64| f64::from_bits((a.to_bits() & m) | (b.to_bits() & !m));
+    let allowed = allowed.map(u64::from);
+    let inf = f64::INFINITY;
+    let (mut bs, mut bc, mut bv) = ([u64::MAX; 4], [inf; 4], [inf; 4]);
+    for (slot, v) in sums.iter().enumerate() {
+        let ok: [u64; 4] = std::array::from_fn(|t| 0u64.wrapping_sub((allowed[t] >> slot) & 1));
+        let c: [f64; 4] = std::array::from_fn(|t| select(ok[t], v[t], inf));
+        let take: [u64; 4] = std::array::from_fn(|t| 0u64.wrapping_sub((c[t] < bc[t]) as u64));
+        for t in 0..4 {
+            bc[t] = select(take[t], c[t], bc[t]);
+            bv[t] = select(take[t], v[t], bv[t]);
+            bs[t] = (slot as u64 & take[t]) | (bs[t] & !take[t]);
+        }
+    }
+    std::array::from_fn(|t| (usize::try_from(bs[t]).unwrap_or(usize::MAX), bv[t]))
 }
 
 /// Coefficients of one `Q_k` for every kept roll pair, cell and action slot.
@@ -691,20 +717,9 @@ impl QEvaluator {
         // Basis transposed (term, state) and sums as (slot, state): the
         // four states of a term are one 4-lane vector, the nine slots nine
         // independent accumulators.
-        // Built from the transposed coordinates with 4-lane products (each
-        // lane the product `quadratic_basis` forms, so the same bits), not
-        // as four scalar bases written lane by lane: those 144 scalar
-        // stores were each reloaded as part of a vector.
         let xt: [[f64; 4]; N_CHI] = std::array::from_fn(|j| std::array::from_fn(|t| ls[t].x[j]));
-        let mut bt = [[1.0f64; 4]; N_BASIS];
-        bt[1..=N_CHI].copy_from_slice(&xt);
-        let mut k = 1 + N_CHI;
-        for a in 0..N_CHI {
-            for b in a..N_CHI {
-                bt[k] = std::array::from_fn(|t| xt[a][t] * xt[b][t]);
-                k += 1;
-            }
-        }
+        let mut bt = [[0.0; 4]; N_BASIS];
+        quadratic_basis_lanes(&xt, &mut bt);
         let o = ls[0].block as usize * nt * ACTION_SLOTS;
         let block = &q.coef[o..o + nt * ACTION_SLOTS];
         let mut sums = [[0.0f64; 4]; ACTION_SLOTS];
@@ -715,18 +730,21 @@ impl QEvaluator {
                 }
             }
         }
-        let mut best = [(0, 0.0); 4];
-        for (t, b) in best.iter_mut().enumerate() {
-            let mut acc = [0.0; ACTION_SLOTS];
-            for (a, s) in acc.iter_mut().zip(&sums) {
-                *a = s[t];
+        if nt > N_BASIS {
+            // `add_features` lane by lane: the same two products per
+            // (slot, state), in its order.
+            let rows = &block[N_BASIS * ACTION_SLOTS..];
+            for (slot, acc) in sums.iter_mut().enumerate() {
+                for t in 0..4 {
+                    acc[t] += rows[slot] * ls[t].feat[0][slot / 3];
+                    acc[t] += rows[ACTION_SLOTS + slot] * ls[t].feat[1][slot % 3];
+                }
             }
-            if nt > N_BASIS {
-                Self::add_features(&block[N_BASIS * ACTION_SLOTS..], &ls[t].feat, &mut acc);
-            }
-            *b = argmin_allowed(&acc, allowed_slots(&self.rolls, ls[t].rp));
         }
-        best
+        argmin_allowed4(
+            &sums,
+            std::array::from_fn(|t| allowed_slots(&self.rolls, ls[t].rp)),
+        )
     }
 
     /// Maps the canonical decision back to the state's own frame.
@@ -1000,6 +1018,75 @@ mod tests {
                         );
                     }
                     assert_eq!(m >> ACTION_SLOTS, 0);
+                }
+            }
+        }
+    }
+
+    /// A value drawn from a mix of ordinary numbers and the edge cases the
+    /// selects must order like the scalar comparisons: +-0, +-inf, NaN,
+    /// and ties (a few repeated values).
+    fn edgy(rng: &mut Stream) -> f64 {
+        match rng.below(10) {
+            0 => [0.0, -0.0, f64::INFINITY, f64::NEG_INFINITY, f64::NAN][rng.below(5)],
+            1..=3 => [1.5, -2.25, 7.0][rng.below(3)],
+            _ => rng.uniform_in(-10.0, 10.0),
+        }
+    }
+
+    #[test]
+    fn four_lane_argmin_is_the_scalar_argmin_bit_for_bit() {
+        let mut rng = Stream::new(6, Purpose::Test, &[]);
+        for _ in 0..20_000 {
+            let sums: [[f64; 4]; ACTION_SLOTS] =
+                std::array::from_fn(|_| std::array::from_fn(|_| edgy(&mut rng)));
+            // Any mask, including none allowed and all allowed.
+            let allowed: [u16; 4] = std::array::from_fn(|_| rng.below(1 << ACTION_SLOTS) as u16);
+            let four = argmin_allowed4(&sums, allowed);
+            for t in 0..4 {
+                let lane: [f64; ACTION_SLOTS] = std::array::from_fn(|slot| sums[slot][t]);
+                let (slot, v) = argmin_allowed(&lane, allowed[t]);
+                assert_eq!(four[t].0, slot, "lane {t} of {sums:?} mask {:b}", allowed[t]);
+                assert_eq!(four[t].1.to_bits(), v.to_bits(), "lane {t} of {sums:?}");
+            }
+        }
+    }
+
+    /// The four-state evaluation (grouped states of one block) gives each
+    /// state the slot and value bits of evaluating it alone, with and
+    /// without the two decoupled-feature terms, and with states repeated
+    /// within a group.
+    #[test]
+    fn four_state_evaluation_is_one_state_evaluation_bit_for_bit() {
+        let (_, ev, q36) = setup(crate::config::Symmetry::Paper);
+        let mut rng = Stream::new(7, Purpose::Test, &[]);
+        let (nrp, nc) = (q36.n_roll_pairs, q36.n_cells);
+        let mut q38 = StepQ::zeros_with(0, nrp, nc, N_BASIS + 2);
+        for x in q38.coef.iter_mut() {
+            *x = rng.uniform_in(-1.0, 1.0);
+        }
+        for (q, nt) in [(&q36, N_BASIS), (&q38, N_BASIS + 2)] {
+            assert_eq!(q.n_terms(), nt);
+            for _ in 0..2_000 {
+                let block = rng.below(nrp * nc) as u32;
+                let rpi = block as usize / nc;
+                let mut located = || Located {
+                    map: crate::symmetry::SymmetryMap::Identity,
+                    rp: ev.sym.roll_pairs()[rpi],
+                    block,
+                    x: std::array::from_fn(|_| edgy(&mut rng)),
+                    feat: std::array::from_fn(|_| std::array::from_fn(|_| rng.uniform_in(-5.0, 5.0))),
+                };
+                let mut ls: Vec<Located> = (0..4).map(|_| located()).collect();
+                if rng.below(4) == 0 {
+                    ls[3] = ls[1];
+                }
+                let refs: [&Located; 4] = std::array::from_fn(|t| &ls[t]);
+                let four = ev.evaluate4(q, nt, &refs);
+                for t in 0..4 {
+                    let (slot, v) = ev.evaluate(q, nt, &ls[t]);
+                    assert_eq!(four[t].0, slot, "state {t}, {nt} terms");
+                    assert_eq!(four[t].1.to_bits(), v.to_bits(), "state {t}, {nt} terms");
                 }
             }
         }

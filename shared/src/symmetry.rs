@@ -63,13 +63,17 @@ impl SymmetryMap {
         }
     }
 
-    /// The action map; also its own inverse.
+    /// The action map; also its own inverse. Selects, as in [`Self::apply`]:
+    /// the map of successive decisions is unpredictable.
+    #[inline(always)]
     pub fn apply_action(self, a: JointAction, rolls: &RollSet) -> JointAction {
-        match self {
-            SymmetryMap::Identity => a,
-            SymmetryMap::Reflect => a.reflect(rolls),
-            SymmetryMap::Relabel => a.relabel(),
-            SymmetryMap::ReflectRelabel => a.reflect(rolls).relabel(),
+        let (reflect, relabel) = self.parts();
+        let r = a.reflect(rolls);
+        let b = if reflect { r } else { a };
+        if relabel {
+            b.relabel()
+        } else {
+            b
         }
     }
 }
@@ -300,6 +304,26 @@ mod tests {
             };
             for g in SymmetryMap::ORDER {
                 assert_eq!(bits(&g.apply(&s, &rs)), bits(&composed(g, &s, &rs)), "{g:?} {e}");
+            }
+        }
+    }
+
+    #[test]
+    fn action_map_is_the_composition_of_reflection_and_relabelling() {
+        let rs = rolls();
+        for u1 in 0..5 {
+            for u2 in 0..5 {
+                let a = JointAction([u1, u2]);
+                for g in SymmetryMap::ORDER {
+                    let want = match g {
+                        SymmetryMap::Identity => a,
+                        SymmetryMap::Reflect => a.reflect(&rs),
+                        SymmetryMap::Relabel => a.relabel(),
+                        SymmetryMap::ReflectRelabel => a.reflect(&rs).relabel(),
+                    };
+                    assert_eq!(g.apply_action(a, &rs), want, "{g:?} {a:?}");
+                    assert_eq!(g.apply_action(want, &rs), a, "{g:?} is its own inverse");
+                }
             }
         }
     }
