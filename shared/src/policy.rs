@@ -674,13 +674,20 @@ impl QEvaluator {
     }
 
     /// Adds the feature terms (rows 36, 37 of a 38-term block) to the nine
-    /// sums: slot `(d1, d2)` reads UAV 1's value of action `d1` and UAV 2's
-    /// of `d2`. After the basis terms, in one fixed order everywhere.
+    /// sums of each of `L` states (`acc[slot][state]`): slot `(d1, d2)`
+    /// reads UAV 1's value of action `d1` and UAV 2's of `d2`. After the
+    /// basis terms, in one fixed order everywhere.
     #[inline(always)]
-    fn add_features(rows: &[f64], feat: &[[f64; 3]; N_FEATURES], acc: &mut [f64; ACTION_SLOTS]) {
+    fn add_features<const L: usize>(
+        rows: &[f64],
+        feat: [&[[f64; 3]; N_FEATURES]; L],
+        acc: &mut [[f64; L]; ACTION_SLOTS],
+    ) {
         for (slot, a) in acc.iter_mut().enumerate() {
-            *a += rows[slot] * feat[0][slot / 3];
-            *a += rows[ACTION_SLOTS + slot] * feat[1][slot % 3];
+            for t in 0..L {
+                a[t] += rows[slot] * feat[t][0][slot / 3];
+                a[t] += rows[ACTION_SLOTS + slot] * feat[t][1][slot % 3];
+            }
         }
     }
 
@@ -705,7 +712,9 @@ impl QEvaluator {
             }
         }
         if nt > N_BASIS {
-            Self::add_features(&block[N_BASIS * ACTION_SLOTS..], &l.feat, &mut acc);
+            let mut lanes = acc.map(|v| [v]);
+            Self::add_features(&block[N_BASIS * ACTION_SLOTS..], [&l.feat], &mut lanes);
+            acc = lanes.map(|[v]| v);
         }
         acc
     }
@@ -731,15 +740,8 @@ impl QEvaluator {
             }
         }
         if nt > N_BASIS {
-            // `add_features` lane by lane: the same two products per
-            // (slot, state), in its order.
-            let rows = &block[N_BASIS * ACTION_SLOTS..];
-            for (slot, acc) in sums.iter_mut().enumerate() {
-                for t in 0..4 {
-                    acc[t] += rows[slot] * ls[t].feat[0][slot / 3];
-                    acc[t] += rows[ACTION_SLOTS + slot] * ls[t].feat[1][slot % 3];
-                }
-            }
+            let feat = std::array::from_fn(|t| &ls[t].feat);
+            Self::add_features(&block[N_BASIS * ACTION_SLOTS..], feat, &mut sums);
         }
         argmin_allowed4(
             &sums,
