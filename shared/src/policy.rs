@@ -119,6 +119,39 @@ fn argmin_allowed4(sums: &[[f64; 4]; ACTION_SLOTS], allowed: [u16; 4]) -> [(usiz
     std::array::from_fn(|t| (usize::try_from(bs[t]).unwrap_or(usize::MAX), bv[t]))
 }
 
+/// The allowed offsets `d = u - r + 1` of one UAV at roll `r`, as
+/// `(first, count)`: `d = 0` needs a roll below, `d = 2` one above.
+#[inline(always)]
+fn allowed_span(rolls: &RollSet, r: RollIndex) -> (usize, usize) {
+    let first = usize::from(r == 0);
+    let end: usize = if (r as usize + 1) < rolls.len() { 3 } else { 2 };
+    (first, end.saturating_sub(first))
+}
+
+/// Four states' sums of the slots `d1 * 3 + d2` with `d1` in
+/// `A1..A1 + N1` and `d2` in `A2..A2 + N2`, term by term in the block's
+/// order (each sum's order of operations is that of the nine-slot loop;
+/// the other slots are not touched). Constant spans, so each case is
+/// unrolled with its sums in registers.
+#[inline(always)]
+fn mac4<const A1: usize, const N1: usize, const A2: usize, const N2: usize>(
+    bt: &[[f64; 4]; N_BASIS],
+    block: &[f64],
+    sums: &mut [[f64; 4]; ACTION_SLOTS],
+) {
+    for (bv, row) in bt.iter().zip(block.chunks_exact(ACTION_SLOTS)) {
+        for d1 in A1..A1 + N1 {
+            for d2 in A2..A2 + N2 {
+                let s = d1 * 3 + d2;
+                let r = row[s];
+                for t in 0..4 {
+                    sums[s][t] += r * bv[t];
+                }
+            }
+        }
+    }
+}
+
 /// Coefficients of one `Q_k` for every kept roll pair, cell and action slot.
 /// Unallowed slots hold zeros and are never evaluated.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -732,12 +765,24 @@ impl QEvaluator {
         let o = ls[0].block as usize * nt * ACTION_SLOTS;
         let block = &q.coef[o..o + nt * ACTION_SLOTS];
         let mut sums = [[0.0f64; 4]; ACTION_SLOTS];
-        for (bv, row) in bt.iter().zip(block.chunks_exact(ACTION_SLOTS)) {
-            for (acc, &r) in sums.iter_mut().zip(row) {
-                for t in 0..4 {
-                    acc[t] += r * bv[t];
-                }
-            }
+        // Only the allowed slots (one roll pair per block): a UAV at an end
+        // of the roll set has two actions, not three, so a block at an end
+        // needs six or four of the nine sums. Unallowed sums stay 0 and the
+        // argmin masks them, as before.
+        let rows = allowed_span(&self.rolls, ls[0].rp.0[0]);
+        let cols = allowed_span(&self.rolls, ls[0].rp.0[1]);
+        match (rows, cols) {
+            ((0, 3), (0, 3)) => mac4::<0, 3, 0, 3>(&bt, block, &mut sums),
+            ((0, 3), (1, 2)) => mac4::<0, 3, 1, 2>(&bt, block, &mut sums),
+            ((0, 3), (0, 2)) => mac4::<0, 3, 0, 2>(&bt, block, &mut sums),
+            ((1, 2), (0, 3)) => mac4::<1, 2, 0, 3>(&bt, block, &mut sums),
+            ((1, 2), (1, 2)) => mac4::<1, 2, 1, 2>(&bt, block, &mut sums),
+            ((1, 2), (0, 2)) => mac4::<1, 2, 0, 2>(&bt, block, &mut sums),
+            ((0, 2), (0, 3)) => mac4::<0, 2, 0, 3>(&bt, block, &mut sums),
+            ((0, 2), (1, 2)) => mac4::<0, 2, 1, 2>(&bt, block, &mut sums),
+            ((0, 2), (0, 2)) => mac4::<0, 2, 0, 2>(&bt, block, &mut sums),
+            // A one-roll set: every slot, of which the argmin keeps one.
+            _ => mac4::<0, 3, 0, 3>(&bt, block, &mut sums),
         }
         if nt > N_BASIS {
             let feat = std::array::from_fn(|t| &ls[t].feat);
@@ -1089,6 +1134,32 @@ mod tests {
                     let (slot, v) = ev.evaluate(q, nt, &ls[t]);
                     assert_eq!(four[t].0, slot, "state {t}, {nt} terms");
                     assert_eq!(four[t].1.to_bits(), v.to_bits(), "state {t}, {nt} terms");
+                }
+            }
+        }
+    }
+
+    /// The spans `evaluate4` sums over are the argmin's allowed slots, for
+    /// every roll pair of sets of one to seven rolls.
+    #[test]
+    fn allowed_spans_are_the_allowed_slots() {
+        for n in 1..=7usize {
+            let deg: Vec<f64> = (0..n).map(|i| 15.0 * i as f64 - 45.0).collect();
+            let rolls = RollSet::new(&deg);
+            for r1 in 0..n as RollIndex {
+                for r2 in 0..n as RollIndex {
+                    let ((a1, n1), (a2, n2)) = (allowed_span(&rolls, r1), allowed_span(&rolls, r2));
+                    let mut m = 0u16;
+                    for d1 in a1..a1 + n1 {
+                        for d2 in a2..a2 + n2 {
+                            m |= 1 << (d1 * 3 + d2);
+                        }
+                    }
+                    assert_eq!(
+                        m,
+                        allowed_slots(&rolls, RollPair([r1, r2])),
+                        "n {n}, rolls ({r1}, {r2})"
+                    );
                 }
             }
         }
