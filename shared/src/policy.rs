@@ -66,8 +66,11 @@ pub fn slot_action(rolls: &RollSet, rp: RollPair, slot: usize) -> Option<JointAc
 /// argmin's filter as one mask per state instead of nine range checks.
 #[inline(always)]
 fn allowed_slots(rolls: &RollSet, rp: RollPair) -> u16 {
-    let n = rolls.len();
-    let side = |r: u8| -> u16 { (r > 0) as u16 | 2 | (((r as usize + 1) < n) as u16) << 2 };
+    // Bit `d` of a side: offset `d` allowed for that UAV ([`allowed_span`]).
+    let side = |r: RollIndex| -> u16 {
+        let (first, count) = allowed_span(rolls, r);
+        ((1u16 << count) - 1) << first
+    };
     let (rows, cols) = (side(rp.0[0]), side(rp.0[1]));
     let mut m = 0u16;
     for row in 0..3 {
@@ -788,10 +791,8 @@ impl QEvaluator {
             let feat = std::array::from_fn(|t| &ls[t].feat);
             Self::add_features(&block[N_BASIS * ACTION_SLOTS..], feat, &mut sums);
         }
-        argmin_allowed4(
-            &sums,
-            std::array::from_fn(|t| allowed_slots(&self.rolls, ls[t].rp)),
-        )
+        // One block, so one roll pair and one mask for the four states.
+        argmin_allowed4(&sums, [allowed_slots(&self.rolls, ls[0].rp); 4])
     }
 
     /// Maps the canonical decision back to the state's own frame.
