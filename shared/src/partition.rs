@@ -150,6 +150,18 @@ pub struct Partition {
     boxes: Vec<CellBox>,
 }
 
+/// What [`Partition::cells_of`] writes for a state outside the kept cells.
+pub const NO_CELL: u32 = u32::MAX;
+
+/// The group of `x` at a padded tree node: how many of the node's
+/// thresholds it reaches (`x >= NaN` is false, so padding counts nothing;
+/// a node past the table, as at a level of one group, counts 0).
+#[inline(always)]
+fn padded_group(level: &[[f64; PAD]], node: usize, x: f64) -> usize {
+    let t = level.get(node).unwrap_or(&[f64::NAN; PAD]);
+    (x >= t[0]) as usize + (x >= t[1]) as usize + (x >= t[2]) as usize + (x >= t[3]) as usize
+}
+
 /// Thresholds per tree node in the padded table: a level of up to
 /// `PAD + 1` groups (every preset's, and every split the paper uses).
 const PAD: usize = 4;
@@ -441,9 +453,7 @@ impl Partition {
     /// kept (canonicalise first). No allocation; a handful of comparisons.
     #[inline(always)]
     pub fn cell_of(&self, chi: &[f64; 7]) -> Option<CellId> {
-        let c1 = self.pos_cell[0][(chi[0] < 0.0) as usize][(chi[1] < 0.0) as usize] as usize;
-        let c2 = self.pos_cell[1][(chi[3] < 0.0) as usize][(chi[4] < 0.0) as usize] as usize;
-        let slot = self.combo_slot[c1 * self.n2 + c2];
+        let slot = self.combo_root(chi[0], chi[1], chi[3], chi[4]);
         if slot == NOT_KEPT {
             return None;
         }
@@ -453,13 +463,7 @@ impl Partition {
         match &self.padded.levels {
             Some(levels) => {
                 for (l, level) in levels.iter().enumerate() {
-                    let x = chi[QUANTILE_COORDS[l]];
-                    let t = level.get(node).unwrap_or(&[f64::NAN; PAD]);
-                    let g = (x >= t[0]) as usize
-                        + (x >= t[1]) as usize
-                        + (x >= t[2]) as usize
-                        + (x >= t[3]) as usize;
-                    node = node * self.split[l] + g;
+                    node = node * self.split[l] + padded_group(level, node, chi[QUANTILE_COORDS[l]]);
                 }
             }
             None => {
@@ -476,6 +480,56 @@ impl Partition {
             }
         }
         Some(node as CellId)
+    }
+
+    /// The kept index of the position cells of `(x1, y1)` and `(x2, y2)`
+    /// (the root of the tree below), or [`NOT_KEPT`].
+    #[inline(always)]
+    fn combo_root(&self, x1: f64, y1: f64, x2: f64, y2: f64) -> u32 {
+        let c1 = self.pos_cell[0][(x1 < 0.0) as usize][(y1 < 0.0) as usize] as usize;
+        let c2 = self.pos_cell[1][(x2 < 0.0) as usize][(y2 < 0.0) as usize] as usize;
+        self.combo_slot[c1 * self.n2 + c2]
+    }
+
+    /// [`Partition::cell_of`] of many states given as the columns of
+    /// `chi`: `out[i]` is state `i`'s cell, or [`NO_CELL`]. Same cells bit
+    /// for bit, but level by level across the batch: one state's descent
+    /// is a chain of dependent loads and compares (20% of the decision
+    /// loop, measured), and the short loop of one level lets the CPU
+    /// overlap the chains of many states. A level of one group is skipped
+    /// (its group is always 0).
+    pub fn cells_of(&self, chi: [&[f64]; 7], out: &mut Vec<u32>) {
+        let n = chi[0].len();
+        out.clear();
+        let Some(levels) = &self.padded.levels else {
+            // Wide splits: one state at a time, walking the runs.
+            out.extend((0..n).map(|i| {
+                let x: [f64; 7] = std::array::from_fn(|j| chi[j][i]);
+                self.cell_of(&x).unwrap_or(NO_CELL)
+            }));
+            return;
+        };
+        let (x1, y1, x2, y2) = (&chi[0][..n], &chi[1][..n], &chi[3][..n], &chi[4][..n]);
+        out.extend((0..n).map(|i| match self.combo_root(x1[i], y1[i], x2[i], y2[i]) {
+            NOT_KEPT => NO_CELL,
+            k => k,
+        }));
+        for (l, level) in levels.iter().enumerate() {
+            let split = self.split[l];
+            if split == 1 {
+                continue;
+            }
+            let x = &chi[QUANTILE_COORDS[l]][..n];
+            for (node, &x) in out.iter_mut().zip(x) {
+                let g = padded_group(level, *node as usize, x) as u32;
+                // NO_CELL stays NO_CELL (as a select: rare, unpredictable).
+                *node = if *node == NO_CELL {
+                    NO_CELL
+                } else {
+                    *node * split as u32 + g
+                };
+            }
+        }
     }
 
     /// [`Partition::cell_of`] walking each node's run of thresholds (the
@@ -751,6 +805,15 @@ mod tests {
             for chi in &states {
                 assert_eq!(part.cell_of(chi), part.cell_of_by_runs(chi), "{cells:?} {chi:?}");
                 assert_eq!(back.cell_of(chi), part.cell_of(chi));
+            }
+            // The batch lookup (level by level over columns) is the same,
+            // with a stale `out` to overwrite.
+            let cols: [Vec<f64>; 7] = std::array::from_fn(|j| states.iter().map(|c| c[j]).collect());
+            let mut out = vec![7u32; 5];
+            part.cells_of(std::array::from_fn(|j| &cols[j][..]), &mut out);
+            assert_eq!(out.len(), states.len());
+            for (chi, &c) in states.iter().zip(&out) {
+                assert_eq!(part.cell_of(chi).unwrap_or(NO_CELL), c, "{cells:?} {chi:?}");
             }
         }
     }

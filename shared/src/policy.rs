@@ -11,16 +11,16 @@
 //! a magic header, a schema number and a postcard body; the content digest
 //! (SHA-256) covers coefficients, config, roll library and seed only.
 
-use crate::basis::{quadratic_basis, quadratic_basis_lanes, N_BASIS, N_CHI};
+use crate::basis::{quadratic_basis_lanes, N_BASIS, N_CHI};
 use crate::codec::{self, CodecError, Schema};
 use crate::config::Config;
 use crate::decoupled::{DecoupledValues, N_FEATURES};
 use crate::kernel::StateBatch;
-use crate::partition::{Partition, PartitionSpec};
+use crate::partition::{Partition, PartitionSpec, NO_CELL};
 pub use crate::provenance::{config_hash, Provenance};
 use crate::roll::{RollIndex, RollSet};
-use crate::state::{JointAction, RollPair, State};
-use crate::symmetry::Symmetries;
+use crate::state::{JointAction, RollPair, State, UavRel};
+use crate::symmetry::{Symmetries, SymmetryMap};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::sync::Arc;
@@ -131,27 +131,55 @@ fn allowed_span(rolls: &RollSet, r: RollIndex) -> (usize, usize) {
     (first, end.saturating_sub(first))
 }
 
-/// Four states' sums of the slots `d1 * 3 + d2` with `d1` in
+/// `L` states' sums of the slots `d1 * 3 + d2` with `d1` in
 /// `A1..A1 + N1` and `d2` in `A2..A2 + N2`, term by term in the block's
 /// order (each sum's order of operations is that of the nine-slot loop;
 /// the other slots are not touched). Constant spans, so each case is
 /// unrolled with its sums in registers.
 #[inline(always)]
-fn mac4<const A1: usize, const N1: usize, const A2: usize, const N2: usize>(
-    bt: &[[f64; 4]; N_BASIS],
+fn mac<const L: usize, const A1: usize, const N1: usize, const A2: usize, const N2: usize>(
+    bt: &[[f64; L]; N_BASIS],
     block: &[f64],
-    sums: &mut [[f64; 4]; ACTION_SLOTS],
+    sums: &mut [[f64; L]; ACTION_SLOTS],
 ) {
     for (bv, row) in bt.iter().zip(block.chunks_exact(ACTION_SLOTS)) {
         for d1 in A1..A1 + N1 {
             for d2 in A2..A2 + N2 {
                 let s = d1 * 3 + d2;
                 let r = row[s];
-                for t in 0..4 {
+                for t in 0..L {
                     sums[s][t] += r * bv[t];
                 }
             }
         }
+    }
+}
+
+/// The basis sums of the allowed slots of roll pair `rp` for `L` states
+/// of one block (basis `bt` by (term, state)): a UAV at an end of the roll
+/// set has two actions, not three, so a block at an end needs six or four
+/// of the nine sums. Unallowed sums are left as they are; the argmin masks
+/// them.
+#[inline(always)]
+fn mac_allowed<const L: usize>(
+    rolls: &RollSet,
+    rp: RollPair,
+    bt: &[[f64; L]; N_BASIS],
+    block: &[f64],
+    sums: &mut [[f64; L]; ACTION_SLOTS],
+) {
+    match (allowed_span(rolls, rp.0[0]), allowed_span(rolls, rp.0[1])) {
+        ((0, 3), (0, 3)) => mac::<L, 0, 3, 0, 3>(bt, block, sums),
+        ((0, 3), (1, 2)) => mac::<L, 0, 3, 1, 2>(bt, block, sums),
+        ((0, 3), (0, 2)) => mac::<L, 0, 3, 0, 2>(bt, block, sums),
+        ((1, 2), (0, 3)) => mac::<L, 1, 2, 0, 3>(bt, block, sums),
+        ((1, 2), (1, 2)) => mac::<L, 1, 2, 1, 2>(bt, block, sums),
+        ((1, 2), (0, 2)) => mac::<L, 1, 2, 0, 2>(bt, block, sums),
+        ((0, 2), (0, 3)) => mac::<L, 0, 2, 0, 3>(bt, block, sums),
+        ((0, 2), (1, 2)) => mac::<L, 0, 2, 1, 2>(bt, block, sums),
+        ((0, 2), (0, 2)) => mac::<L, 0, 2, 0, 2>(bt, block, sums),
+        // A one-roll set: every slot, of which the argmin keeps one.
+        _ => mac::<L, 0, 3, 0, 3>(bt, block, sums),
     }
 }
 
@@ -601,7 +629,10 @@ impl QEvaluator {
     /// a few (roll pair, cell) blocks, so grouping turns most 2.6 KB block
     /// fetches into cache hits. The grouping is a counting sort (linear; a
     /// comparison sort of the keys was 4% of a training run) into
-    /// per-thread scratch, so a call allocates nothing. Each state's
+    /// per-thread scratch, so a call allocates nothing. The states are
+    /// located in passes over columns (canonical forms, then the partition
+    /// level by level, see [`Partition::cells_of`]), and a group of four
+    /// clamps into its one cell's box as it is evaluated. Each state's
     /// arithmetic is unchanged, so the decisions are exactly those of
     /// [`Self::decide`].
     #[inline(always)]
@@ -616,14 +647,67 @@ impl QEvaluator {
         let mut scratch = DECIDE_SCRATCH.take();
         {
             let sc = &mut scratch;
-            sc.located.clear();
-            sc.keys.clear();
+            // Sized first and written by index: seven pushes per state were
+            // seven capacity checks (measured slower than the Located rows).
+            for c in sc.chi.iter_mut() {
+                c.clear();
+                c.resize(n, 0.0);
+            }
+            sc.maps.clear();
+            sc.maps.resize(n, SymmetryMap::Identity);
+            sc.rps.clear();
+            sc.rps.resize(n, RollPair([0, 0]));
+            sc.rpi.clear();
+            sc.rpi.resize(n, NO_CELL);
+            {
+                let [c0, c1, c2, c3, c4, c5, c6] = &mut sc.chi;
+                let (c0, c1, c2, c3) = (&mut c0[..n], &mut c1[..n], &mut c2[..n], &mut c3[..n]);
+                let (c4, c5, c6) = (&mut c4[..n], &mut c5[..n], &mut c6[..n]);
+                let (maps, rps, rpi) = (&mut sc.maps[..n], &mut sc.rps[..n], &mut sc.rpi[..n]);
+                for i in 0..n {
+                    let (c, map) = self.sym.canonicalize(&batch.get(i));
+                    let [a, b] = c.uav;
+                    (c0[i], c1[i], c2[i]) = (a.x, a.y, a.psi);
+                    (c3[i], c4[i], c5[i]) = (b.x, b.y, b.psi);
+                    c6[i] = c.v;
+                    let rp = c.roll_pair();
+                    maps[i] = map;
+                    rps[i] = rp;
+                    rpi[i] = self.sym.roll_pair_index(rp).map_or(NO_CELL, |r| r as u32);
+                }
+            }
+            self.partition
+                .cells_of(std::array::from_fn(|j| &sc.chi[j][..n]), &mut sc.cells);
             // Blocks, then one bucket for states outside the tables.
+            // Canonical states always have a kept roll pair and a kept cell.
             let outside = (q.n_roll_pairs * q.n_cells) as u32;
-            for i in 0..n {
-                let l = self.locate(&batch.get(i), fk);
-                sc.keys.push(l.as_ref().map_or(outside, |l| l.block.min(outside)));
-                sc.located.push(l);
+            let n_cells = self.partition.n_cells();
+            sc.keys.clear();
+            sc.keys.extend(sc.rpi.iter().zip(&sc.cells).map(|(&r, &c)| {
+                if r == NO_CELL || c == NO_CELL {
+                    outside
+                } else {
+                    (r as usize * n_cells + c as usize).min(outside as usize) as u32
+                }
+            }));
+            sc.feat.clear();
+            if let (Some(k), Some(d)) = (fk, &self.decoupled) {
+                for i in 0..n {
+                    let mut feat = [[0.0; 3]; N_FEATURES];
+                    if sc.keys[i] != outside {
+                        let (rp, map, v) = (sc.rps[i], sc.maps[i], sc.chi[6][i]);
+                        for (j, f) in feat.iter_mut().enumerate() {
+                            let u = UavRel {
+                                x: sc.chi[3 * j][i],
+                                y: sc.chi[3 * j + 1][i],
+                                psi: sc.chi[3 * j + 2][i],
+                                roll: rp.0[j],
+                            };
+                            *f = Self::feature(d, k, map, j, &u, v);
+                        }
+                    }
+                    sc.feat.push(feat);
+                }
             }
             sc.start.clear();
             sc.start.resize(outside as usize + 2, 0);
@@ -640,6 +724,8 @@ impl QEvaluator {
                 sc.order[*p as usize] = i as u32;
                 *p += 1;
             }
+            const NO_FEAT: [[f64; 3]; N_FEATURES] = [[0.0; 3]; N_FEATURES];
+            let feat = |i: usize| sc.feat.get(i).unwrap_or(&NO_FEAT);
             // Runs of one block, four states at a time: one state's nine
             // sums are a chain of 36 dependent adds (latency-bound); four
             // states' chains interleave. Each (state, slot) sum keeps its
@@ -648,24 +734,39 @@ impl QEvaluator {
             while j < n {
                 let i0 = sc.order[j] as usize;
                 let key = sc.keys[i0];
-                let Some(l0) = &sc.located[i0] else {
+                if key == outside {
                     out[i0] = JointAction([batch.r1[i0], batch.r2[i0]]);
                     j += 1;
                     continue;
-                };
+                }
+                let (block, rp) = (key as usize, sc.rps[i0]);
+                let bx = self.partition.cell_box(sc.cells[i0]);
+                // Explicit loops, not `array::map`: that stayed a call,
+                // compiled without this function's AVX2.
                 if j + 4 <= n && sc.keys[sc.order[j + 3] as usize] == key {
-                    let idx: [usize; 4] = std::array::from_fn(|t| sc.order[j + t] as usize);
-                    let ls: [&Located; 4] = std::array::from_fn(|t| match &sc.located[idx[t]] {
-                        Some(l) => l,
-                        None => l0, // unreachable: same key as l0, so located
-                    });
-                    let best = self.evaluate4(q, nt, &ls);
+                    let o = &sc.order[j..j + 4];
+                    let idx = [o[0] as usize, o[1] as usize, o[2] as usize, o[3] as usize];
+                    // Transposed (coordinate, state): the basis is built in lanes.
+                    let mut xt = [[0.0; 4]; N_CHI];
+                    for (c, x) in xt.iter_mut().enumerate() {
+                        let (col, lo, hi) = (&sc.chi[c], bx.lo[c], bx.hi[c]);
+                        for t in 0..4 {
+                            x[t] = col[idx[t]].max(lo).min(hi);
+                        }
+                    }
+                    let f = [feat(idx[0]), feat(idx[1]), feat(idx[2]), feat(idx[3])];
+                    let best = self.evaluate4(q, nt, block, rp, &xt, f);
                     for t in 0..4 {
-                        out[idx[t]] = self.finish(ls[t], best[t]).0;
+                        out[idx[t]] = self.finish(sc.maps[idx[t]], rp, best[t]).0;
                     }
                     j += 4;
                 } else {
-                    out[i0] = self.finish(l0, self.evaluate(q, nt, l0)).0;
+                    let mut x = [0.0; N_CHI];
+                    for (c, x) in x.iter_mut().enumerate() {
+                        *x = sc.chi[c][i0].max(bx.lo[c]).min(bx.hi[c]);
+                    }
+                    let best = self.evaluate(q, nt, block, rp, &x, feat(i0));
+                    out[i0] = self.finish(sc.maps[i0], rp, best).0;
                     j += 1;
                 }
             }
@@ -685,7 +786,6 @@ impl QEvaluator {
     /// and with `features = Some(k)` its decoupled values at step `k`.
     #[inline(always)]
     fn locate(&self, s: &State, features: Option<usize>) -> Option<Located> {
-        use crate::symmetry::SymmetryMap;
         let (c, map) = self.sym.canonicalize(s);
         let rp = c.roll_pair();
         // Canonical states always have a kept roll pair and a kept cell.
@@ -693,11 +793,8 @@ impl QEvaluator {
         let cell = self.partition.cell_of(&c.chi())?;
         let mut feat = [[0.0; 3]; N_FEATURES];
         if let (Some(k), Some(d)) = (features, &self.decoupled) {
-            // Each UAV's own altitude: a relabelled state's canonical UAV j
-            // is the caller's UAV 1 - j.
-            let swap = matches!(map, SymmetryMap::Relabel | SymmetryMap::ReflectRelabel) as usize;
             for (j, f) in feat.iter_mut().enumerate() {
-                *f = d.lookup(k, j ^ swap, &c.uav[j], c.v);
+                *f = Self::feature(d, k, map, j, &c.uav[j], c.v);
             }
         }
         Some(Located {
@@ -707,6 +804,16 @@ impl QEvaluator {
             x: self.partition.clamp(cell, &c.chi()),
             feat,
         })
+    }
+
+    /// The decoupled values at step `k` of canonical UAV `j` (pose `u`,
+    /// target speed `v`) of a state canonicalised by `map`. Each UAV's own
+    /// altitude: a relabelled state's canonical UAV j is the caller's UAV
+    /// 1 - j.
+    #[inline(always)]
+    fn feature(d: &DecoupledValues, k: usize, map: SymmetryMap, j: usize, u: &UavRel, v: f64) -> [f64; 3] {
+        let swap = matches!(map, SymmetryMap::Relabel | SymmetryMap::ReflectRelabel) as usize;
+        d.lookup(k, j ^ swap, u, v)
     }
 
     /// Adds the feature terms (rows 36, 37 of a 38-term block) to the nine
@@ -729,81 +836,97 @@ impl QEvaluator {
 
     /// The minimal slot and value of `Q` at a located state.
     #[inline(always)]
-    fn evaluate(&self, q: &StepQ, nt: usize, l: &Located) -> (usize, f64) {
-        let acc = self.values(q, nt, l);
-        argmin_allowed(&acc, allowed_slots(&self.rolls, l.rp))
+    fn evaluate(
+        &self,
+        q: &StepQ,
+        nt: usize,
+        block: usize,
+        rp: RollPair,
+        x: &[f64; N_CHI],
+        feat: &[[f64; 3]; N_FEATURES],
+    ) -> (usize, f64) {
+        let acc = self.values(q, nt, block, rp, x, feat);
+        argmin_allowed(&acc, allowed_slots(&self.rolls, rp))
     }
 
-    /// `Q` of all nine slots at a located state (unallowed ones arbitrary).
+    /// `Q` of the allowed slots of roll pair `rp` at a clamped point (the
+    /// others stay 0 and are never read).
     #[inline(always)]
-    fn values(&self, q: &StepQ, nt: usize, l: &Located) -> [f64; ACTION_SLOTS] {
-        let b = quadratic_basis(&l.x);
-        let o = l.block as usize * nt * ACTION_SLOTS;
-        let block = &q.coef[o..o + nt * ACTION_SLOTS];
-        let mut acc = [0.0f64; ACTION_SLOTS];
-        for (i, bi) in b.iter().enumerate() {
-            let row = &block[i * ACTION_SLOTS..(i + 1) * ACTION_SLOTS];
-            for (a, r) in acc.iter_mut().zip(row) {
-                *a += r * bi;
-            }
+    fn values(
+        &self,
+        q: &StepQ,
+        nt: usize,
+        block: usize,
+        rp: RollPair,
+        x: &[f64; N_CHI],
+        feat: &[[f64; 3]; N_FEATURES],
+    ) -> [f64; ACTION_SLOTS] {
+        // The one-lane case of `evaluate4`; written out rather than with
+        // `array::map`, which stayed a call compiled without AVX2.
+        let mut xt = [[0.0; 1]; N_CHI];
+        for (l, &v) in xt.iter_mut().zip(x) {
+            l[0] = v;
         }
+        let mut bt = [[0.0; 1]; N_BASIS];
+        quadratic_basis_lanes(&xt, &mut bt);
+        let o = block * nt * ACTION_SLOTS;
+        let block = &q.coef[o..o + nt * ACTION_SLOTS];
+        let mut lanes = [[0.0f64; 1]; ACTION_SLOTS];
+        mac_allowed(&self.rolls, rp, &bt, block, &mut lanes);
         if nt > N_BASIS {
-            let mut lanes = acc.map(|v| [v]);
-            Self::add_features(&block[N_BASIS * ACTION_SLOTS..], [&l.feat], &mut lanes);
-            acc = lanes.map(|[v]| v);
+            Self::add_features(&block[N_BASIS * ACTION_SLOTS..], [feat], &mut lanes);
+        }
+        let mut acc = [0.0f64; ACTION_SLOTS];
+        for (a, l) in acc.iter_mut().zip(lanes) {
+            *a = l[0];
         }
         acc
     }
 
-    /// [`Self::evaluate`] of four states in one block (`ls[t].block` all
-    /// equal): the same arithmetic per state, interleaved.
+    /// [`Self::evaluate`] of four states in one block (roll pair `rp`),
+    /// given as clamped coordinates by (coordinate, state): the same
+    /// arithmetic per state, interleaved.
     #[inline(always)]
-    fn evaluate4(&self, q: &StepQ, nt: usize, ls: &[&Located; 4]) -> [(usize, f64); 4] {
+    fn evaluate4(
+        &self,
+        q: &StepQ,
+        nt: usize,
+        block: usize,
+        rp: RollPair,
+        xt: &[[f64; 4]; N_CHI],
+        feat: [&[[f64; 3]; N_FEATURES]; 4],
+    ) -> [(usize, f64); 4] {
         // Basis transposed (term, state) and sums as (slot, state): the
         // four states of a term are one 4-lane vector, the nine slots nine
         // independent accumulators.
-        let xt: [[f64; 4]; N_CHI] = std::array::from_fn(|j| std::array::from_fn(|t| ls[t].x[j]));
         let mut bt = [[0.0; 4]; N_BASIS];
-        quadratic_basis_lanes(&xt, &mut bt);
-        let o = ls[0].block as usize * nt * ACTION_SLOTS;
+        quadratic_basis_lanes(xt, &mut bt);
+        let o = block * nt * ACTION_SLOTS;
         let block = &q.coef[o..o + nt * ACTION_SLOTS];
         let mut sums = [[0.0f64; 4]; ACTION_SLOTS];
-        // Only the allowed slots (one roll pair per block): a UAV at an end
-        // of the roll set has two actions, not three, so a block at an end
-        // needs six or four of the nine sums. Unallowed sums stay 0 and the
-        // argmin masks them, as before.
-        let rows = allowed_span(&self.rolls, ls[0].rp.0[0]);
-        let cols = allowed_span(&self.rolls, ls[0].rp.0[1]);
-        match (rows, cols) {
-            ((0, 3), (0, 3)) => mac4::<0, 3, 0, 3>(&bt, block, &mut sums),
-            ((0, 3), (1, 2)) => mac4::<0, 3, 1, 2>(&bt, block, &mut sums),
-            ((0, 3), (0, 2)) => mac4::<0, 3, 0, 2>(&bt, block, &mut sums),
-            ((1, 2), (0, 3)) => mac4::<1, 2, 0, 3>(&bt, block, &mut sums),
-            ((1, 2), (1, 2)) => mac4::<1, 2, 1, 2>(&bt, block, &mut sums),
-            ((1, 2), (0, 2)) => mac4::<1, 2, 0, 2>(&bt, block, &mut sums),
-            ((0, 2), (0, 3)) => mac4::<0, 2, 0, 3>(&bt, block, &mut sums),
-            ((0, 2), (1, 2)) => mac4::<0, 2, 1, 2>(&bt, block, &mut sums),
-            ((0, 2), (0, 2)) => mac4::<0, 2, 0, 2>(&bt, block, &mut sums),
-            // A one-roll set: every slot, of which the argmin keeps one.
-            _ => mac4::<0, 3, 0, 3>(&bt, block, &mut sums),
-        }
+        mac_allowed(&self.rolls, rp, &bt, block, &mut sums);
         if nt > N_BASIS {
-            let feat = std::array::from_fn(|t| &ls[t].feat);
             Self::add_features(&block[N_BASIS * ACTION_SLOTS..], feat, &mut sums);
         }
         // One block, so one roll pair and one mask for the four states.
-        argmin_allowed4(&sums, [allowed_slots(&self.rolls, ls[0].rp); 4])
+        argmin_allowed4(&sums, [allowed_slots(&self.rolls, rp); 4])
     }
 
     /// Maps the canonical decision back to the state's own frame.
     #[inline(always)]
-    fn finish(&self, l: &Located, (slot, v): (usize, f64)) -> (JointAction, f64) {
-        match slot_action(&self.rolls, l.rp, slot) {
-            Some(a) => (l.map.apply_action(a, &self.rolls), v),
+    fn finish(&self, map: SymmetryMap, rp: RollPair, (slot, v): (usize, f64)) -> (JointAction, f64) {
+        match slot_action(&self.rolls, rp, slot) {
+            Some(a) => (map.apply_action(a, &self.rolls), v),
             // All values NaN: hold the rolls (cannot happen for a validated
             // policy); the canonical rolls map back like any action.
-            None => (l.map.apply_action(JointAction(l.rp.0), &self.rolls), f64::NAN),
+            None => (map.apply_action(JointAction(rp.0), &self.rolls), f64::NAN),
         }
+    }
+
+    /// [`Self::evaluate`] of a located state.
+    #[inline(always)]
+    fn evaluate_located(&self, q: &StepQ, l: &Located) -> (usize, f64) {
+        self.evaluate(q, q.n_terms(), l.block as usize, l.rp, &l.x, &l.feat)
     }
 
     /// `Q(z, u)` of every allowed joint action, in the state's own frame
@@ -815,7 +938,7 @@ impl QEvaluator {
         };
         // The sums `evaluate` takes the minimum of, so the minimum here is
         // bit-identical to the value `decide` reports.
-        let acc = self.values(q, q.n_terms(), &l);
+        let acc = self.values(q, q.n_terms(), l.block as usize, l.rp, &l.x, &l.feat);
         (0..ACTION_SLOTS)
             .filter_map(|slot| {
                 let a = slot_action(&self.rolls, l.rp, slot)?;
@@ -829,7 +952,7 @@ impl QEvaluator {
     #[inline(always)]
     pub fn decide(&self, q: &StepQ, s: &State) -> (JointAction, f64) {
         match self.locate(s, self.feature_step(q)) {
-            Some(l) => self.finish(&l, self.evaluate(q, q.n_terms(), &l)),
+            Some(l) => self.finish(l.map, l.rp, self.evaluate_located(q, &l)),
             None => (JointAction([s.uav[0].roll, s.uav[1].roll]), f64::NAN),
         }
     }
@@ -838,7 +961,15 @@ impl QEvaluator {
 /// Reused buffers of [`QEvaluator::decide_all`], one set per thread.
 #[derive(Default)]
 struct DecideScratch {
-    located: Vec<Option<Located>>,
+    /// Canonical `chi`, one column per coordinate (not clamped).
+    chi: [Vec<f64>; N_CHI],
+    maps: Vec<SymmetryMap>,
+    rps: Vec<RollPair>,
+    /// Kept roll pair index, or [`NO_CELL`].
+    rpi: Vec<u32>,
+    cells: Vec<u32>,
+    /// Decoupled values (only for a `Q` with feature terms).
+    feat: Vec<[[f64; 3]; N_FEATURES]>,
     keys: Vec<u32>,
     start: Vec<u32>,
     order: Vec<u32>,
@@ -851,7 +982,7 @@ thread_local! {
 /// A state placed in the policy's tables (see [`QEvaluator::decide`]).
 #[derive(Debug, Clone, Copy)]
 struct Located {
-    map: crate::symmetry::SymmetryMap,
+    map: SymmetryMap,
     rp: RollPair,
     /// `roll_pair_index * n_cells + cell`.
     block: u32,
@@ -1129,10 +1260,11 @@ mod tests {
                 if rng.below(4) == 0 {
                     ls[3] = ls[1];
                 }
-                let refs: [&Located; 4] = std::array::from_fn(|t| &ls[t]);
-                let four = ev.evaluate4(q, nt, &refs);
+                let xt = std::array::from_fn(|j| std::array::from_fn(|t| ls[t].x[j]));
+                let feat = std::array::from_fn(|t| &ls[t].feat);
+                let four = ev.evaluate4(q, nt, block as usize, ls[0].rp, &xt, feat);
                 for t in 0..4 {
-                    let (slot, v) = ev.evaluate(q, nt, &ls[t]);
+                    let (slot, v) = ev.evaluate(q, nt, block as usize, ls[t].rp, &ls[t].x, &ls[t].feat);
                     assert_eq!(four[t].0, slot, "state {t}, {nt} terms");
                     assert_eq!(four[t].1.to_bits(), v.to_bits(), "state {t}, {nt} terms");
                 }

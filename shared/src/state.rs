@@ -115,9 +115,25 @@ impl State {
 
 /// `-psi` kept in [-pi, pi): wrap sends -(-pi) = pi back to -pi, so the
 /// map is an involution on the half-open interval.
-#[inline]
+///
+/// A wrapped angle's negation is already in range except at `pi`, and
+/// `wrap_angle` returns an angle in [-pi, pi) unchanged bit for bit, so
+/// the common case skips it: a branch, not a select (the wrap was 5% of
+/// the decision loop, which reflects both UAVs of every state).
+#[inline(always)]
 pub fn reflect_angle(psi: f64) -> f64 {
-    wrap_angle(-psi)
+    let r = -psi;
+    if (-std::f64::consts::PI..std::f64::consts::PI).contains(&r) {
+        r
+    } else {
+        wrap_cold(r)
+    }
+}
+
+#[cold]
+#[inline(never)]
+fn wrap_cold(r: f64) -> f64 {
+    wrap_angle(r)
 }
 
 impl JointAction {
@@ -188,6 +204,41 @@ mod tests {
         let pi = std::f64::consts::PI;
         assert_eq!(reflect_angle(-pi), -pi);
         assert_eq!(reflect_angle(reflect_angle(0.3)), 0.3);
+    }
+
+    /// The in-range shortcut is `wrap_angle(-psi)` bit for bit: at the
+    /// ends of the interval, +-0, beyond it, non-finite, and at random.
+    #[test]
+    fn reflect_angle_is_the_wrapped_negation_bit_for_bit() {
+        use std::f64::consts::{PI, TAU};
+        let mut xs = vec![
+            0.0,
+            -0.0,
+            PI,
+            -PI,
+            TAU,
+            -TAU,
+            3.0 * PI,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NAN,
+        ];
+        for &e in &[PI, -PI] {
+            let mut up = e;
+            let mut down = e;
+            for _ in 0..4 {
+                up = f64::from_bits(up.to_bits() + 1);
+                down = f64::from_bits(down.to_bits() - 1);
+                xs.extend([up, down]);
+            }
+        }
+        let mut rng = crate::rng::Stream::new(9, crate::rng::Purpose::Test, &[]);
+        xs.extend((0..20_000).map(|_| rng.uniform_in(-20.0, 20.0)));
+        for x in xs {
+            let (a, b) = (reflect_angle(x), wrap_angle(-x));
+            // NaN in, NaN out (its sign bit is not specified by arithmetic).
+            assert!(a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan()), "{x:e}");
+        }
     }
 
     proptest! {
