@@ -176,15 +176,20 @@ impl TrainingContext {
         self.eval.sym.roll_pairs()
     }
 
-    /// Every task of step `k`, in the canonical order (roll pair, slot, cell).
+    /// Every task of step `k`, in the canonical order (cell, roll pair,
+    /// slot): the tasks of a cell run one after another wherever a lease
+    /// or a thread takes a contiguous run of them, so they share the cell's
+    /// basis columns in the fit workspace and its mesh points in cache.
+    /// ([`Self::assemble`] sorts results by [`TaskKey`] whatever the
+    /// order they come in.)
     pub fn tasks(&self, k: usize) -> Vec<TaskKey> {
         let mut out = Vec::new();
-        for (rpi, &rp) in self.roll_pairs().iter().enumerate() {
-            for slot in 0..ACTION_SLOTS {
-                if slot_action(&self.eval.rolls, rp, slot).is_none() {
-                    continue;
-                }
-                for cell in 0..self.n_cells() as u32 {
+        for cell in 0..self.n_cells() as u32 {
+            for (rpi, &rp) in self.roll_pairs().iter().enumerate() {
+                for slot in 0..ACTION_SLOTS {
+                    if slot_action(&self.eval.rolls, rp, slot).is_none() {
+                        continue;
+                    }
                     out.push(TaskKey {
                         k,
                         roll_pair: rpi,
