@@ -17,7 +17,7 @@ use crate::config::Config;
 use crate::gec::{CostKind, Gec};
 use crate::rng::Stream;
 use crate::roll::{RollIndex, RollLibrary};
-use crate::state::{JointAction, State, UavRel};
+use crate::state::{JointAction, RollPair, State, UavRel};
 use crate::target::{TargetControl, TargetModel, TargetState, TargetStep};
 use crate::trig::sin_cos;
 use crate::trig::wrap_angle;
@@ -79,6 +79,25 @@ impl StateBatch {
 
     pub fn is_empty(&self) -> bool {
         self.v.is_empty()
+    }
+
+    /// The states of points `chi = (x1, y1, psir1, x2, y2, psir2, v)`, all
+    /// with roll pair `rp` (a task's start): the states
+    /// `training::state_at` gives, a column at a time (a push per state
+    /// was 3% of a training run).
+    pub fn at_points(chi: &[[f64; 7]], rp: RollPair) -> Self {
+        let col = |j: usize| chi.iter().map(|p| p[j]).collect::<Vec<f64>>();
+        StateBatch {
+            x1: col(0),
+            y1: col(1),
+            psi1: col(2),
+            r1: vec![rp.0[0]; chi.len()],
+            x2: col(3),
+            y2: col(4),
+            psi2: col(5),
+            r2: vec![rp.0[1]; chi.len()],
+            v: col(6),
+        }
     }
 
     #[inline]
@@ -524,6 +543,21 @@ mod tests {
             b.push(&s);
         }
         (b, acts)
+    }
+
+    /// A task's start batch built a column at a time is the batch of its
+    /// states pushed one by one.
+    #[test]
+    fn batch_at_points_is_the_pushed_states() {
+        let (b, _) = states(37);
+        let chi: Vec<[f64; 7]> = (0..b.len()).map(|i| b.get(i).chi()).collect();
+        let rp = crate::state::RollPair([3, 1]);
+        let mut pushed = StateBatch::with_capacity(chi.len());
+        for p in &chi {
+            pushed.push(&crate::training::state_at(p, rp));
+        }
+        assert_eq!(StateBatch::at_points(&chi, rp), pushed);
+        assert!(StateBatch::at_points(&[], rp).is_empty());
     }
 
     #[test]

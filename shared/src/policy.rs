@@ -649,15 +649,13 @@ impl QEvaluator {
             let sc = &mut scratch;
             // Sized first and written by index: seven pushes per state were
             // seven capacity checks (measured slower than the Located rows).
+            // Not cleared first: every entry is written below, and clearing
+            // made each resize a memset of the whole batch.
             for c in sc.chi.iter_mut() {
-                c.clear();
                 c.resize(n, 0.0);
             }
-            sc.maps.clear();
             sc.maps.resize(n, SymmetryMap::Identity);
-            sc.rps.clear();
             sc.rps.resize(n, RollPair([0, 0]));
-            sc.rpi.clear();
             sc.rpi.resize(n, NO_CELL);
             {
                 let [c0, c1, c2, c3, c4, c5, c6] = &mut sc.chi;
@@ -717,7 +715,7 @@ impl QEvaluator {
             for b in 1..sc.start.len() {
                 sc.start[b] += sc.start[b - 1];
             }
-            sc.order.clear();
+            // Every entry is written (a permutation of 0..n).
             sc.order.resize(n, 0);
             for (i, &k) in sc.keys.iter().enumerate() {
                 let p = &mut sc.start[k as usize];
