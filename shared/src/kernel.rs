@@ -367,10 +367,15 @@ impl TransitionKernel {
             for j in 0..m {
                 let i = lo + j;
                 let [u1, u2] = actions[i].0;
-                let rng = &mut streams[i];
+                // A local copy, written back once: through the slice, the
+                // generator went to memory after every draw (the stores to
+                // the roll columns might alias it, as far as the compiler
+                // knows).
+                let rng = &mut streams[i].clone();
                 let b1 = self.uav.sample_displacement(batch.r1[i], u1, rng);
                 let b2 = self.uav.sample_displacement(batch.r2[i], u2, rng);
                 let c = self.target.sample_control(batch.v[i], rng);
+                streams[i] = rng.clone();
                 (bx1[j], by1[j], bp1[j], bs1[j]) = (b1.dx, b1.dy, b1.tan_integral, b1.airspeed);
                 (bx2[j], by2[j], bp2[j], bs2[j]) = (b2.dx, b2.dy, b2.tan_integral, b2.airspeed);
                 (acc[j], turn[j]) = (c.a, c.w);
