@@ -763,13 +763,101 @@ impl QEvaluator {
                     for (c, x) in x.iter_mut().enumerate() {
                         *x = sc.chi[c][i0].max(bx.lo[c]).min(bx.hi[c]);
                     }
-                    let best = self.evaluate(q, nt, block, rp, &x, feat(i0));
-                    out[i0] = self.finish(sc.maps[i0], rp, best).0;
+                    sc.left.push((i0 as u32, x));
                     j += 1;
                 }
             }
+            // The one to three last states of each block, two at a time
+            // (any blocks): see `evaluate_slots`.
+            let mut pairs = sc.left.chunks_exact(2);
+            for pair in &mut pairs {
+                let (i, k) = (pair[0].0 as usize, pair[1].0 as usize);
+                let best = self.evaluate_slots(
+                    q,
+                    nt,
+                    [sc.keys[i] as usize, sc.keys[k] as usize],
+                    [sc.rps[i], sc.rps[k]],
+                    [&pair[0].1, &pair[1].1],
+                    [feat(i), feat(k)],
+                );
+                out[i] = self.finish(sc.maps[i], sc.rps[i], best[0]).0;
+                out[k] = self.finish(sc.maps[k], sc.rps[k], best[1]).0;
+            }
+            if let [(i, x)] = pairs.remainder() {
+                let i = *i as usize;
+                let best = self.evaluate_slots(q, nt, [sc.keys[i] as usize], [sc.rps[i]], [x], [feat(i)]);
+                out[i] = self.finish(sc.maps[i], sc.rps[i], best[0]).0;
+            }
+            sc.left.clear();
         }
         DECIDE_SCRATCH.set(scratch);
+    }
+
+    /// [`Self::evaluate`] of `S` states of any blocks (clamped points `x`),
+    /// with the nine slots of a state as lanes: each term is a row of nine
+    /// coefficients times one basis value. One state's nine sums in scalar
+    /// form are nine chains of 36 dependent adds; as lanes they are two
+    /// vectors and a scalar, and two states' chains interleave. Each (state,
+    /// slot) sum keeps its order of operations, so the bits are those of
+    /// `evaluate` (unallowed slots are summed too, and masked).
+    #[inline(always)]
+    fn evaluate_slots<const S: usize>(
+        &self,
+        q: &StepQ,
+        nt: usize,
+        blocks: [usize; S],
+        rps: [RollPair; S],
+        xs: [&[f64; N_CHI]; S],
+        feat: [&[[f64; 3]; N_FEATURES]; S],
+    ) -> [(usize, f64); S] {
+        let mut xt = [[0.0; S]; N_CHI];
+        for (c, l) in xt.iter_mut().enumerate() {
+            for s in 0..S {
+                l[s] = xs[s][c];
+            }
+        }
+        let mut bt = [[0.0; S]; N_BASIS];
+        quadratic_basis_lanes(&xt, &mut bt);
+        let len = nt * ACTION_SLOTS;
+        let mut coef: [&[f64]; S] = [&[]; S];
+        for s in 0..S {
+            let o = blocks[s] * len;
+            coef[s] = &q.coef[o..o + len];
+        }
+        // Slots 0..4 and 4..8 as two 4-lane vectors, slot 8 alone.
+        let (mut lo, mut hi, mut last) = ([[0.0f64; 4]; S], [[0.0f64; 4]; S], [0.0f64; S]);
+        for (i, b) in bt.iter().enumerate() {
+            for s in 0..S {
+                let row = &coef[s][i * ACTION_SLOTS..(i + 1) * ACTION_SLOTS];
+                let (r0, r1) = (&row[..4], &row[4..8]);
+                for t in 0..4 {
+                    lo[s][t] += r0[t] * b[s];
+                    hi[s][t] += r1[t] * b[s];
+                }
+                last[s] += row[8] * b[s];
+            }
+        }
+        let mut acc = [[0.0f64; ACTION_SLOTS]; S];
+        for s in 0..S {
+            acc[s][..4].copy_from_slice(&lo[s]);
+            acc[s][4..8].copy_from_slice(&hi[s]);
+            acc[s][8] = last[s];
+        }
+        let mut best = [(0, 0.0); S];
+        for s in 0..S {
+            if nt > N_BASIS {
+                let mut lanes = [[0.0; 1]; ACTION_SLOTS];
+                for (l, &a) in lanes.iter_mut().zip(&acc[s]) {
+                    l[0] = a;
+                }
+                Self::add_features(&coef[s][N_BASIS * ACTION_SLOTS..], [feat[s]], &mut lanes);
+                for (a, l) in acc[s].iter_mut().zip(lanes) {
+                    *a = l[0];
+                }
+            }
+            best[s] = argmin_allowed(&acc[s], allowed_slots(&self.rolls, rps[s]));
+        }
+        best
     }
 
     /// The step whose decoupled-value tables `q` reads: `Some(q.k)` when
@@ -971,6 +1059,8 @@ struct DecideScratch {
     keys: Vec<u32>,
     start: Vec<u32>,
     order: Vec<u32>,
+    /// The states left over from four-state groups, with their clamped points.
+    left: Vec<(u32, [f64; N_CHI])>,
 }
 
 thread_local! {
@@ -1229,10 +1319,10 @@ mod tests {
         }
     }
 
-    /// The four-state evaluation (grouped states of one block) gives each
-    /// state the slot and value bits of evaluating it alone, with and
-    /// without the two decoupled-feature terms, and with states repeated
-    /// within a group.
+    /// The four-state evaluation (grouped states of one block) and the
+    /// two-state one of leftovers (any blocks) give each state the slot and
+    /// value bits of evaluating it alone, with and without the two
+    /// decoupled-feature terms, and with states repeated within a group.
     #[test]
     fn four_state_evaluation_is_one_state_evaluation_bit_for_bit() {
         let (_, ev, q36) = setup(crate::config::Symmetry::Paper);
@@ -1261,10 +1351,30 @@ mod tests {
                 let xt = std::array::from_fn(|j| std::array::from_fn(|t| ls[t].x[j]));
                 let feat = std::array::from_fn(|t| &ls[t].feat);
                 let four = ev.evaluate4(q, nt, block as usize, ls[0].rp, &xt, feat);
+                // Leftover pairs: the first state with one of another block.
+                let other = rng.below(nrp * nc);
+                let other_rp = ev.sym.roll_pairs()[other / nc];
+                let two = ev.evaluate_slots(
+                    q,
+                    nt,
+                    [block as usize, other],
+                    [ls[0].rp, other_rp],
+                    [&ls[0].x, &ls[1].x],
+                    [&ls[0].feat, &ls[1].feat],
+                );
+                let alone = ev.evaluate(q, nt, other, other_rp, &ls[1].x, &ls[1].feat);
+                assert_eq!(
+                    (two[1].0, two[1].1.to_bits()),
+                    (alone.0, alone.1.to_bits()),
+                    "{nt} terms"
+                );
                 for t in 0..4 {
                     let (slot, v) = ev.evaluate(q, nt, block as usize, ls[t].rp, &ls[t].x, &ls[t].feat);
                     assert_eq!(four[t].0, slot, "state {t}, {nt} terms");
                     assert_eq!(four[t].1.to_bits(), v.to_bits(), "state {t}, {nt} terms");
+                    if t == 0 {
+                        assert_eq!((two[0].0, two[0].1.to_bits()), (slot, v.to_bits()), "{nt} terms");
+                    }
                 }
             }
         }
