@@ -491,26 +491,20 @@ impl Partition {
         self.combo_slot[c1 * self.n2 + c2]
     }
 
-    /// [`Partition::cell_of`] of many states given as the columns of
-    /// `chi`: `out[i]` is state `i`'s cell, or [`NO_CELL`]. Same cells bit
-    /// for bit, but level by level across the batch: one state's descent
-    /// is a chain of dependent loads and compares (20% of the decision
-    /// loop, measured), and the short loop of one level lets the CPU
-    /// overlap the chains of many states. A level of one group is skipped
-    /// (its group is always 0).
-    pub fn cells_of(&self, chi: [&[f64]; 7], out: &mut Vec<u32>) {
-        let n = chi[0].len();
+    /// [`Partition::cell_of`] of many states: `out[i]` is `chi[i]`'s cell,
+    /// or [`NO_CELL`]. Same cells bit for bit, but level by level across
+    /// the batch: one state's descent is a chain of dependent loads and
+    /// compares (20% of the decision loop, measured), and the short loop of
+    /// one level lets the CPU overlap the chains of many states. A level of
+    /// one group is skipped (its group is always 0).
+    pub fn cells_of(&self, chi: &[[f64; 7]], out: &mut Vec<u32>) {
         out.clear();
         let Some(levels) = &self.padded.levels else {
             // Wide splits: one state at a time, walking the runs.
-            out.extend((0..n).map(|i| {
-                let x: [f64; 7] = std::array::from_fn(|j| chi[j][i]);
-                self.cell_of(&x).unwrap_or(NO_CELL)
-            }));
+            out.extend(chi.iter().map(|x| self.cell_of(x).unwrap_or(NO_CELL)));
             return;
         };
-        let (x1, y1, x2, y2) = (&chi[0][..n], &chi[1][..n], &chi[3][..n], &chi[4][..n]);
-        out.extend((0..n).map(|i| match self.combo_root(x1[i], y1[i], x2[i], y2[i]) {
+        out.extend(chi.iter().map(|x| match self.combo_root(x[0], x[1], x[3], x[4]) {
             NOT_KEPT => NO_CELL,
             k => k,
         }));
@@ -519,9 +513,9 @@ impl Partition {
             if split == 1 {
                 continue;
             }
-            let x = &chi[QUANTILE_COORDS[l]][..n];
-            for (node, &x) in out.iter_mut().zip(x) {
-                let g = padded_group(level, *node as usize, x) as u32;
+            let c = QUANTILE_COORDS[l];
+            for (node, x) in out.iter_mut().zip(chi) {
+                let g = padded_group(level, *node as usize, x[c]) as u32;
                 // NO_CELL stays NO_CELL (as a select: rare, unpredictable).
                 *node = if *node == NO_CELL {
                     NO_CELL
@@ -806,11 +800,10 @@ mod tests {
                 assert_eq!(part.cell_of(chi), part.cell_of_by_runs(chi), "{cells:?} {chi:?}");
                 assert_eq!(back.cell_of(chi), part.cell_of(chi));
             }
-            // The batch lookup (level by level over columns) is the same,
+            // The batch lookup (level by level) is the same,
             // with a stale `out` to overwrite.
-            let cols: [Vec<f64>; 7] = std::array::from_fn(|j| states.iter().map(|c| c[j]).collect());
             let mut out = vec![7u32; 5];
-            part.cells_of(std::array::from_fn(|j| &cols[j][..]), &mut out);
+            part.cells_of(&states, &mut out);
             assert_eq!(out.len(), states.len());
             for (chi, &c) in states.iter().zip(&out) {
                 assert_eq!(part.cell_of(chi).unwrap_or(NO_CELL), c, "{cells:?} {chi:?}");

@@ -630,8 +630,8 @@ impl QEvaluator {
     /// fetches into cache hits. The grouping is a counting sort (linear; a
     /// comparison sort of the keys was 4% of a training run) into
     /// per-thread scratch, so a call allocates nothing. The states are
-    /// located in passes over columns (canonical forms, then the partition
-    /// level by level, see [`Partition::cells_of`]), and a group of four
+    /// located in passes (canonical forms, then the partition level by
+    /// level, see [`Partition::cells_of`]), and a group of four
     /// clamps into its one cell's box as it is evaluated. Each state's
     /// arithmetic is unchanged, so the decisions are exactly those of
     /// [`Self::decide`].
@@ -647,35 +647,26 @@ impl QEvaluator {
         let mut scratch = DECIDE_SCRATCH.take();
         {
             let sc = &mut scratch;
-            // Sized first and written by index: seven pushes per state were
-            // seven capacity checks (measured slower than the Located rows).
-            // Not cleared first: every entry is written below, and clearing
-            // made each resize a memset of the whole batch.
-            for c in sc.chi.iter_mut() {
-                c.resize(n, 0.0);
-            }
+            // Sized first and written by index. Not cleared first: every
+            // entry is written below, and clearing made each resize a
+            // memset of the whole batch.
+            sc.chi.resize(n, [0.0; N_CHI]);
             sc.maps.resize(n, SymmetryMap::Identity);
             sc.rps.resize(n, RollPair([0, 0]));
             sc.rpi.resize(n, NO_CELL);
             {
-                let [c0, c1, c2, c3, c4, c5, c6] = &mut sc.chi;
-                let (c0, c1, c2, c3) = (&mut c0[..n], &mut c1[..n], &mut c2[..n], &mut c3[..n]);
-                let (c4, c5, c6) = (&mut c4[..n], &mut c5[..n], &mut c6[..n]);
+                let chi = &mut sc.chi[..n];
                 let (maps, rps, rpi) = (&mut sc.maps[..n], &mut sc.rps[..n], &mut sc.rpi[..n]);
                 for i in 0..n {
                     let (c, map) = self.sym.canonicalize(&batch.get(i));
-                    let [a, b] = c.uav;
-                    (c0[i], c1[i], c2[i]) = (a.x, a.y, a.psi);
-                    (c3[i], c4[i], c5[i]) = (b.x, b.y, b.psi);
-                    c6[i] = c.v;
+                    chi[i] = c.chi();
                     let rp = c.roll_pair();
                     maps[i] = map;
                     rps[i] = rp;
                     rpi[i] = self.sym.roll_pair_index(rp).map_or(NO_CELL, |r| r as u32);
                 }
             }
-            self.partition
-                .cells_of(std::array::from_fn(|j| &sc.chi[j][..n]), &mut sc.cells);
+            self.partition.cells_of(&sc.chi[..n], &mut sc.cells);
             // Blocks, then one bucket for states outside the tables.
             // Canonical states always have a kept roll pair and a kept cell.
             let outside = (q.n_roll_pairs * q.n_cells) as u32;
@@ -693,15 +684,15 @@ impl QEvaluator {
                 for i in 0..n {
                     let mut feat = [[0.0; 3]; N_FEATURES];
                     if sc.keys[i] != outside {
-                        let (rp, map, v) = (sc.rps[i], sc.maps[i], sc.chi[6][i]);
+                        let (rp, map, x) = (sc.rps[i], sc.maps[i], &sc.chi[i]);
                         for (j, f) in feat.iter_mut().enumerate() {
                             let u = UavRel {
-                                x: sc.chi[3 * j][i],
-                                y: sc.chi[3 * j + 1][i],
-                                psi: sc.chi[3 * j + 2][i],
+                                x: x[3 * j],
+                                y: x[3 * j + 1],
+                                psi: x[3 * j + 2],
                                 roll: rp.0[j],
                             };
-                            *f = Self::feature(d, k, map, j, &u, v);
+                            *f = Self::feature(d, k, map, j, &u, x[6]);
                         }
                     }
                     sc.feat.push(feat);
@@ -745,11 +736,12 @@ impl QEvaluator {
                     let o = &sc.order[j..j + 4];
                     let idx = [o[0] as usize, o[1] as usize, o[2] as usize, o[3] as usize];
                     // Transposed (coordinate, state): the basis is built in lanes.
+                    let rows = [&sc.chi[idx[0]], &sc.chi[idx[1]], &sc.chi[idx[2]], &sc.chi[idx[3]]];
                     let mut xt = [[0.0; 4]; N_CHI];
                     for (c, x) in xt.iter_mut().enumerate() {
-                        let (col, lo, hi) = (&sc.chi[c], bx.lo[c], bx.hi[c]);
+                        let (lo, hi) = (bx.lo[c], bx.hi[c]);
                         for t in 0..4 {
-                            x[t] = col[idx[t]].max(lo).min(hi);
+                            x[t] = rows[t][c].max(lo).min(hi);
                         }
                     }
                     let f = [feat(idx[0]), feat(idx[1]), feat(idx[2]), feat(idx[3])];
@@ -759,10 +751,7 @@ impl QEvaluator {
                     }
                     j += 4;
                 } else {
-                    let mut x = [0.0; N_CHI];
-                    for (c, x) in x.iter_mut().enumerate() {
-                        *x = sc.chi[c][i0].max(bx.lo[c]).min(bx.hi[c]);
-                    }
+                    let x = bx.clamp(&sc.chi[i0]);
                     sc.left.push((i0 as u32, x));
                     j += 1;
                 }
@@ -1047,8 +1036,10 @@ impl QEvaluator {
 /// Reused buffers of [`QEvaluator::decide_all`], one set per thread.
 #[derive(Default)]
 struct DecideScratch {
-    /// Canonical `chi`, one column per coordinate (not clamped).
-    chi: [Vec<f64>; N_CHI],
+    /// Canonical `chi` (not clamped): rows, so that a four-state group
+    /// gathers four rows (columns were 28 scattered loads, from L2 at the
+    /// paper's 10,000 states a task).
+    chi: Vec<[f64; N_CHI]>,
     maps: Vec<SymmetryMap>,
     rps: Vec<RollPair>,
     /// Kept roll pair index, or [`NO_CELL`].
