@@ -718,7 +718,7 @@ impl QEvaluator {
             // Runs of one block, four states at a time: one state's nine
             // sums are a chain of 36 dependent adds (latency-bound); four
             // states' chains interleave. Each (state, slot) sum keeps its
-            // term order, so the bits are those of `evaluate`.
+            // term order, so the bits are those of `evaluate_located`.
             let mut j = 0;
             while j < n {
                 let i0 = sc.order[j] as usize;
@@ -782,13 +782,13 @@ impl QEvaluator {
         DECIDE_SCRATCH.set(scratch);
     }
 
-    /// [`Self::evaluate`] of `S` states of any blocks (clamped points `x`),
+    /// [`Self::evaluate_located`] of `S` states of any blocks (clamped points `x`),
     /// with the nine slots of a state as lanes: each term is a row of nine
     /// coefficients times one basis value. One state's nine sums in scalar
     /// form are nine chains of 36 dependent adds; as lanes they are two
     /// vectors and a scalar, and two states' chains interleave. Each (state,
     /// slot) sum keeps its order of operations, so the bits are those of
-    /// `evaluate` (unallowed slots are summed too, and masked).
+    /// `evaluate_located` (unallowed slots are summed too, and masked).
     #[inline(always)]
     fn evaluate_slots<const S: usize>(
         &self,
@@ -909,21 +909,6 @@ impl QEvaluator {
         }
     }
 
-    /// The minimal slot and value of `Q` at a located state.
-    #[inline(always)]
-    fn evaluate(
-        &self,
-        q: &StepQ,
-        nt: usize,
-        block: usize,
-        rp: RollPair,
-        x: &[f64; N_CHI],
-        feat: &[[f64; 3]; N_FEATURES],
-    ) -> (usize, f64) {
-        let acc = self.values(q, nt, block, rp, x, feat);
-        argmin_allowed(&acc, allowed_slots(&self.rolls, rp))
-    }
-
     /// `Q` of the allowed slots of roll pair `rp` at a clamped point (the
     /// others stay 0 and are never read).
     #[inline(always)]
@@ -958,7 +943,7 @@ impl QEvaluator {
         acc
     }
 
-    /// [`Self::evaluate`] of four states in one block (roll pair `rp`),
+    /// [`Self::evaluate_located`] of four states in one block (roll pair `rp`),
     /// given as clamped coordinates by (coordinate, state): the same
     /// arithmetic per state, interleaved.
     #[inline(always)]
@@ -998,10 +983,11 @@ impl QEvaluator {
         }
     }
 
-    /// [`Self::evaluate`] of a located state.
+    /// The minimal slot and value of `Q` at a located state.
     #[inline(always)]
     fn evaluate_located(&self, q: &StepQ, l: &Located) -> (usize, f64) {
-        self.evaluate(q, q.n_terms(), l.block as usize, l.rp, &l.x, &l.feat)
+        let acc = self.values(q, q.n_terms(), l.block as usize, l.rp, &l.x, &l.feat);
+        argmin_allowed(&acc, allowed_slots(&self.rolls, l.rp))
     }
 
     /// `Q(z, u)` of every allowed joint action, in the state's own frame
@@ -1011,7 +997,7 @@ impl QEvaluator {
         let Some(l) = self.locate(s, self.feature_step(q)) else {
             return Vec::new();
         };
-        // The sums `evaluate` takes the minimum of, so the minimum here is
+        // The sums `evaluate_located` takes the minimum of, so the minimum here is
         // bit-identical to the value `decide` reports.
         let acc = self.values(q, q.n_terms(), l.block as usize, l.rp, &l.x, &l.feat);
         (0..ACTION_SLOTS)
@@ -1353,14 +1339,18 @@ mod tests {
                     [&ls[0].x, &ls[1].x],
                     [&ls[0].feat, &ls[1].feat],
                 );
-                let alone = ev.evaluate(q, nt, other, other_rp, &ls[1].x, &ls[1].feat);
+                let one = |block: usize, rp: RollPair, l: &Located| {
+                    let acc = ev.values(q, nt, block, rp, &l.x, &l.feat);
+                    argmin_allowed(&acc, allowed_slots(&ev.rolls, rp))
+                };
+                let alone = one(other, other_rp, &ls[1]);
                 assert_eq!(
                     (two[1].0, two[1].1.to_bits()),
                     (alone.0, alone.1.to_bits()),
                     "{nt} terms"
                 );
                 for t in 0..4 {
-                    let (slot, v) = ev.evaluate(q, nt, block as usize, ls[t].rp, &ls[t].x, &ls[t].feat);
+                    let (slot, v) = one(block as usize, ls[t].rp, &ls[t]);
                     assert_eq!(four[t].0, slot, "state {t}, {nt} terms");
                     assert_eq!(four[t].1.to_bits(), v.to_bits(), "state {t}, {nt} terms");
                     if t == 0 {

@@ -218,8 +218,7 @@ async fn show_progress(job: Arc<Job>, quiet: bool) {
             }
             let left = job.step_work().len().saturating_sub(s.steps_done);
             let remaining: Vec<f64> = job.step_work()[..left].iter().map(|&w| w as f64).collect();
-            let eta = eta_seconds(&seen, &remaining)
-                .unwrap_or_else(|| remaining.iter().sum::<f64>() / rate.max(1e-9));
+            let eta = step_eta(&seen, &remaining, rate);
             let line = format!(
                 "committed {} of {} steps (step {:.1} s, {:.2e} {}/s, CPU {:.0}% of {} cores; ETA {:.0} s)",
                 s.steps_done,
@@ -260,6 +259,13 @@ async fn show_progress(job: Arc<Job>, quiet: bool) {
 /// at 2,395 s after its first (no decisions), where the line through its
 /// first four puts them at 3,380 s: the share of decisions grows with
 /// every step.
+/// Seconds left: [`eta_seconds`], or without a fit the remaining work at
+/// the last step's `rate`. `+ 0.0` because an empty float sum is -0.0,
+/// which printed "ETA -0 s" after the last step.
+fn step_eta(seen: &[(f64, f64)], remaining: &[f64], rate: f64) -> f64 {
+    eta_seconds(seen, remaining).unwrap_or_else(|| remaining.iter().sum::<f64>() / rate.max(1e-9)) + 0.0
+}
+
 fn eta_seconds(seen: &[(f64, f64)], remaining: &[f64]) -> Option<f64> {
     let n = seen.len() as f64;
     let (mx, my) = seen
@@ -292,7 +298,7 @@ fn random_token() -> Result<String> {
 
 #[cfg(test)]
 mod tests {
-    use super::eta_seconds;
+    use super::{eta_seconds, step_eta};
 
     /// Walls made by the model of a coordinated job (per-transition,
     /// per-decision and per-task costs): the line recovers them exactly, where
@@ -312,6 +318,14 @@ mod tests {
         // The last step's rate says 13% less here (29.25 s of 33.8).
         let by_rate = remaining.iter().sum::<f64>() * seen[1].1 / seen[1].0;
         assert!(by_rate < 0.9 * truth, "{by_rate} vs {truth}");
+    }
+
+    #[test]
+    fn eta_after_the_last_step_is_zero_not_minus_zero() {
+        for seen in [vec![], vec![(10.0, 1.0), (20.0, 3.0)]] {
+            assert_eq!(step_eta(&seen, &[], 5.0).to_bits(), 0.0f64.to_bits());
+            assert_eq!(format!("{:.0}", step_eta(&seen, &[], 5.0)), "0");
+        }
     }
 
     #[test]
