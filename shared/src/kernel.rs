@@ -371,11 +371,11 @@ impl TransitionKernel {
                 // generator went to memory after every draw (the stores to
                 // the roll columns might alias it, as far as the compiler
                 // knows).
-                let rng = &mut streams[i].clone();
-                let b1 = self.uav.sample_displacement(batch.r1[i], u1, rng);
-                let b2 = self.uav.sample_displacement(batch.r2[i], u2, rng);
-                let c = self.target.sample_control(batch.v[i], rng);
-                streams[i] = rng.clone();
+                let mut rng = streams[i].clone();
+                let b1 = self.uav.sample_displacement(batch.r1[i], u1, &mut rng);
+                let b2 = self.uav.sample_displacement(batch.r2[i], u2, &mut rng);
+                let c = self.target.sample_control(batch.v[i], &mut rng);
+                streams[i] = rng;
                 (bx1[j], by1[j], bp1[j], bs1[j]) = (b1.dx, b1.dy, b1.tan_integral, b1.airspeed);
                 (bx2[j], by2[j], bp2[j], bs2[j]) = (b2.dx, b2.dy, b2.tan_integral, b2.airspeed);
                 (acc[j], turn[j]) = (c.a, c.w);

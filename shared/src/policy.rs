@@ -131,23 +131,23 @@ fn allowed_span(rolls: &RollSet, r: RollIndex) -> (usize, usize) {
     (first, end.saturating_sub(first))
 }
 
-/// `L` states' sums of the slots `d1 * 3 + d2` with `d1` in
+/// Four states' sums of the slots `d1 * 3 + d2` with `d1` in
 /// `A1..A1 + N1` and `d2` in `A2..A2 + N2`, term by term in the block's
 /// order (each sum's order of operations is that of the nine-slot loop;
 /// the other slots are not touched). Constant spans, so each case is
 /// unrolled with its sums in registers.
 #[inline(always)]
-fn mac<const L: usize, const A1: usize, const N1: usize, const A2: usize, const N2: usize>(
-    bt: &[[f64; L]; N_BASIS],
+fn mac4<const A1: usize, const N1: usize, const A2: usize, const N2: usize>(
+    bt: &[[f64; 4]; N_BASIS],
     block: &[f64],
-    sums: &mut [[f64; L]; ACTION_SLOTS],
+    sums: &mut [[f64; 4]; ACTION_SLOTS],
 ) {
     for (bv, row) in bt.iter().zip(block.chunks_exact(ACTION_SLOTS)) {
         for d1 in A1..A1 + N1 {
             for d2 in A2..A2 + N2 {
                 let s = d1 * 3 + d2;
                 let r = row[s];
-                for t in 0..L {
+                for t in 0..4 {
                     sums[s][t] += r * bv[t];
                 }
             }
@@ -155,31 +155,31 @@ fn mac<const L: usize, const A1: usize, const N1: usize, const A2: usize, const 
     }
 }
 
-/// The basis sums of the allowed slots of roll pair `rp` for `L` states
+/// The basis sums of the allowed slots of roll pair `rp` for four states
 /// of one block (basis `bt` by (term, state)): a UAV at an end of the roll
 /// set has two actions, not three, so a block at an end needs six or four
 /// of the nine sums. Unallowed sums are left as they are; the argmin masks
 /// them.
 #[inline(always)]
-fn mac_allowed<const L: usize>(
+fn mac4_allowed(
     rolls: &RollSet,
     rp: RollPair,
-    bt: &[[f64; L]; N_BASIS],
+    bt: &[[f64; 4]; N_BASIS],
     block: &[f64],
-    sums: &mut [[f64; L]; ACTION_SLOTS],
+    sums: &mut [[f64; 4]; ACTION_SLOTS],
 ) {
     match (allowed_span(rolls, rp.0[0]), allowed_span(rolls, rp.0[1])) {
-        ((0, 3), (0, 3)) => mac::<L, 0, 3, 0, 3>(bt, block, sums),
-        ((0, 3), (1, 2)) => mac::<L, 0, 3, 1, 2>(bt, block, sums),
-        ((0, 3), (0, 2)) => mac::<L, 0, 3, 0, 2>(bt, block, sums),
-        ((1, 2), (0, 3)) => mac::<L, 1, 2, 0, 3>(bt, block, sums),
-        ((1, 2), (1, 2)) => mac::<L, 1, 2, 1, 2>(bt, block, sums),
-        ((1, 2), (0, 2)) => mac::<L, 1, 2, 0, 2>(bt, block, sums),
-        ((0, 2), (0, 3)) => mac::<L, 0, 2, 0, 3>(bt, block, sums),
-        ((0, 2), (1, 2)) => mac::<L, 0, 2, 1, 2>(bt, block, sums),
-        ((0, 2), (0, 2)) => mac::<L, 0, 2, 0, 2>(bt, block, sums),
+        ((0, 3), (0, 3)) => mac4::<0, 3, 0, 3>(bt, block, sums),
+        ((0, 3), (1, 2)) => mac4::<0, 3, 1, 2>(bt, block, sums),
+        ((0, 3), (0, 2)) => mac4::<0, 3, 0, 2>(bt, block, sums),
+        ((1, 2), (0, 3)) => mac4::<1, 2, 0, 3>(bt, block, sums),
+        ((1, 2), (1, 2)) => mac4::<1, 2, 1, 2>(bt, block, sums),
+        ((1, 2), (0, 2)) => mac4::<1, 2, 0, 2>(bt, block, sums),
+        ((0, 2), (0, 3)) => mac4::<0, 2, 0, 3>(bt, block, sums),
+        ((0, 2), (1, 2)) => mac4::<0, 2, 1, 2>(bt, block, sums),
+        ((0, 2), (0, 2)) => mac4::<0, 2, 0, 2>(bt, block, sums),
         // A one-roll set: every slot, of which the argmin keeps one.
-        _ => mac::<L, 0, 3, 0, 3>(bt, block, sums),
+        _ => mac4::<0, 3, 0, 3>(bt, block, sums),
     }
 }
 
@@ -718,7 +718,7 @@ impl QEvaluator {
             // Runs of one block, four states at a time: one state's nine
             // sums are a chain of 36 dependent adds (latency-bound); four
             // states' chains interleave. Each (state, slot) sum keeps its
-            // term order, so the bits are those of `evaluate_located`.
+            // term order, so the bits are those of `evaluate`.
             let mut j = 0;
             while j < n {
                 let i0 = sc.order[j] as usize;
@@ -757,11 +757,11 @@ impl QEvaluator {
                 }
             }
             // The one to three last states of each block, two at a time
-            // (any blocks): see `evaluate_slots`.
+            // (any blocks): see `values`.
             let mut pairs = sc.left.chunks_exact(2);
             for pair in &mut pairs {
                 let (i, k) = (pair[0].0 as usize, pair[1].0 as usize);
-                let best = self.evaluate_slots(
+                let best = self.evaluate(
                     q,
                     nt,
                     [sc.keys[i] as usize, sc.keys[k] as usize],
@@ -774,7 +774,7 @@ impl QEvaluator {
             }
             if let [(i, x)] = pairs.remainder() {
                 let i = *i as usize;
-                let best = self.evaluate_slots(q, nt, [sc.keys[i] as usize], [sc.rps[i]], [x], [feat(i)]);
+                let best = self.evaluate(q, nt, [sc.keys[i] as usize], [sc.rps[i]], [x], [feat(i)]);
                 out[i] = self.finish(sc.maps[i], sc.rps[i], best[0]).0;
             }
             sc.left.clear();
@@ -782,23 +782,23 @@ impl QEvaluator {
         DECIDE_SCRATCH.set(scratch);
     }
 
-    /// [`Self::evaluate_located`] of `S` states of any blocks (clamped points `x`),
-    /// with the nine slots of a state as lanes: each term is a row of nine
-    /// coefficients times one basis value. One state's nine sums in scalar
-    /// form are nine chains of 36 dependent adds; as lanes they are two
-    /// vectors and a scalar, and two states' chains interleave. Each (state,
-    /// slot) sum keeps its order of operations, so the bits are those of
-    /// `evaluate_located` (unallowed slots are summed too, and masked).
+    /// `Q` of all nine slots of `S` states of any blocks (clamped points
+    /// `xs`), with the nine slots of a state as lanes: each term is a row
+    /// of nine coefficients times one basis value. One state's nine sums in
+    /// scalar form are nine chains of 36 dependent adds; as lanes they are
+    /// two vectors and a scalar, and two states' chains interleave. Each
+    /// (state, slot) sum keeps its order of operations (basis terms, then
+    /// feature terms), as in `evaluate4`; unallowed slots are summed too,
+    /// and their sums are never read.
     #[inline(always)]
-    fn evaluate_slots<const S: usize>(
+    fn values<const S: usize>(
         &self,
         q: &StepQ,
         nt: usize,
         blocks: [usize; S],
-        rps: [RollPair; S],
         xs: [&[f64; N_CHI]; S],
         feat: [&[[f64; 3]; N_FEATURES]; S],
-    ) -> [(usize, f64); S] {
+    ) -> [[f64; ACTION_SLOTS]; S] {
         let mut xt = [[0.0; S]; N_CHI];
         for (c, l) in xt.iter_mut().enumerate() {
             for s in 0..S {
@@ -831,9 +831,6 @@ impl QEvaluator {
             acc[s][..4].copy_from_slice(&lo[s]);
             acc[s][4..8].copy_from_slice(&hi[s]);
             acc[s][8] = last[s];
-        }
-        let mut best = [(0, 0.0); S];
-        for s in 0..S {
             if nt > N_BASIS {
                 let mut lanes = [[0.0; 1]; ACTION_SLOTS];
                 for (l, &a) in lanes.iter_mut().zip(&acc[s]) {
@@ -844,6 +841,25 @@ impl QEvaluator {
                     *a = l[0];
                 }
             }
+        }
+        acc
+    }
+
+    /// The minimal allowed slot and its value of each of `S` states
+    /// ([`Self::values`], then the argmin over roll pair `rps[s]`'s slots).
+    #[inline(always)]
+    fn evaluate<const S: usize>(
+        &self,
+        q: &StepQ,
+        nt: usize,
+        blocks: [usize; S],
+        rps: [RollPair; S],
+        xs: [&[f64; N_CHI]; S],
+        feat: [&[[f64; 3]; N_FEATURES]; S],
+    ) -> [(usize, f64); S] {
+        let acc = self.values(q, nt, blocks, xs, feat);
+        let mut best = [(0, 0.0); S];
+        for s in 0..S {
             best[s] = argmin_allowed(&acc[s], allowed_slots(&self.rolls, rps[s]));
         }
         best
@@ -909,41 +925,7 @@ impl QEvaluator {
         }
     }
 
-    /// `Q` of the allowed slots of roll pair `rp` at a clamped point (the
-    /// others stay 0 and are never read).
-    #[inline(always)]
-    fn values(
-        &self,
-        q: &StepQ,
-        nt: usize,
-        block: usize,
-        rp: RollPair,
-        x: &[f64; N_CHI],
-        feat: &[[f64; 3]; N_FEATURES],
-    ) -> [f64; ACTION_SLOTS] {
-        // The one-lane case of `evaluate4`; written out rather than with
-        // `array::map`, which stayed a call compiled without AVX2.
-        let mut xt = [[0.0; 1]; N_CHI];
-        for (l, &v) in xt.iter_mut().zip(x) {
-            l[0] = v;
-        }
-        let mut bt = [[0.0; 1]; N_BASIS];
-        quadratic_basis_lanes(&xt, &mut bt);
-        let o = block * nt * ACTION_SLOTS;
-        let block = &q.coef[o..o + nt * ACTION_SLOTS];
-        let mut lanes = [[0.0f64; 1]; ACTION_SLOTS];
-        mac_allowed(&self.rolls, rp, &bt, block, &mut lanes);
-        if nt > N_BASIS {
-            Self::add_features(&block[N_BASIS * ACTION_SLOTS..], [feat], &mut lanes);
-        }
-        let mut acc = [0.0f64; ACTION_SLOTS];
-        for (a, l) in acc.iter_mut().zip(lanes) {
-            *a = l[0];
-        }
-        acc
-    }
-
-    /// [`Self::evaluate_located`] of four states in one block (roll pair `rp`),
+    /// [`Self::evaluate`] of four states in one block (roll pair `rp`),
     /// given as clamped coordinates by (coordinate, state): the same
     /// arithmetic per state, interleaved.
     #[inline(always)]
@@ -964,7 +946,7 @@ impl QEvaluator {
         let o = block * nt * ACTION_SLOTS;
         let block = &q.coef[o..o + nt * ACTION_SLOTS];
         let mut sums = [[0.0f64; 4]; ACTION_SLOTS];
-        mac_allowed(&self.rolls, rp, &bt, block, &mut sums);
+        mac4_allowed(&self.rolls, rp, &bt, block, &mut sums);
         if nt > N_BASIS {
             Self::add_features(&block[N_BASIS * ACTION_SLOTS..], feat, &mut sums);
         }
@@ -983,13 +965,6 @@ impl QEvaluator {
         }
     }
 
-    /// The minimal slot and value of `Q` at a located state.
-    #[inline(always)]
-    fn evaluate_located(&self, q: &StepQ, l: &Located) -> (usize, f64) {
-        let acc = self.values(q, q.n_terms(), l.block as usize, l.rp, &l.x, &l.feat);
-        argmin_allowed(&acc, allowed_slots(&self.rolls, l.rp))
-    }
-
     /// `Q(z, u)` of every allowed joint action, in the state's own frame
     /// (diagnostics: `tandem policy query --values`); empty for a state
     /// outside the policy's tables.
@@ -997,9 +972,9 @@ impl QEvaluator {
         let Some(l) = self.locate(s, self.feature_step(q)) else {
             return Vec::new();
         };
-        // The sums `evaluate_located` takes the minimum of, so the minimum here is
+        // The sums `evaluate` takes the minimum of, so the minimum here is
         // bit-identical to the value `decide` reports.
-        let acc = self.values(q, q.n_terms(), l.block as usize, l.rp, &l.x, &l.feat);
+        let [acc] = self.values(q, q.n_terms(), [l.block as usize], [&l.x], [&l.feat]);
         (0..ACTION_SLOTS)
             .filter_map(|slot| {
                 let a = slot_action(&self.rolls, l.rp, slot)?;
@@ -1013,7 +988,10 @@ impl QEvaluator {
     #[inline(always)]
     pub fn decide(&self, q: &StepQ, s: &State) -> (JointAction, f64) {
         match self.locate(s, self.feature_step(q)) {
-            Some(l) => self.finish(l.map, l.rp, self.evaluate_located(q, &l)),
+            Some(l) => {
+                let [best] = self.evaluate(q, q.n_terms(), [l.block as usize], [l.rp], [&l.x], [&l.feat]);
+                self.finish(l.map, l.rp, best)
+            }
             None => (JointAction([s.uav[0].roll, s.uav[1].roll]), f64::NAN),
         }
     }
@@ -1331,7 +1309,7 @@ mod tests {
                 // Leftover pairs: the first state with one of another block.
                 let other = rng.below(nrp * nc);
                 let other_rp = ev.sym.roll_pairs()[other / nc];
-                let two = ev.evaluate_slots(
+                let two = ev.evaluate(
                     q,
                     nt,
                     [block as usize, other],
@@ -1340,8 +1318,7 @@ mod tests {
                     [&ls[0].feat, &ls[1].feat],
                 );
                 let one = |block: usize, rp: RollPair, l: &Located| {
-                    let acc = ev.values(q, nt, block, rp, &l.x, &l.feat);
-                    argmin_allowed(&acc, allowed_slots(&ev.rolls, rp))
+                    ev.evaluate(q, nt, [block], [rp], [&l.x], [&l.feat])[0]
                 };
                 let alone = one(other, other_rp, &ls[1]);
                 assert_eq!(

@@ -274,16 +274,16 @@ impl TrainingContext {
         let range = self.layout.cell_range(key.cell);
         let points = &self.mesh.points()[range.clone()];
         let n = points.len();
-        let batch = &mut StateBatch::at_points(points, rp);
+        let mut batch = StateBatch::at_points(points, rp);
         let skey = self.task_stream(key);
         let mut streams: Vec<Stream> = (0..n as u64).map(|i| skey.stream(i)).collect();
         let mut q: Vec<f64> = self.point_cost[range].to_vec();
         let mut costs = vec![0.0; n];
         let mut actions = vec![action; n];
-        self.step_all(batch, &actions, &mut streams, &mut costs, &mut q)?;
+        self.step_all(&mut batch, &actions, &mut streams, &mut costs, &mut q)?;
         for qt in later {
-            self.eval.decide_all(qt, batch, &mut actions);
-            self.step_all(batch, &actions, &mut streams, &mut costs, &mut q)?;
+            self.eval.decide_all(qt, &batch, &mut actions);
+            self.step_all(&mut batch, &actions, &mut streams, &mut costs, &mut q)?;
         }
         Ok(q)
     }
