@@ -225,6 +225,13 @@ impl StepQ {
         }
     }
 
+    /// Block `b = roll pair index * n_cells + cell`.
+    #[inline(always)]
+    fn block_at(&self, b: usize) -> &[f64] {
+        let len = self.n_terms() * ACTION_SLOTS;
+        &self.coef[b * len..(b + 1) * len]
+    }
+
     /// The block of one (roll pair, cell): `n_terms x ACTION_SLOTS`.
     #[inline(always)]
     fn block(&self, rp: usize, cell: usize) -> &[f64] {
@@ -698,20 +705,39 @@ impl QEvaluator {
                     sc.feat.push(feat);
                 }
             }
-            sc.start.clear();
-            sc.start.resize(outside as usize + 2, 0);
+            // Counting sort over the blocks the batch touches (the
+            // evaluation order does not change any state's bits): zeroing and prefix-summing every block's
+            // counter (36,000 on the paper preset) cost more than the sort.
+            // `count` is all zeros between calls.
+            sc.count.resize(sc.count.len().max(outside as usize + 1), 0);
+            sc.touched.clear();
             for &k in &sc.keys {
-                sc.start[k as usize + 1] += 1;
+                let c = &mut sc.count[k as usize];
+                if *c == 0 {
+                    sc.touched.push(k);
+                }
+                *c += 1;
             }
-            for b in 1..sc.start.len() {
-                sc.start[b] += sc.start[b - 1];
+            // In block order: coefficient blocks in address order ran 5%
+            // faster than in order of first appearance.
+            sc.touched.sort_unstable();
+            let mut offset = 0;
+            for &k in &sc.touched {
+                let c = &mut sc.count[k as usize];
+                (*c, offset) = (offset, offset + *c);
             }
             // Every entry is written (a permutation of 0..n).
             sc.order.resize(n, 0);
             for (i, &k) in sc.keys.iter().enumerate() {
-                let p = &mut sc.start[k as usize];
+                let p = &mut sc.count[k as usize];
                 sc.order[*p as usize] = i as u32;
                 *p += 1;
+            }
+            // After the scatter each counter is its run's end.
+            sc.ends.clear();
+            for &k in &sc.touched {
+                sc.ends.push(sc.count[k as usize]);
+                sc.count[k as usize] = 0;
             }
             const NO_FEAT: [[f64; 3]; N_FEATURES] = [[0.0; 3]; N_FEATURES];
             let feat = |i: usize| sc.feat.get(i).unwrap_or(&NO_FEAT);
@@ -720,19 +746,29 @@ impl QEvaluator {
             // states' chains interleave. Each (state, slot) sum keeps its
             // term order, so the bits are those of `evaluate`.
             let mut j = 0;
-            while j < n {
-                let i0 = sc.order[j] as usize;
-                let key = sc.keys[i0];
+            for (b, &key) in sc.touched.iter().enumerate() {
+                let end = sc.ends[b] as usize;
+                // The next block's coefficients, while this one is
+                // evaluated: a block's first lines were misses.
+                if let Some(&next) = sc.touched.get(b + 1) {
+                    if next != outside {
+                        prefetch(q.block_at(next as usize));
+                    }
+                }
                 if key == outside {
-                    out[i0] = JointAction([batch.r1[i0], batch.r2[i0]]);
-                    j += 1;
+                    for &i in &sc.order[j..end] {
+                        let i = i as usize;
+                        out[i] = JointAction([batch.r1[i], batch.r2[i]]);
+                    }
+                    j = end;
                     continue;
                 }
+                let i0 = sc.order[j] as usize;
                 let (block, rp) = (key as usize, sc.rps[i0]);
                 let bx = self.partition.cell_box(sc.cells[i0]);
                 // Explicit loops, not `array::map`: that stayed a call,
                 // compiled without this function's AVX2.
-                if j + 4 <= n && sc.keys[sc.order[j + 3] as usize] == key {
+                while j + 4 <= end {
                     let o = &sc.order[j..j + 4];
                     let idx = [o[0] as usize, o[1] as usize, o[2] as usize, o[3] as usize];
                     // Transposed (coordinate, state): the basis is built in lanes.
@@ -750,11 +786,11 @@ impl QEvaluator {
                         out[idx[t]] = self.finish(sc.maps[idx[t]], rp, best[t]).0;
                     }
                     j += 4;
-                } else {
-                    let x = bx.clamp(&sc.chi[i0]);
-                    sc.left.push((i0 as u32, x));
-                    j += 1;
                 }
+                for &i in &sc.order[j..end] {
+                    sc.left.push((i, bx.clamp(&sc.chi[i as usize])));
+                }
+                j = end;
             }
             // The one to three last states of each block, two at a time
             // (any blocks): see `values`.
@@ -997,6 +1033,21 @@ impl QEvaluator {
     }
 }
 
+/// Asks for `s` in L1 ahead of its use (a hint: no effect on results).
+#[inline(always)]
+fn prefetch(s: &[f64]) {
+    #[cfg(target_arch = "x86_64")]
+    for line in s.chunks(8) {
+        // SAFETY: a prefetch only hints the cache; it never faults or
+        // changes memory, and SSE is part of every x86_64 CPU.
+        unsafe {
+            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(line.as_ptr().cast());
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = s;
+}
+
 /// Reused buffers of [`QEvaluator::decide_all`], one set per thread.
 #[derive(Default)]
 struct DecideScratch {
@@ -1012,7 +1063,11 @@ struct DecideScratch {
     /// Decoupled values (only for a `Q` with feature terms).
     feat: Vec<[[f64; 3]; N_FEATURES]>,
     keys: Vec<u32>,
-    start: Vec<u32>,
+    /// Per block, zero outside `decide_all` (see there).
+    count: Vec<u32>,
+    /// The blocks of the batch, and where each one's run in `order` ends.
+    touched: Vec<u32>,
+    ends: Vec<u32>,
     order: Vec<u32>,
     /// The states left over from four-state groups, with their clamped points.
     left: Vec<(u32, [f64; N_CHI])>,
@@ -1221,6 +1276,50 @@ mod tests {
             assert!(
                 ev.rolls.is_allowed(s.uav[0].roll, act.0[0]) && ev.rolls.is_allowed(s.uav[1].roll, act.0[1])
             );
+        }
+    }
+
+    /// The per-thread scratch (block counters kept at zero between calls,
+    /// sized by the largest table seen) carries nothing from one batch to
+    /// the next: batches of several sizes, with states outside the tables
+    /// (a roll off the set, NaN and far positions), alternate between two
+    /// evaluators of different table sizes, and every decision is the
+    /// one-state decision.
+    #[test]
+    fn batches_in_sequence_decide_as_single_states() {
+        let big = setup(crate::config::Symmetry::Paper);
+        let small = {
+            let c = cfg([1, 1, 2, 1, 1, 2, 1], 100, crate::config::Symmetry::None);
+            let (_, part) = Partition::build(&c).unwrap();
+            let ev = QEvaluator::with_partition(&c, part);
+            let mut q = StepQ::zeros(0, ev.sym.roll_pairs().len(), ev.partition.n_cells());
+            let mut rng = Stream::new(5, Purpose::Test, &[]);
+            for x in q.coef.iter_mut() {
+                *x = rng.uniform_in(-1.0, 1.0);
+            }
+            (c, ev, q)
+        };
+        let mut rng = Stream::new(6, Purpose::Test, &[]);
+        for (round, n) in [3000usize, 1, 0, 17, 500, 2, 3000, 5].into_iter().enumerate() {
+            let (c, ev, q) = if round % 2 == 0 { &big } else { &small };
+            let mut batch = StateBatch::with_capacity(n);
+            for i in 0..n {
+                let mut s = initial_condition(c, &ev.rolls, &mut rng);
+                s.uav[0].roll = rng.below(5) as u8;
+                s.uav[1].roll = rng.below(5) as u8;
+                match i % 23 {
+                    3 => s.uav[1].roll = 9,
+                    7 => s.uav[0].x = f64::NAN,
+                    11 => s.uav[1].y = 1e6,
+                    _ => {}
+                }
+                batch.push(&s);
+            }
+            let mut a = vec![JointAction([0, 0]); n];
+            ev.decide_all(q, &batch, &mut a);
+            for (i, act) in a.iter().enumerate() {
+                assert_eq!(*act, ev.decide(q, &batch.get(i)).0, "round {round}, state {i}");
+            }
         }
     }
 

@@ -164,10 +164,16 @@ impl Symmetries {
         &self.roll_pairs
     }
 
-    /// Dense index of a kept roll pair.
+    /// Dense index of a kept roll pair (`None` also for a roll off the set:
+    /// a state from outside, which is not the training's to refuse here).
     #[inline(always)]
     pub fn roll_pair_index(&self, rp: RollPair) -> Option<usize> {
-        let i = self.roll_pair_slot[rp.0[0] as usize * self.rolls.len() + rp.0[1] as usize];
+        let [r1, r2] = rp.0.map(usize::from);
+        let n = self.rolls.len();
+        let i = match r1 < n && r2 < n {
+            true => self.roll_pair_slot[r1 * n + r2],
+            false => u16::MAX,
+        };
         (i != u16::MAX).then_some(i as usize)
     }
 
