@@ -197,11 +197,15 @@ impl Symmetries {
         }
         let nr = self.rolls.len();
         let [a, b] = s.uav;
+        // A roll outside the set: no map can make it canonical (and its
+        // table index would alias another roll pair's entry).
+        if a.roll as usize >= nr || b.roll as usize >= nr {
+            return (*s, SymmetryMap::Identity);
+        }
         let i =
             ((sign_class(a.x, a.y) * 6 + sign_class(b.x, b.y)) * nr + a.roll as usize) * nr + b.roll as usize;
         match self.canonical_map.get(i) {
             Some(&g) => (g.apply(s, &self.rolls), g),
-            // A roll outside the set: no map can make it canonical.
             None => (*s, SymmetryMap::Identity),
         }
     }
