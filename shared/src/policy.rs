@@ -791,26 +791,30 @@ impl QEvaluator {
                     sc.left.push((i, bx.clamp(&sc.chi[i as usize])));
                 }
                 j = end;
+                // The leftovers two at a time, now, while this block and
+                // the one before it are in cache (at the end of the batch
+                // they were cold); an odd one waits for the next block's.
+                let mut p = 0;
+                while p + 2 <= sc.left.len() {
+                    let (a, b) = (&sc.left[p], &sc.left[p + 1]);
+                    let (i, k) = (a.0 as usize, b.0 as usize);
+                    let best = self.evaluate(
+                        q,
+                        nt,
+                        [sc.keys[i] as usize, sc.keys[k] as usize],
+                        [sc.rps[i], sc.rps[k]],
+                        [&a.1, &b.1],
+                        [feat(i), feat(k)],
+                    );
+                    out[i] = self.finish(sc.maps[i], sc.rps[i], best[0]).0;
+                    out[k] = self.finish(sc.maps[k], sc.rps[k], best[1]).0;
+                    p += 2;
+                }
+                sc.left.drain(..p);
             }
-            // The one to three last states of each block, two at a time
-            // (any blocks): see `values`.
-            let mut pairs = sc.left.chunks_exact(2);
-            for pair in &mut pairs {
-                let (i, k) = (pair[0].0 as usize, pair[1].0 as usize);
-                let best = self.evaluate(
-                    q,
-                    nt,
-                    [sc.keys[i] as usize, sc.keys[k] as usize],
-                    [sc.rps[i], sc.rps[k]],
-                    [&pair[0].1, &pair[1].1],
-                    [feat(i), feat(k)],
-                );
-                out[i] = self.finish(sc.maps[i], sc.rps[i], best[0]).0;
-                out[k] = self.finish(sc.maps[k], sc.rps[k], best[1]).0;
-            }
-            if let [(i, x)] = pairs.remainder() {
-                let i = *i as usize;
-                let best = self.evaluate(q, nt, [sc.keys[i] as usize], [sc.rps[i]], [x], [feat(i)]);
+            if let [(i, x)] = sc.left[..] {
+                let i = i as usize;
+                let best = self.evaluate(q, nt, [sc.keys[i] as usize], [sc.rps[i]], [&x], [feat(i)]);
                 out[i] = self.finish(sc.maps[i], sc.rps[i], best[0]).0;
             }
             sc.left.clear();
