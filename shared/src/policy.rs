@@ -706,8 +706,9 @@ impl QEvaluator {
                 }
             }
             // Counting sort over the blocks the batch touches (the
-            // evaluation order does not change any state's bits): zeroing and prefix-summing every block's
-            // counter (36,000 on the paper preset) cost more than the sort.
+            // evaluation order does not change any state's bits): zeroing
+            // and prefix-summing every block's counter (2,400 on quick,
+            // 4,800 on paper) in each call was 3% of the decisions.
             // `count` is all zeros between calls.
             sc.count.resize(sc.count.len().max(outside as usize + 1), 0);
             sc.touched.clear();
