@@ -1245,11 +1245,20 @@ mod tests {
     }
 
     fn setup(mode: crate::config::Symmetry) -> (Config, QEvaluator, StepQ) {
-        let c = cfg([2, 2, 2, 2, 2, 2, 1], 100, mode);
+        setup_with([2, 2, 2, 2, 2, 2, 1], mode, 3)
+    }
+
+    /// An evaluator over `cells` and a `Q` of uniform [-1, 1] coefficients.
+    fn setup_with(
+        cells: [usize; 7],
+        mode: crate::config::Symmetry,
+        seed: u64,
+    ) -> (Config, QEvaluator, StepQ) {
+        let c = cfg(cells, 100, mode);
         let (_, part) = Partition::build(&c).unwrap();
         let ev = QEvaluator::with_partition(&c, part);
         let mut q = StepQ::zeros(0, ev.sym.roll_pairs().len(), ev.partition.n_cells());
-        let mut rng = Stream::new(3, Purpose::Test, &[]);
+        let mut rng = Stream::new(seed, Purpose::Test, &[]);
         for x in q.coef.iter_mut() {
             *x = rng.uniform_in(-1.0, 1.0);
         }
@@ -1293,17 +1302,7 @@ mod tests {
     #[test]
     fn batches_in_sequence_decide_as_single_states() {
         let big = setup(crate::config::Symmetry::Paper);
-        let small = {
-            let c = cfg([1, 1, 2, 1, 1, 2, 1], 100, crate::config::Symmetry::None);
-            let (_, part) = Partition::build(&c).unwrap();
-            let ev = QEvaluator::with_partition(&c, part);
-            let mut q = StepQ::zeros(0, ev.sym.roll_pairs().len(), ev.partition.n_cells());
-            let mut rng = Stream::new(5, Purpose::Test, &[]);
-            for x in q.coef.iter_mut() {
-                *x = rng.uniform_in(-1.0, 1.0);
-            }
-            (c, ev, q)
-        };
+        let small = setup_with([1, 1, 2, 1, 1, 2, 1], crate::config::Symmetry::None, 5);
         let mut rng = Stream::new(6, Purpose::Test, &[]);
         for (round, n) in [3000usize, 1, 0, 17, 500, 2, 3000, 5].into_iter().enumerate() {
             let (c, ev, q) = if round % 2 == 0 { &big } else { &small };
