@@ -246,6 +246,13 @@ async fn show_progress(job: Arc<Job>, quiet: bool) {
     bar.finish_and_clear();
 }
 
+/// Seconds left: [`eta_seconds`], or without a fit the remaining work at
+/// the last step's `rate`. `+ 0.0` because an empty float sum is -0.0,
+/// which printed "ETA -0 s" after the last step.
+fn step_eta(seen: &[(f64, f64)], remaining: &[f64], rate: f64) -> f64 {
+    eta_seconds(seen, remaining).unwrap_or_else(|| remaining.iter().sum::<f64>() / rate.max(1e-9)) + 0.0
+}
+
 /// Seconds the `remaining` steps (their work) will take, predicted from the
 /// steps seen whole (work, wall seconds) by the least-squares line
 /// `wall = a work + b`; `None` with fewer than two distinct works (the
@@ -259,13 +266,6 @@ async fn show_progress(job: Arc<Job>, quiet: bool) {
 /// at 2,395 s after its first (no decisions), where the line through its
 /// first four puts them at 3,380 s: the share of decisions grows with
 /// every step.
-/// Seconds left: [`eta_seconds`], or without a fit the remaining work at
-/// the last step's `rate`. `+ 0.0` because an empty float sum is -0.0,
-/// which printed "ETA -0 s" after the last step.
-fn step_eta(seen: &[(f64, f64)], remaining: &[f64], rate: f64) -> f64 {
-    eta_seconds(seen, remaining).unwrap_or_else(|| remaining.iter().sum::<f64>() / rate.max(1e-9)) + 0.0
-}
-
 fn eta_seconds(seen: &[(f64, f64)], remaining: &[f64]) -> Option<f64> {
     let n = seen.len() as f64;
     let (mx, my) = seen
