@@ -225,19 +225,18 @@ impl StepQ {
         }
     }
 
-    /// Block `b = roll pair index * n_cells + cell`.
+    /// Block `b = roll pair index * n_cells + cell`: `nt x ACTION_SLOTS`,
+    /// with `nt = self.n_terms()` (a division, so hot loops pass it in).
     #[inline(always)]
-    fn block_at(&self, b: usize) -> &[f64] {
-        let len = self.n_terms() * ACTION_SLOTS;
+    fn block_at(&self, b: usize, nt: usize) -> &[f64] {
+        let len = nt * ACTION_SLOTS;
         &self.coef[b * len..(b + 1) * len]
     }
 
-    /// The block of one (roll pair, cell): `n_terms x ACTION_SLOTS`.
+    /// The block of one (roll pair, cell).
     #[inline(always)]
     fn block(&self, rp: usize, cell: usize) -> &[f64] {
-        let nt = self.n_terms();
-        let o = (rp * self.n_cells + cell) * nt * ACTION_SLOTS;
-        &self.coef[o..o + nt * ACTION_SLOTS]
+        self.block_at(rp * self.n_cells + cell, self.n_terms())
     }
 
     /// Sets one (roll pair, cell, slot): the basis coefficients, then the
@@ -753,7 +752,7 @@ impl QEvaluator {
                 // evaluated: a block's first lines were misses.
                 if let Some(&next) = sc.touched.get(b + 1) {
                     if next != outside {
-                        prefetch(q.block_at(next as usize));
+                        prefetch(q.block_at(next as usize, nt));
                     }
                 }
                 if key == outside {
@@ -848,11 +847,9 @@ impl QEvaluator {
         }
         let mut bt = [[0.0; S]; N_BASIS];
         quadratic_basis_lanes(&xt, &mut bt);
-        let len = nt * ACTION_SLOTS;
         let mut coef: [&[f64]; S] = [&[]; S];
         for s in 0..S {
-            let o = blocks[s] * len;
-            coef[s] = &q.coef[o..o + len];
+            coef[s] = q.block_at(blocks[s], nt);
         }
         // Slots 0..4 and 4..8 as two 4-lane vectors, slot 8 alone.
         let (mut lo, mut hi, mut last) = ([[0.0f64; 4]; S], [[0.0f64; 4]; S], [0.0f64; S]);
@@ -984,8 +981,7 @@ impl QEvaluator {
         // independent accumulators.
         let mut bt = [[0.0; 4]; N_BASIS];
         quadratic_basis_lanes(xt, &mut bt);
-        let o = block * nt * ACTION_SLOTS;
-        let block = &q.coef[o..o + nt * ACTION_SLOTS];
+        let block = q.block_at(block, nt);
         let mut sums = [[0.0f64; 4]; ACTION_SLOTS];
         mac4_allowed(&self.rolls, rp, &bt, block, &mut sums);
         if nt > N_BASIS {
