@@ -168,13 +168,18 @@ impl Symmetries {
     /// a state from outside, which is not the training's to refuse here).
     #[inline(always)]
     pub fn roll_pair_index(&self, rp: RollPair) -> Option<usize> {
+        let i = self.pair_offset(rp).map_or(u16::MAX, |o| self.roll_pair_slot[o]);
+        (i != u16::MAX).then_some(i as usize)
+    }
+
+    /// `r1 * n + r2` for a pair of rolls in the set, the place of a roll
+    /// pair in the per-pair tables (an index off the set would alias
+    /// another pair's entry).
+    #[inline(always)]
+    fn pair_offset(&self, rp: RollPair) -> Option<usize> {
         let [r1, r2] = rp.0.map(usize::from);
         let n = self.rolls.len();
-        let i = match r1 < n && r2 < n {
-            true => self.roll_pair_slot[r1 * n + r2],
-            false => u16::MAX,
-        };
-        (i != u16::MAX).then_some(i as usize)
+        (r1 < n && r2 < n).then_some(r1 * n + r2)
     }
 
     #[inline(always)]
@@ -197,13 +202,11 @@ impl Symmetries {
         }
         let nr = self.rolls.len();
         let [a, b] = s.uav;
-        // A roll outside the set: no map can make it canonical (and its
-        // table index would alias another roll pair's entry).
-        if a.roll as usize >= nr || b.roll as usize >= nr {
+        // A roll outside the set: no map can make it canonical.
+        let Some(pair) = self.pair_offset(s.roll_pair()) else {
             return (*s, SymmetryMap::Identity);
-        }
-        let i =
-            ((sign_class(a.x, a.y) * 6 + sign_class(b.x, b.y)) * nr + a.roll as usize) * nr + b.roll as usize;
+        };
+        let i = (sign_class(a.x, a.y) * 6 + sign_class(b.x, b.y)) * nr * nr + pair;
         match self.canonical_map.get(i) {
             Some(&g) => (g.apply(s, &self.rolls), g),
             None => (*s, SymmetryMap::Identity),
