@@ -500,8 +500,8 @@ impl<K: Key, R: Clone> LeaseTable<K, R> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tandem::lasso::{CellFit, FitDiagnostics};
-    use tandem::training::TaskKey;
+    use tandem::regress::lasso::{CellFit, FitDiagnostics};
+    use tandem::rmc::training::TaskKey;
 
     type LeaseTable = super::LeaseTable<TaskKey, CellFit>;
     type Grant = super::Grant<TaskKey>;

@@ -7,9 +7,9 @@ pub mod pb {
     tonic::include_proto!("tandem.v1");
 }
 
-use tandem::problem::BackwardProblem;
+use tandem::job::problem::BackwardProblem;
 use tandem::store::JobKind;
-use tandem::training::{FitRecord, TaskKey, TrainingContext};
+use tandem::rmc::training::{FitRecord, TaskKey, TrainingContext};
 use tandem::uncoordinated::{ChunkResult, UncoordinatedContext, UncoordinatedTask};
 use tonic::metadata::MetadataValue;
 use tonic::{Request, Status};

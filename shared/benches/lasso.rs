@@ -15,8 +15,8 @@
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use std::f64::consts::PI;
 use std::hint::black_box;
-use tandem::basis::{eval_quadratic, N_BASIS, N_CHI};
-use tandem::lasso::{
+use tandem::regress::basis::{eval_quadratic, N_BASIS, N_CHI};
+use tandem::regress::lasso::{
     fit_cell, fit_cell_with, fit_cell_with_design, prepare_cell, CellDesign, LassoWorkspace,
 };
 use tandem::{Purpose, Stream};

@@ -13,8 +13,8 @@ mod common;
 
 use common::{random_q, random_states};
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use tandem::policy::StepQ;
-use tandem::training::{TaskKey, TrainingContext};
+use tandem::rmc::policy::StepQ;
+use tandem::rmc::training::{TaskKey, TrainingContext};
 use tandem::{Config, Purpose, RollLibrary, Stream};
 
 fn bench(c: &mut Criterion) {

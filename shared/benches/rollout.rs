@@ -9,9 +9,9 @@ mod common;
 
 use common::{random_q, random_states};
 use criterion::{criterion_group, criterion_main, Criterion};
-use tandem::policy::Controller;
-use tandem::rollout::{Rollout, RolloutParams};
-use tandem::training::TrainingContext;
+use tandem::rmc::policy::Controller;
+use tandem::strategy::rollout::{Rollout, RolloutParams};
+use tandem::rmc::training::TrainingContext;
 use tandem::{Config, Purpose, RollLibrary, Stream};
 
 fn bench(c: &mut Criterion) {

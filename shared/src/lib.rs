@@ -26,44 +26,29 @@ macro_rules! dispatch_avx2 {
     }};
 }
 
-pub mod basis;
-pub mod closed_loop;
-mod codec;
-pub mod config;
-pub mod decoupled;
-pub mod eval;
-pub mod gec;
-pub mod job_lease;
-pub mod kernel;
-pub mod lasso;
-pub mod mesh;
-pub mod partition;
-pub mod policy;
-pub mod problem;
-pub mod provenance;
-pub mod rng;
-pub mod roll;
-pub mod rollout;
-pub mod standoff;
-pub mod state;
+// The library's layers, bottom to top (ARCHITECTURE.md, "Layers"): no
+// module imports a layer above its own, checked by `.ci/layers.py`.
+pub mod num;
 pub mod store;
-pub mod symmetry;
-pub mod target;
-pub mod training;
-pub mod trig;
-pub mod uav;
+pub mod model;
+pub mod regress;
+pub mod job;
 pub mod uncoordinated;
+pub mod decoupled;
+pub mod rmc;
+pub mod strategy;
+pub mod eval;
 
-pub use config::{Config, ConfigError, Symmetry};
-pub use gec::{CostKind, Gec};
-pub use kernel::{StateBatch, TransitionKernel};
-pub use rng::{Purpose, Stream, StreamKey};
-pub use roll::{RollIndex, RollLibrary, RollSet};
-pub use state::{JointAction, RollPair, State, UavRel};
-pub use target::{TargetModel, TargetState};
-pub use uav::{UavModel, UavPose};
+pub use model::config::{Config, ConfigError, Symmetry};
+pub use model::gec::{CostKind, Gec};
+pub use model::kernel::{StateBatch, TransitionKernel};
+pub use model::roll::{RollIndex, RollLibrary, RollSet};
+pub use model::state::{JointAction, RollPair, State, UavRel};
+pub use model::target::{TargetModel, TargetState};
+pub use model::uav::{UavModel, UavPose};
+pub use num::rng::{Purpose, Stream, StreamKey};
 
-pub use trig::wrap_angle;
+pub use num::trig::wrap_angle;
 
 #[cfg(test)]
 mod tests {

@@ -17,10 +17,10 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::sync::LazyLock;
 use std::time::{Duration, Instant};
-use tandem::partition::{Partition, PartitionSpec};
-use tandem::policy::{DeployedPolicy, PolicyData, Provenance, QEvaluator, StepBlob, StepFitSummary, StepQ};
+use tandem::regress::partition::{Partition, PartitionSpec};
+use tandem::rmc::policy::{DeployedPolicy, PolicyData, Provenance, QEvaluator, StepBlob, StepFitSummary, StepQ};
 use tandem::store::{JobKind, Manifest, PolicyStore, StepProgress};
-use tandem::training::{FitBatch, FitRecord, TaskKey, TrainingContext};
+use tandem::rmc::training::{FitBatch, FitRecord, TaskKey, TrainingContext};
 use tandem::uncoordinated::{
     AltitudePolicy, ChunkBatch, ChunkResult, StepTables, UncoordinatedContext, UncoordinatedPolicy,
     UncoordinatedTask, ValueTable,
@@ -387,7 +387,7 @@ static SEEDS: LazyLock<Seeds> = LazyLock::new(|| {
         .map(|k| StepQ::zeros(k, n_roll_pairs, n_cells))
         .collect();
     let provenance = Provenance {
-        config_hash: tandem::policy::config_hash(&cfg),
+        config_hash: tandem::rmc::policy::config_hash(&cfg),
         roll_library_hash: lib.content_hash(),
         seed: cfg.seed,
         crate_version: "fuzz".into(),

@@ -1,10 +1,10 @@
 //! The backward pass end to end on small problems: determinism across
 //! thread counts, the symmetry modes, regression quality at k = K-1.
 
-use tandem::closed_loop::initial_condition;
-use tandem::gec::CostKind;
-use tandem::policy::{slot_action, QEvaluator, ACTION_SLOTS};
-use tandem::training::{state_at, TaskKey, TrainingContext};
+use tandem::strategy::closed_loop::initial_condition;
+use tandem::model::gec::CostKind;
+use tandem::rmc::policy::{slot_action, QEvaluator, ACTION_SLOTS};
+use tandem::rmc::training::{state_at, TaskKey, TrainingContext};
 use tandem::{Config, JointAction, Purpose, RollLibrary, Stream, StreamKey, Symmetry};
 
 /// A problem small enough for a test: short horizon, few cells.
@@ -19,7 +19,7 @@ fn tiny(symmetry: Symmetry, horizon: usize, m: usize) -> Config {
     c
 }
 
-fn train(cfg: &Config, threads: usize) -> (TrainingContext, tandem::policy::PolicyData) {
+fn train(cfg: &Config, threads: usize) -> (TrainingContext, tandem::rmc::policy::PolicyData) {
     let lib = RollLibrary::synthesize(cfg).unwrap();
     let ctx = TrainingContext::new(cfg, &lib).unwrap();
     let pool = rayon::ThreadPoolBuilder::new()
@@ -44,7 +44,7 @@ fn same_digest_on_one_and_two_threads() {
     other.seed += 1;
     assert_ne!(train(&other, 2).1.digest(), a.digest());
     // And it survives encoding.
-    let back = tandem::policy::PolicyData::from_bytes(&a.to_bytes().unwrap()).unwrap();
+    let back = tandem::rmc::policy::PolicyData::from_bytes(&a.to_bytes().unwrap()).unwrap();
     assert_eq!(back.digest(), a.digest());
 }
 
@@ -119,7 +119,7 @@ fn regression_quality_at_the_last_step() {
         let slot = 4; // hold both rolls: always allowed
         let a = slot_action(&ev.rolls, rp, slot).unwrap();
         let coef = p.steps[0].get(rpi, cell as usize, slot);
-        let fitted = tandem::basis::eval_quadratic(&coef, &x);
+        let fitted = tandem::regress::basis::eval_quadratic(&coef, &x);
         let zc = state_at(&x, rp);
         let (mc, se) = mc_q_last(&ctx, &zc, a, 10_000, t);
         rel.push(((fitted - mc) / mc).abs());
@@ -202,7 +202,7 @@ fn exact_and_none_agree_up_to_monte_carlo_noise() {
         z.uav[1].roll = rng.below(n_rolls) as u8;
         let (a, _) = ee.decide(&pe.steps[0], &z);
         let (b, vb) = en.decide(&pn.steps[0], &z);
-        let mapped = ee.sym.canonicalize(&z).1 != tandem::symmetry::SymmetryMap::Identity;
+        let mapped = ee.sym.canonicalize(&z).1 != tandem::regress::symmetry::SymmetryMap::Identity;
         reflected += mapped as usize;
         if a == b {
             agree += 1;
@@ -217,7 +217,7 @@ fn exact_and_none_agree_up_to_monte_carlo_noise() {
                 .find(|&s| slot_action(&en.rolls, rp, s) == Some(a))
                 .unwrap();
             let coef = pn.steps[0].get(rpi, cell as usize, slot);
-            let gap = tandem::basis::eval_quadratic(&coef, &x) - vb;
+            let gap = tandem::regress::basis::eval_quadratic(&coef, &x) - vb;
             gaps.push(gap / vb.abs());
             // Monte Carlo standard error of a fitted difference of two
             // independent cell fits: resid_sd * sqrt(p / m) each (p = 36

@@ -142,7 +142,7 @@ pub fn write_config(dir: &Path, cfg: &Config) -> PathBuf {
 /// The digest the library's single-process backward pass gives.
 pub fn reference_digest(cfg: &Config) -> String {
     let lib = tandem::RollLibrary::for_config(cfg).expect("roll library");
-    let ctx = tandem::training::TrainingContext::new(cfg, &lib).expect("context");
+    let ctx = tandem::rmc::training::TrainingContext::new(cfg, &lib).expect("context");
     ctx.backward_pass(&|_| {}, &mut |_, _| {})
         .expect("backward pass")
         .digest()

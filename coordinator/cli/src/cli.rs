@@ -339,8 +339,8 @@ pub struct RolloutArgs {
 
 impl RolloutArgs {
     /// The parameters, validated (a bad flag names itself).
-    pub fn params(&self, seed: u64) -> anyhow::Result<tandem::rollout::RolloutParams> {
-        let p = tandem::rollout::RolloutParams {
+    pub fn params(&self, seed: u64) -> anyhow::Result<tandem::strategy::rollout::RolloutParams> {
+        let p = tandem::strategy::rollout::RolloutParams {
             futures: self.rollout_futures,
             horizon: self.rollout_horizon,
             threshold: self.rollout_threshold,
@@ -348,9 +348,9 @@ impl RolloutArgs {
         };
         p.validate().map_err(|e| {
             let flag = match e {
-                tandem::rollout::RolloutError::Futures(_) => "--rollout-futures",
-                tandem::rollout::RolloutError::Horizon(_) => "--rollout-horizon",
-                tandem::rollout::RolloutError::Threshold(_) => "--rollout-threshold",
+                tandem::strategy::rollout::RolloutError::Futures(_) => "--rollout-futures",
+                tandem::strategy::rollout::RolloutError::Horizon(_) => "--rollout-horizon",
+                tandem::strategy::rollout::RolloutError::Threshold(_) => "--rollout-threshold",
             };
             anyhow::anyhow!("{flag}: {e}")
         })?;

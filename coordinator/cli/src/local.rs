@@ -148,7 +148,7 @@ mod tests {
 
     use super::*;
     use tandem::store::PolicyStore;
-    use tandem::training::TrainingContext;
+    use tandem::rmc::training::TrainingContext;
     use tandem::RollLibrary;
     use tandem_coordinator::job::{open_job, JobOptions, Model, StartMode};
 

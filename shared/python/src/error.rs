@@ -70,15 +70,15 @@ impl From<tandem::ConfigError> for Error {
     }
 }
 
-impl From<tandem::roll::RollLibraryError> for Error {
-    fn from(e: tandem::roll::RollLibraryError) -> Self {
+impl From<tandem::model::roll::RollLibraryError> for Error {
+    fn from(e: tandem::model::roll::RollLibraryError) -> Self {
         match &e {
-            tandem::roll::RollLibraryError::Io { source, .. }
+            tandem::model::roll::RollLibraryError::Io { source, .. }
                 if source.kind() == std::io::ErrorKind::NotFound =>
             {
                 Error::NotFound(e.to_string())
             }
-            tandem::roll::RollLibraryError::Io { .. } => Error::Io(e.to_string()),
+            tandem::model::roll::RollLibraryError::Io { .. } => Error::Io(e.to_string()),
             _ => Error::Value(e.to_string()),
         }
     }

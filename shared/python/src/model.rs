@@ -8,7 +8,7 @@ use std::future::Future;
 use std::path::Path;
 use std::sync::Arc;
 use std::task::{Context, Poll, Wake, Waker};
-use tandem::policy::{config_hash, PolicyData, Provenance};
+use tandem::rmc::policy::{config_hash, PolicyData, Provenance};
 use tandem::store::{JobKind, Manifest, PolicyStore};
 use tandem::uncoordinated::UncoordinatedPolicy;
 use tandem::{Config, RollLibrary, TransitionKernel};

@@ -10,7 +10,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::path::PathBuf;
 use std::sync::Arc;
-use tandem::policy::{Controller, DeployedPolicy, Provenance};
+use tandem::rmc::policy::{Controller, DeployedPolicy, Provenance};
 use tandem::{RollSet, State};
 
 const STATE_COLUMNS: &str = "x1,y1,psi1,r1,x2,y2,psi2,r2,v";
@@ -312,7 +312,7 @@ impl Policy {
         let ctrl = &self.ctrl;
         let out = py.detach(|| states::out_of_domain(ctrl, &st, parallel));
         let d = PyDict::new(py);
-        let col = |f: fn(&tandem::policy::OutOfDomain) -> f64| -> Vec<f64> {
+        let col = |f: fn(&tandem::rmc::policy::OutOfDomain) -> f64| -> Vec<f64> {
             out.iter().map(|(_, o)| f(o)).collect()
         };
         let np = py.import("numpy")?;

@@ -9,11 +9,12 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::path::PathBuf;
 use std::sync::Arc;
-use tandem::closed_loop::{GreedyStrategy, Strategy};
+use tandem::strategy::closed_loop::GreedyStrategy;
+use tandem::strategy::Strategy;
 use tandem::eval::{sample_run, SampleRun};
-use tandem::rollout::{Rollout, RolloutError, RolloutParams};
-use tandem::standoff::StandoffStrategy;
-use tandem::uncoordinated::UncoordinatedStrategy;
+use tandem::strategy::rollout::{Rollout, RolloutError, RolloutParams};
+use tandem::strategy::standoff::StandoffStrategy;
+use tandem::strategy::uncoordinated::UncoordinatedStrategy;
 
 /// More steps than any study needs (a year of 2 s steps is 1.6e7): a
 /// typo should fail at once, not allocate gigabytes first.
@@ -75,7 +76,7 @@ struct Plan {
 /// Flies the run (no Python objects touched: runs without the GIL).
 fn fly(
     model: &Model,
-    controller: Option<&tandem::policy::Controller>,
+    controller: Option<&tandem::rmc::policy::Controller>,
     uncoordinated: Option<&UncoordinatedStrategy>,
     plan: &Plan,
 ) -> Result<SampleRun> {

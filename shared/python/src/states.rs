@@ -3,7 +3,7 @@
 
 use crate::error::{Error, Result};
 use rayon::prelude::*;
-use tandem::policy::{Controller, OutOfDomain};
+use tandem::rmc::policy::{Controller, OutOfDomain};
 use tandem::{RollSet, State, UavRel};
 
 /// Column names, in order (the CLI's `--state` fields).

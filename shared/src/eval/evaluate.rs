@@ -1,7 +1,15 @@
 //! Running the protocol: steady-state and transient runs of every
 //! strategy on common random numbers, accumulated per strategy.
 
-use super::*;
+use crate::strategy::closed_loop::{run_closed_loop, run_stream};
+use crate::strategy::Strategy;
+use crate::model::config::Config;
+use crate::model::gec::CostKind;
+use crate::model::kernel::TransitionKernel;
+use crate::model::state::State;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use super::{protocol::*, histogram::*, plan::*, runs::*};
 
 /// Transient statistics at times `t = 0, Ts, ..., transient_steps Ts`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -165,15 +173,15 @@ pub(super) fn steady_run(
 pub fn quantile_ci_ranks(n: usize, p: f64) -> (usize, usize) {
     // CDF by summing the pmf in log space (lgamma), once per n.
     let nf = n as f64;
-    let lp = crate::trig::ln(p);
-    let lq = crate::trig::ln(1.0 - p);
+    let lp = crate::num::trig::ln(p);
+    let lq = crate::num::trig::ln(1.0 - p);
     let ln_n1 = libm::lgamma(nf + 1.0);
     let mut cdf = Vec::with_capacity(n + 1);
     let mut acc = 0.0;
     for k in 0..=n {
         let kf = k as f64;
         let lpmf = ln_n1 - libm::lgamma(kf + 1.0) - libm::lgamma(nf - kf + 1.0) + kf * lp + (nf - kf) * lq;
-        acc += crate::trig::exp(lpmf);
+        acc += crate::num::trig::exp(lpmf);
         cdf.push(acc);
     }
     // l: largest with P(B <= l - 1) <= 0.025; u: smallest with P(B <= u - 1) >= 0.975.

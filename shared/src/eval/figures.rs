@@ -1,6 +1,7 @@
 //! Figure data, derived from the results alone.
 
-use super::*;
+use serde::{Deserialize, Serialize};
+use super::{protocol::*, evaluate::*, histogram::*, runs::*};
 
 /// A 1-D histogram with explicit edges and one count series per strategy.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -89,9 +90,9 @@ pub(super) fn mean_cost_histogram(s: &[StrategyResults]) -> Histogram1d {
     } else {
         (1.0, 10.0)
     };
-    let w = crate::trig::ln(hi / lo) / MEAN_COST_BINS as f64;
+    let w = crate::num::trig::ln(hi / lo) / MEAN_COST_BINS as f64;
     let mut edges: Vec<f64> = (0..=MEAN_COST_BINS)
-        .map(|k| lo * crate::trig::exp(k as f64 * w))
+        .map(|k| lo * crate::num::trig::exp(k as f64 * w))
         .collect();
     // Exact ends, so the extremes land inside.
     edges[0] = lo;
@@ -107,7 +108,7 @@ pub(super) fn mean_cost_histogram(s: &[StrategyResults]) -> Histogram1d {
                 bad += 1;
                 continue;
             }
-            let k = ((crate::trig::ln(v / lo) / w).max(0.0) as usize).min(MEAN_COST_BINS - 1);
+            let k = ((crate::num::trig::ln(v / lo) / w).max(0.0) as usize).min(MEAN_COST_BINS - 1);
             c[k] += 1;
         }
         counts.push(c);

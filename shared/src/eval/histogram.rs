@@ -1,6 +1,6 @@
 //! Fixed-bin histograms every run adds into (O(1) memory a run).
 
-use super::*;
+use serde::{Deserialize, Serialize};
 
 /// Counts on a log grid: bin k holds `[lo e^{k w}, lo e^{(k+1) w})`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -16,7 +16,7 @@ pub struct LogHistogram {
 
 impl LogHistogram {
     pub fn new(lo: f64, hi: f64, width: f64) -> Self {
-        let n = (crate::trig::ln(hi / lo) / width).ceil() as usize;
+        let n = (crate::num::trig::ln(hi / lo) / width).ceil() as usize;
         LogHistogram {
             lo,
             width,
@@ -28,7 +28,7 @@ impl LogHistogram {
 
     /// Lower edge of bin `k` (k = len gives the top edge).
     pub fn edge(&self, k: usize) -> f64 {
-        self.lo * crate::trig::exp(k as f64 * self.width)
+        self.lo * crate::num::trig::exp(k as f64 * self.width)
     }
 
     pub fn add(&mut self, x: f64) {
@@ -37,7 +37,7 @@ impl LogHistogram {
         } else if x < self.lo {
             self.underflow += 1;
         } else {
-            let k = (crate::trig::ln(x / self.lo) / self.width) as usize;
+            let k = (crate::num::trig::ln(x / self.lo) / self.width) as usize;
             match self.counts.get_mut(k) {
                 Some(c) => *c += 1,
                 None => self.overflow += 1,
@@ -72,7 +72,7 @@ impl LogHistogram {
         for (k, &c) in self.counts.iter().enumerate() {
             seen += c;
             if rank <= seen {
-                return self.lo * crate::trig::exp((k as f64 + 0.5) * self.width);
+                return self.lo * crate::num::trig::exp((k as f64 + 0.5) * self.width);
             }
         }
         f64::INFINITY

@@ -1,6 +1,10 @@
 //! What an evaluation runs: SPEC 8's numbers from the config, validated.
 
-use super::*;
+use crate::model::config::Config;
+use crate::model::roll::RollSet;
+use crate::model::state::{State, UavRel};
+use serde::{Deserialize, Serialize};
+use super::protocol::*;
 
 /// What to run. [`EvalPlan::from_config`] gives SPEC 8 with the config's
 /// numbers; callers override fields (runs, seed, ...) and [`evaluate`]
@@ -38,7 +42,7 @@ impl EvalPlan {
     pub fn from_config(cfg: &Config) -> Self {
         let e = &cfg.evaluation;
         let widest = (cfg.mesh.rho_mean + cfg.mesh.truncation * cfg.mesh.rho_std)
-            .max(crate::standoff::max_commanded_radius(cfg));
+            .max(crate::strategy::standoff::max_commanded_radius(cfg));
         EvalPlan {
             seed: cfg.seed,
             runs: e.runs,
@@ -114,13 +118,13 @@ impl EvalPlan {
                 UavRel {
                     x: z[0],
                     y: z[1],
-                    psi: crate::wrap_angle(z[2].to_radians()),
+                    psi: crate::num::trig::wrap_angle(z[2].to_radians()),
                     roll: roll(z[3])?,
                 },
                 UavRel {
                     x: z[4],
                     y: z[5],
-                    psi: crate::wrap_angle(z[6].to_radians()),
+                    psi: crate::num::trig::wrap_angle(z[6].to_radians()),
                     roll: roll(z[7])?,
                 },
             ],

@@ -1,6 +1,15 @@
 //! One run's records: time averages, per-step records, the sample run.
 
-use super::*;
+use crate::strategy::closed_loop::{initial_condition, run_closed_loop, run_stream};
+use crate::strategy::Strategy;
+use crate::model::config::Config;
+use crate::model::gec::CostKind;
+use crate::model::kernel::TransitionKernel;
+use crate::model::roll::RollSet;
+use crate::model::state::State;
+use crate::model::target::TargetState;
+use serde::{Deserialize, Serialize};
+use super::protocol::*;
 
 /// Time averages of one steady-state run (over the steps after warm-up).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -111,7 +120,7 @@ pub(super) fn steady_start(
     rolls: &RollSet,
     seed: u64,
     run: u64,
-) -> (State, crate::rng::Stream) {
+) -> (State, crate::num::rng::Stream) {
     let mut rng = run_stream(seed, STEADY, run);
     let s = initial_condition(cfg, rolls, &mut rng);
     (s, rng)

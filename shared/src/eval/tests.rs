@@ -1,10 +1,13 @@
 //! Tests of the evaluation protocol.
 use super::*;
-use crate::closed_loop::{simulate_runs, GreedyStrategy, RandomStrategy};
-use crate::rng::{Purpose, Stream};
-use crate::standoff::StandoffStrategy;
+use crate::model::config::Config;
+use crate::strategy::closed_loop::initial_condition;
+use crate::strategy::Strategy;
+use crate::strategy::closed_loop::{simulate_runs, GreedyStrategy, RandomStrategy};
+use crate::num::rng::{Purpose, Stream};
+use crate::strategy::standoff::StandoffStrategy;
 
-use crate::kernel::quick_test_kernel as setup;
+use crate::model::kernel::quick_test_kernel as setup;
 
 fn small_plan(cfg: &Config) -> EvalPlan {
     let mut p = EvalPlan::from_config(cfg);
@@ -222,7 +225,7 @@ fn log_histogram_quantiles_within_a_bin() {
     let mut h = LogHistogram::new(COST_HIST_LO, COST_HIST_HI, COST_BIN_WIDTH);
     let mut rng = Stream::new(2, Purpose::Test, &[]);
     let mut v: Vec<f64> = (0..20_000)
-        .map(|_| 20.0 * crate::trig::exp(2.0 * rng.uniform()))
+        .map(|_| 20.0 * crate::num::trig::exp(2.0 * rng.uniform()))
         .collect();
     v.push(0.01);
     v.push(1e9);

@@ -1,7 +1,10 @@
 //! The distributed job's blobs (checkpoints, committed steps, value
 //! tables) and the checks every worker result and stored table passes.
 
-use super::*;
+use crate::store::codec::{self, CodecError, Schema};
+use crate::model::roll::RollIndex;
+use serde::{Deserialize, Serialize};
+use super::context::*;
 
 // --- The distributed job's blobs (coordinator checkpoints, committed steps).
 

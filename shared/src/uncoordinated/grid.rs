@@ -1,7 +1,12 @@
 //! The single-UAV state grid (SPEC 7): its shape from the config, index
 //! order, and the nearest grid point of a state.
 
-use super::*;
+use crate::model::config::Config;
+use crate::model::state::UavRel;
+use crate::num::trig::wrap_angle;
+use crate::num::trig::round_even;
+use serde::{Deserialize, Serialize};
+use std::f64::consts::{PI, TAU};
 
 /// The state grid. A state index is
 /// `(((speed * headings + heading) * rolls + roll) * side + iy) * side + ix`:

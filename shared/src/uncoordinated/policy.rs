@@ -1,7 +1,23 @@
 //! The uncoordinated policy: `pi_0` and `V_0` per altitude, its file
 //! format, digest and validation.
 
-use super::*;
+use crate::model::config::Config;
+use crate::model::provenance::Provenance;
+use crate::model::roll::{RollIndex, RollSet};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use super::{context::*, blob::*, grid::*};
+
+/// `pi_0` and `V_0` of one altitude.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AltitudePolicy {
+    /// Altitude above the target, m.
+    pub altitude_m: f64,
+    /// `pi_0` per grid state (roll index of the setpoint).
+    pub actions: Vec<u8>,
+    /// `V_0` per grid state, m^2 (diagnostics).
+    pub values: Vec<f32>,
+}
 
 /// [`UncoordinatedPolicy`] as encoded, its config still TOML text (see
 /// `policy::PolicyDataWire`: the config's error keeps its field).
@@ -18,7 +34,7 @@ pub(super) struct UncoordinatedPolicyWire {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct UncoordinatedPolicy {
     pub provenance: Provenance,
-    #[serde(with = "crate::config::as_toml")]
+    #[serde(with = "crate::model::config::as_toml")]
     pub config: Config,
     pub grid: GridSpec,
     pub horizon: usize,

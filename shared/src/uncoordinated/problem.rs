@@ -1,13 +1,14 @@
 //! The uncoordinated baseline as a backward-step problem (the distributed
-//! job's shape, `crate::problem`): a task is a grid chunk of one altitude,
+//! job's shape, `crate::job::problem`): a task is a grid chunk of one altitude,
 //! step `k`'s tasks are both altitudes' chunks (one lease phase for both),
 //! a committed step is one `V_k` / `pi_k` table blob per altitude plus the
 //! small index naming them, and the policy is built from `V_0` / `pi_0`
 //! exactly as `solve` builds it.
 
-use super::*;
-use crate::lasso::LassoWorkspace;
-use crate::problem::{part_names, BackwardProblem, CommittedStep};
+use std::collections::HashMap;
+use super::{context::*, blob::*, policy::*, solve::*};
+use crate::regress::lasso::LassoWorkspace;
+use crate::job::problem::{part_names, BackwardProblem, CommittedStep};
 use crate::store::JobKind;
 use std::collections::BTreeMap;
 use std::sync::Arc;

@@ -1,7 +1,7 @@
 //! The inner loop of the grid solver: a sample's successor positions on
 //! the plane of `V_{k+1}` it lands in, accumulated (portable and AVX2).
 
-use super::*;
+use super::context::*;
 
 /// `1.5 * 2^23`: adding it to an `f32` of magnitude below `2^22` rounds to
 /// an integer (ties to even), which the bits then hold.

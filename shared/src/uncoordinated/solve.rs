@@ -1,7 +1,16 @@
 //! The grid value iteration: the context (grid, samples, mirror
 //! reduction), one chunk task, a step's assembly, and the local solve.
 
-use super::*;
+use crate::model::config::Config;
+use crate::model::gec::Gec;
+use crate::num::rng::{Purpose, Stream, StreamKey};
+use crate::model::roll::{RollIndex, RollLibrary, RollSet};
+use crate::model::target::{TargetControl, TargetModel};
+use crate::num::trig::sin_cos;
+use crate::model::uav::UavModel;
+use rayon::prelude::*;
+use std::collections::HashMap;
+use super::{context::*, grid::*, policy::*, sampler::*};
 
 /// The mirror permutation of a library: for each pair slot, `perm[j]` is the
 /// trajectory of the mirror pair equal to the negation of trajectory `j`.
@@ -35,7 +44,7 @@ pub(super) fn library_mirror(lib: &RollLibrary) -> Option<Vec<Vec<u32>>> {
                     .pop()?,
             );
         }
-        perm[crate::roll::RollSet::pair_slot(r, u)] = p;
+        perm[crate::model::roll::RollSet::pair_slot(r, u)] = p;
     }
     Some(perm)
 }
@@ -203,7 +212,7 @@ impl UncoordinatedContext {
 
     /// The grid-unit sample of a draw for the combination (heading, roll,
     /// action, speed): the single-UAV analogue of
-    /// [`crate::kernel::TransitionKernel::step_one`] with the position left free.
+    /// [`crate::model::kernel::TransitionKernel::step_one`] with the position left free.
     pub fn sample_from_draw(
         &self,
         ih: usize,
@@ -622,17 +631,6 @@ pub fn assemble(
         values,
         actions,
     })
-}
-
-/// `pi_0` and `V_0` of one altitude.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct AltitudePolicy {
-    /// Altitude above the target, m.
-    pub altitude_m: f64,
-    /// `pi_0` per grid state (roll index of the setpoint).
-    pub actions: Vec<u8>,
-    /// `V_0` per grid state, m^2 (diagnostics).
-    pub values: Vec<f32>,
 }
 
 /// Solves one altitude locally: `k = K-1 .. 0`, chunks in parallel on the

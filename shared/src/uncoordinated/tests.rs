@@ -1,9 +1,17 @@
 //! Tests of the uncoordinated baseline.
 use super::*;
-use crate::closed_loop::{initial_condition, simulate_runs, RandomStrategy, Strategy};
-use crate::config::UncoordinatedConfig;
-use crate::kernel::TransitionKernel;
-use crate::target::TargetState;
+use super::{blob::*, grid::*, sampler::*, solve::*};
+use crate::model::config::{Config, ConfigError};
+use crate::model::roll::{RollLibrary, RollSet};
+use crate::model::state::{State, UavRel};
+use crate::num::rng::{Purpose, Stream, StreamKey};
+use crate::strategy::uncoordinated::UncoordinatedStrategy;
+use std::f64::consts::TAU;
+use crate::strategy::closed_loop::{initial_condition, simulate_runs, RandomStrategy};
+use crate::strategy::Strategy;
+use crate::model::config::UncoordinatedConfig;
+use crate::model::kernel::TransitionKernel;
+use crate::model::target::TargetState;
 
 /// A small grid on the quick models: 13 x 13 positions every 10 m, 8
 /// headings, 3 speeds, 5 rolls (20,280 states), K = 3.
@@ -138,7 +146,7 @@ fn grid_indexing_and_mirror_maps() {
         assert_eq!((pm.ix, pm.iv), (p.ix, p.iv));
         assert_eq!(g.position(pm.iy), -g.position(p.iy));
         // `==`: heading 0 reflects to -0.0.
-        assert!(g.heading(pm.ih) == crate::state::reflect_angle(g.heading(p.ih)));
+        assert!(g.heading(pm.ih) == crate::model::state::reflect_angle(g.heading(p.ih)));
         assert_eq!(pm.ir, g.mirror_roll(p.ir));
     }
     // Off-grid points snap to the nearest node, clamped and wrapped.
@@ -691,8 +699,8 @@ fn closed_loop_keeps_the_uavs_near_the_target() {
         .zip(&rnd)
         .filter(|(a, b)| a.mean_cost < b.mean_cost)
         .count();
-    let (um, se) = crate::closed_loop::mean_and_se(&unc);
-    let (rm, _) = crate::closed_loop::mean_and_se(&rnd);
+    let (um, se) = crate::strategy::closed_loop::mean_and_se(&unc);
+    let (rm, _) = crate::strategy::closed_loop::mean_and_se(&rnd);
     eprintln!("uncoordinated {um:.1} m^2 (se {se:.1}), random {rm:.3e}, uncoordinated cheaper in {better}/{runs} runs");
     assert!(better >= 90, "{better}");
     assert!(um + 5.0 * se < 95.0, "{um} (se {se})");
@@ -734,7 +742,7 @@ fn quick_preset_solve() {
         e.warmup,
         &init,
     );
-    let (m, se) = crate::closed_loop::mean_and_se(&r);
+    let (m, se) = crate::strategy::closed_loop::mean_and_se(&r);
     eprintln!(
         "quick uncoordinated closed loop: {m:.2} m^2 (se {se:.2}) over {} runs",
         e.runs

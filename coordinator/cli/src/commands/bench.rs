@@ -16,7 +16,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tandem::store::{JobKind, Manifest, PolicyStore, MANIFEST_SCHEMA};
-use tandem::training::TrainingContext;
+use tandem::rmc::training::TrainingContext;
 use tandem::RollLibrary;
 use tandem_coordinator::job::{open_job, Job, JobOptions, Model, StartMode};
 

@@ -5,7 +5,7 @@ use crate::cli::QueryArgs;
 use crate::output;
 use anyhow::{bail, Context, Result};
 use std::path::Path;
-use tandem::policy::{Controller, DeployedPolicy, PolicyData, Provenance};
+use tandem::rmc::policy::{Controller, DeployedPolicy, PolicyData, Provenance};
 use tandem::store::{JobKind, Manifest, PolicyStore};
 use tandem::uncoordinated::UncoordinatedPolicy;
 use tandem::{RollLibrary, RollSet, State, UavRel};
@@ -280,7 +280,7 @@ pub fn export(job_ref: &str, store_url: &str, out: &Path) -> Result<()> {
     println!("digest {}", d.policy_digest);
     // The whole file's hash, as `sha256sum` prints it: check the copy on
     // the aircraft against it (loading verifies the embedded checksum too).
-    println!("file_sha256 {}", tandem::policy::file_sha256(&bytes));
+    println!("file_sha256 {}", tandem::rmc::policy::file_sha256(&bytes));
     Ok(())
 }
 

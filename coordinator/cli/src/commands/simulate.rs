@@ -4,11 +4,12 @@ use crate::cli::{RolloutBase, SimulateArgs, StrategyName};
 use crate::output;
 use anyhow::{anyhow, Result};
 use std::fmt::Write as _;
-use tandem::closed_loop::{GreedyStrategy, Strategy};
+use tandem::strategy::closed_loop::GreedyStrategy;
+use tandem::strategy::Strategy;
 use tandem::eval::{sample_run, SampleRun};
-use tandem::policy::Controller;
-use tandem::rollout::Rollout;
-use tandem::standoff::StandoffStrategy;
+use tandem::rmc::policy::Controller;
+use tandem::strategy::rollout::Rollout;
+use tandem::strategy::standoff::StandoffStrategy;
 use tandem::TransitionKernel;
 
 pub fn run(args: &SimulateArgs) -> Result<()> {

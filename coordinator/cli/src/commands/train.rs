@@ -12,7 +12,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tandem::store::{JobKind, PolicyStore};
-use tandem::training::TrainingContext;
+use tandem::rmc::training::TrainingContext;
 use tandem::uncoordinated::UncoordinatedContext;
 use tandem::RollLibrary;
 use tandem_coordinator::job::{open_job, Job, JobOptions, Model, Phase, StartMode};

@@ -19,8 +19,8 @@ use std::io::Write;
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
-use tandem::policy::{Controller, DeployedPolicy};
-use tandem::standoff::StandoffStrategy;
+use tandem::rmc::policy::{Controller, DeployedPolicy};
+use tandem::strategy::standoff::StandoffStrategy;
 
 static STOP: AtomicBool = AtomicBool::new(false);
 
@@ -85,7 +85,7 @@ pub fn run(args: &FlyArgs) -> Result<()> {
     // The deployment file carries Q_0, not the models: the config gives Ts,
     // the altitudes and the standoff fallback, so it must be the one the
     // policy was trained with.
-    let hash = tandem::policy::config_hash(&cfg.with_library_content(&deployed.provenance.roll_library_hash));
+    let hash = tandem::rmc::policy::config_hash(&cfg.with_library_content(&deployed.provenance.roll_library_hash));
     if hash != deployed.provenance.config_hash {
         bail!(
             "--config/--preset: config hash {hash} is not the policy's ({}): give the config it was trained with (`tandem config show` of its job)",

@@ -27,8 +27,8 @@ use super::link::Telemetry;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::time::Instant;
-use tandem::policy::{Controller, OutOfDomain};
-use tandem::standoff::StandoffStrategy;
+use tandem::rmc::policy::{Controller, OutOfDomain};
+use tandem::strategy::standoff::StandoffStrategy;
 use tandem::{RollIndex, RollSet, State, TargetState, UavPose};
 
 /// Runtime settings (validated by the caller).
@@ -548,7 +548,7 @@ impl Decision {
 mod tests {
     use super::super::estimate::EARTH_RADIUS_M;
     use super::*;
-    use tandem::policy::{DeployedPolicy, PolicyData};
+    use tandem::rmc::policy::{DeployedPolicy, PolicyData};
 
     const LAT0: f64 = 47.0;
     const LON0: f64 = 8.0;
@@ -563,7 +563,7 @@ mod tests {
             cfg.timing.horizon = 1;
             cfg.validate().unwrap();
             let lib = tandem::RollLibrary::for_config(&cfg).unwrap();
-            let ctx = tandem::training::TrainingContext::new(&cfg, &lib).unwrap();
+            let ctx = tandem::rmc::training::TrainingContext::new(&cfg, &lib).unwrap();
             let p: PolicyData = ctx.backward_pass(&|_| {}, &mut |_, _| {}).unwrap();
             (p.export(), cfg)
         });

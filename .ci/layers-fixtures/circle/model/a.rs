@@ -1,0 +1,3 @@
+use super::b::Beta;
+
+pub struct Alpha(pub Beta);

@@ -1,0 +1,3 @@
+//! Declares its children and re-exports nothing: no edge from here.
+pub mod a;
+pub mod b;

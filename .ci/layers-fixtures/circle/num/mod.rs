@@ -1,0 +1,1 @@
+pub const ONE: f64 = 1.0;

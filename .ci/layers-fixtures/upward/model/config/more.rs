@@ -1,0 +1,6 @@
+//! Test-only (declared `#[cfg(test)] mod more;`): may import anything.
+use crate::eval::*;
+
+pub fn w() -> usize {
+    WIDTH
+}

@@ -1,0 +1,2 @@
+//! The bottom layer: imports nothing of the crate.
+pub const HALF: f64 = 0.5;

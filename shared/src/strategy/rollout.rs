@@ -1,0 +1,335 @@
+//! The rollout strategy of SPEC 7.1: one step of policy improvement on top
+//! of a base policy (decoupled or coordinated), computed online.
+//!
+//! Every period, for each allowed joint action `u`, simulate `N` futures of
+//! `H` periods (`u` first, then the base policy) and score `u` by the mean
+//! over futures of the summed fused cost. Futures are on common random
+//! numbers: future `j` of every action replays the same stream, so the
+//! contrasts the argmin compares carry far less noise than the levels. The
+//! best action replaces the base policy's own action only when its estimated
+//! gain exceeds `threshold` standard errors of the paired difference; with
+//! exact scores rollout never does worse than its base.
+//!
+//! All futures of one decision advance together through the batched kernel
+//! (one [`StateBatch`] of `actions x N` states), so a decision costs about
+//! `9 N H` vectorised transitions and `9 N H` base decisions.
+
+use crate::strategy::Strategy;
+use crate::model::gec::CostKind;
+use crate::model::kernel::{StateBatch, TransitionKernel};
+use crate::num::rng::{Purpose, Stream, StreamKey};
+use crate::model::state::{JointAction, State};
+
+/// Rollout parameters (SPEC 7.1).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RolloutParams {
+    /// Futures per action, `N`.
+    pub futures: usize,
+    /// Periods per future, `H` (the action, then `H - 1` base decisions).
+    pub horizon: usize,
+    /// Standard errors the gain must exceed, `c`.
+    pub threshold: f64,
+    /// Seed of the futures' streams.
+    pub seed: u64,
+}
+
+impl Default for RolloutParams {
+    fn default() -> Self {
+        RolloutParams {
+            futures: 32,
+            horizon: 10,
+            threshold: 2.0,
+            seed: 0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RolloutError {
+    #[error("rollout futures must be at least 2 (a standard error needs two), got {0}")]
+    Futures(usize),
+    #[error("rollout horizon must be at least 1 period, got {0}")]
+    Horizon(usize),
+    #[error("rollout threshold must be finite and >= 0 standard errors, got {0}")]
+    Threshold(f64),
+}
+
+impl RolloutParams {
+    pub fn validate(&self) -> Result<(), RolloutError> {
+        if self.futures < 2 {
+            return Err(RolloutError::Futures(self.futures));
+        }
+        if self.horizon == 0 {
+            return Err(RolloutError::Horizon(self.horizon));
+        }
+        if !self.threshold.is_finite() || self.threshold < 0.0 {
+            return Err(RolloutError::Threshold(self.threshold));
+        }
+        Ok(())
+    }
+}
+
+/// What one decision saw: the scores behind the choice.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RolloutDecision {
+    /// The action applied.
+    pub action: JointAction,
+    /// The base policy's action.
+    pub base: JointAction,
+    /// Each allowed action and its mean summed cost over the futures, m^2.
+    pub scores: Vec<(JointAction, f64)>,
+    /// Estimated gain of the best action over the base action, m^2
+    /// (mean paired difference), and its standard error.
+    pub gain: f64,
+    pub gain_se: f64,
+}
+
+/// Rollout on top of `base`.
+pub struct Rollout<'a> {
+    kernel: &'a TransitionKernel,
+    base: &'a dyn Strategy,
+    params: RolloutParams,
+    name: String,
+}
+
+impl<'a> Rollout<'a> {
+    pub fn new(
+        kernel: &'a TransitionKernel,
+        base: &'a dyn Strategy,
+        params: RolloutParams,
+    ) -> Result<Self, RolloutError> {
+        params.validate()?;
+        Ok(Rollout {
+            kernel,
+            base,
+            params,
+            name: format!("rollout({})", base.name()),
+        })
+    }
+
+    pub fn params(&self) -> &RolloutParams {
+        &self.params
+    }
+
+    /// The decision at `s`; `(run, step)` key the futures' streams (and
+    /// the base policy's own draws), so a decision is reproducible.
+    pub fn decide_full(&self, s: &State, run: u64, step: usize) -> RolloutDecision {
+        let rolls = &self.kernel.uav.rolls;
+        let base_action = self.base.decide(s, run, step);
+        let actions = JointAction::allowed(rolls, s.roll_pair());
+        let (na, nf, h) = (actions.len(), self.params.futures, self.params.horizon);
+        let key = StreamKey::new(self.params.seed, Purpose::Evaluation, &[4, run, step as u64]);
+        // Future j of every action replays stream j: common random numbers.
+        let proto: Vec<Stream> = (0..nf as u64).map(|j| key.stream(j)).collect();
+        let mut streams: Vec<Stream> = Vec::with_capacity(na * nf);
+        let mut batch = StateBatch::with_capacity(na * nf);
+        let mut act = Vec::with_capacity(na * nf);
+        for &a in &actions {
+            for p in &proto {
+                batch.push(s);
+                streams.push(p.clone());
+                act.push(a);
+            }
+        }
+        let n = na * nf;
+        let mut total = vec![0.0; n];
+        let mut cost = vec![0.0; n];
+        for t in 0..h {
+            if t > 0 {
+                for (i, a) in act.iter_mut().enumerate() {
+                    // The base policy's decisions inside a future are keyed
+                    // like its decisions at that future step of this run.
+                    *a = self.base.decide(&batch.get(i), run, step + t);
+                }
+            }
+            // Actions come from U(r) (allowed set or a strategy that the
+            // closed loop would also accept); a refusal ends the futures
+            // early, which only makes every score the same partial sum.
+            if self
+                .kernel
+                .step(
+                    &mut batch.as_mut_slice(),
+                    &act,
+                    &mut streams,
+                    CostKind::Plain,
+                    &mut cost,
+                )
+                .is_err()
+            {
+                break;
+            }
+            for (tot, c) in total.iter_mut().zip(&cost) {
+                *tot += c;
+            }
+        }
+        let score = |ai: usize| total[ai * nf..(ai + 1) * nf].iter().sum::<f64>() / nf as f64;
+        let scores: Vec<(JointAction, f64)> = (0..na).map(|ai| (actions[ai], score(ai))).collect();
+        let best = (0..na)
+            .filter(|&ai| scores[ai].1.is_finite())
+            .min_by(|&a, &b| scores[a].1.total_cmp(&scores[b].1));
+        let base_idx = actions.iter().position(|&a| a == base_action);
+        let (action, gain, gain_se) = match (best, base_idx) {
+            (Some(bi), Some(si)) if bi != si => {
+                let d: Vec<f64> = (0..nf).map(|j| total[si * nf + j] - total[bi * nf + j]).collect();
+                let mean = d.iter().sum::<f64>() / nf as f64;
+                let var = d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (nf - 1) as f64;
+                let se = (var / nf as f64).sqrt();
+                let a = if mean > self.params.threshold * se {
+                    actions[bi]
+                } else {
+                    base_action
+                };
+                (a, mean, se)
+            }
+            // The base action is the best (or not allowed: then the best).
+            (Some(bi), None) => (actions[bi], f64::NAN, f64::NAN),
+            _ => (base_action, 0.0, 0.0),
+        };
+        RolloutDecision {
+            action,
+            base: base_action,
+            scores,
+            gain,
+            gain_se,
+        }
+    }
+}
+
+impl Strategy for Rollout<'_> {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn decide(&self, s: &State, run: u64, step: usize) -> JointAction {
+        self.decide_full(s, run, step).action
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::strategy::closed_loop::{initial_condition, simulate_runs, RandomStrategy};
+
+    use crate::model::kernel::quick_test_kernel as setup;
+
+    /// Holds both rolls: a weak but valid base policy.
+    struct Hold;
+    impl Strategy for Hold {
+        fn name(&self) -> &str {
+            "hold"
+        }
+        fn decide(&self, s: &State, _: u64, _: usize) -> JointAction {
+            JointAction([s.uav[0].roll, s.uav[1].roll])
+        }
+    }
+
+    #[test]
+    fn bad_params_are_refused() {
+        let (_, k) = setup();
+        for p in [
+            RolloutParams {
+                futures: 1,
+                ..Default::default()
+            },
+            RolloutParams {
+                horizon: 0,
+                ..Default::default()
+            },
+            RolloutParams {
+                threshold: -1.0,
+                ..Default::default()
+            },
+            RolloutParams {
+                threshold: f64::NAN,
+                ..Default::default()
+            },
+        ] {
+            assert!(Rollout::new(&k, &Hold, p).is_err(), "{p:?}");
+        }
+    }
+
+    #[test]
+    fn decisions_are_reproducible_and_allowed() {
+        let (cfg, k) = setup();
+        let r = Rollout::new(
+            &k,
+            &Hold,
+            RolloutParams {
+                futures: 8,
+                horizon: 3,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let mut rng = Stream::new(3, Purpose::Test, &[]);
+        for i in 0..20 {
+            let s = initial_condition(&cfg, &k.uav.rolls, &mut rng);
+            let d1 = r.decide_full(&s, i, 5);
+            let d2 = r.decide_full(&s, i, 5);
+            assert_eq!(d1, d2);
+            assert!(JointAction::allowed(&k.uav.rolls, s.roll_pair()).contains(&d1.action));
+            assert_eq!(
+                d1.scores.len(),
+                JointAction::allowed(&k.uav.rolls, s.roll_pair()).len()
+            );
+            // Either the base action or one whose gain cleared the bar.
+            assert!(d1.action == d1.base || d1.gain > 2.0 * d1.gain_se);
+        }
+    }
+
+    #[test]
+    fn an_infinite_threshold_flies_the_base_policy() {
+        // c = huge: every decision falls back to the base action, so the
+        // closed loop is bit-identical to the base policy's.
+        let (cfg, k) = setup();
+        let base = RandomStrategy {
+            rolls: k.uav.rolls.clone(),
+            seed: 9,
+        };
+        let r = Rollout::new(
+            &k,
+            &base,
+            RolloutParams {
+                futures: 4,
+                horizon: 2,
+                threshold: 1e300,
+                seed: 1,
+            },
+        )
+        .unwrap();
+        let init = |_: u64, rng: &mut Stream| initial_condition(&cfg, &k.uav.rolls, rng);
+        let a = simulate_runs(&k, &r, 7, 6, 20, 5, &init);
+        let b = simulate_runs(&k, &base, 7, 6, 20, 5, &init);
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn rollout_improves_on_its_base() {
+        // Rollout of the standoff baseline against standoff itself on
+        // common random numbers: 40 runs x 60 steps. The tolerance is the
+        // paired difference's standard error over runs: rollout must be
+        // better by more than 3 of them (standoff flies 145 m^2 on quick
+        // against 76 for a one-step lookahead, so the true gap is large).
+        let (cfg, k) = setup();
+        let base = crate::strategy::standoff::StandoffStrategy::new(&cfg);
+        let r = Rollout::new(
+            &k,
+            &base,
+            RolloutParams {
+                futures: 8,
+                horizon: 4,
+                threshold: 2.0,
+                seed: 1,
+            },
+        )
+        .unwrap();
+        let init = |_: u64, rng: &mut Stream| initial_condition(&cfg, &k.uav.rolls, rng);
+        let a = simulate_runs(&k, &r, 11, 40, 60, 10, &init);
+        let b = simulate_runs(&k, &base, 11, 40, 60, 10, &init);
+        let d: Vec<f64> = a.iter().zip(&b).map(|(x, y)| y.mean_cost - x.mean_cost).collect();
+        let n = d.len() as f64;
+        let m = d.iter().sum::<f64>() / n;
+        let se = (d.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0) / n).sqrt();
+        assert!(m > 3.0 * se, "gain {m} se {se}");
+    }
+}

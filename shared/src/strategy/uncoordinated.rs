@@ -1,0 +1,52 @@
+//! The uncoordinated policy flown in closed loop: each UAV its own.
+
+use crate::model::roll::RollIndex;
+use crate::model::state::{JointAction, State, UavRel};
+use crate::strategy::Strategy;
+use crate::uncoordinated::{GridSpec, UncoordinatedPolicy};
+
+/// Each UAV applies its own altitude's `pi_0` at the grid point nearest its
+/// own part of the state (position, heading, roll, shared target speed).
+pub struct UncoordinatedStrategy {
+    grid: GridSpec,
+    actions: [Vec<u8>; 2],
+    name: String,
+}
+
+impl UncoordinatedStrategy {
+    pub fn new(p: &UncoordinatedPolicy) -> Self {
+        UncoordinatedStrategy {
+            grid: p.grid.clone(),
+            actions: [p.altitudes[0].actions.clone(), p.altitudes[1].actions.clone()],
+            name: "uncoordinated".to_string(),
+        }
+    }
+
+    /// The same strategy reported under `name` (several baselines in one
+    /// evaluation need distinct names).
+    pub fn named(mut self, name: String) -> Self {
+        self.name = name;
+        self
+    }
+
+    /// UAV `j`'s setpoint; holds the roll for a roll outside the grid's set.
+    pub fn decide_uav(&self, j: usize, u: &UavRel, v: f64) -> RollIndex {
+        self.grid
+            .nearest(u, v)
+            .and_then(|i| self.actions[j].get(i).copied())
+            .unwrap_or(u.roll)
+    }
+}
+
+impl Strategy for UncoordinatedStrategy {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn decide(&self, s: &State, _run: u64, _step: usize) -> JointAction {
+        JointAction([
+            self.decide_uav(0, &s.uav[0], s.v),
+            self.decide_uav(1, &s.uav[1], s.v),
+        ])
+    }
+}
