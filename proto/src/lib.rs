@@ -8,8 +8,8 @@ pub mod pb {
 }
 
 use tandem::job::problem::BackwardProblem;
-use tandem::store::JobKind;
 use tandem::rmc::training::{FitRecord, TaskKey, TrainingContext};
+use tandem::store::JobKind;
 use tandem::uncoordinated::{ChunkResult, UncoordinatedContext, UncoordinatedTask};
 use tonic::metadata::MetadataValue;
 use tonic::{Request, Status};

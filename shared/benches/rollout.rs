@@ -10,8 +10,8 @@ mod common;
 use common::{random_q, random_states};
 use criterion::{criterion_group, criterion_main, Criterion};
 use tandem::rmc::policy::Controller;
-use tandem::strategy::rollout::{Rollout, RolloutParams};
 use tandem::rmc::training::TrainingContext;
+use tandem::strategy::rollout::{Rollout, RolloutParams};
 use tandem::{Config, Purpose, RollLibrary, Stream};
 
 fn bench(c: &mut Criterion) {

@@ -28,16 +28,16 @@ macro_rules! dispatch_avx2 {
 
 // The library's layers, bottom to top (ARCHITECTURE.md, "Layers"): no
 // module imports a layer above its own, checked by `.ci/layers.py`.
-pub mod num;
-pub mod store;
-pub mod model;
-pub mod regress;
-pub mod job;
-pub mod uncoordinated;
 pub mod decoupled;
-pub mod rmc;
-pub mod strategy;
 pub mod eval;
+pub mod job;
+pub mod model;
+pub mod num;
+pub mod regress;
+pub mod rmc;
+pub mod store;
+pub mod strategy;
+pub mod uncoordinated;
 
 pub use model::config::{Config, ConfigError, Symmetry};
 pub use model::gec::{CostKind, Gec};

@@ -18,9 +18,11 @@ use std::cell::Cell;
 use std::sync::LazyLock;
 use std::time::{Duration, Instant};
 use tandem::regress::partition::{Partition, PartitionSpec};
-use tandem::rmc::policy::{DeployedPolicy, PolicyData, Provenance, QEvaluator, StepBlob, StepFitSummary, StepQ};
-use tandem::store::{JobKind, Manifest, PolicyStore, StepProgress};
+use tandem::rmc::policy::{
+    DeployedPolicy, PolicyData, Provenance, QEvaluator, StepBlob, StepFitSummary, StepQ,
+};
 use tandem::rmc::training::{FitBatch, FitRecord, TaskKey, TrainingContext};
+use tandem::store::{JobKind, Manifest, PolicyStore, StepProgress};
 use tandem::uncoordinated::{
     AltitudePolicy, ChunkBatch, ChunkResult, StepTables, UncoordinatedContext, UncoordinatedPolicy,
     UncoordinatedTask, ValueTable,

@@ -2,10 +2,12 @@
 //! must beat a random and a greedy (one-step lookahead) policy on common
 //! random numbers. This trains the preset (a few minutes on two cores).
 
-use tandem::strategy::closed_loop::{initial_condition, simulate_runs, GreedyStrategy, RandomStrategy, RunResult};
-use tandem::strategy::Strategy;
 use tandem::rmc::policy::Controller;
 use tandem::rmc::training::TrainingContext;
+use tandem::strategy::closed_loop::{
+    initial_condition, simulate_runs, GreedyStrategy, RandomStrategy, RunResult,
+};
+use tandem::strategy::Strategy;
 use tandem::{Config, RollLibrary, RollSet};
 
 /// Mean and standard error of per-run differences `a - b` (paired on the

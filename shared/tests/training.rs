@@ -1,10 +1,10 @@
 //! The backward pass end to end on small problems: determinism across
 //! thread counts, the symmetry modes, regression quality at k = K-1.
 
-use tandem::strategy::closed_loop::initial_condition;
 use tandem::model::gec::CostKind;
 use tandem::rmc::policy::{slot_action, QEvaluator, ACTION_SLOTS};
 use tandem::rmc::training::{state_at, TaskKey, TrainingContext};
+use tandem::strategy::closed_loop::initial_condition;
 use tandem::{Config, JointAction, Purpose, RollLibrary, Stream, StreamKey, Symmetry};
 
 /// A problem small enough for a test: short horizon, few cells.

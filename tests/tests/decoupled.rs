@@ -5,10 +5,10 @@
 //! missing, mismatched or too-short baseline is refused by name.
 
 use std::path::Path;
-use tandem::model::config::{Config, LIBRARY_CONTENT_PREFIX};
 use tandem::decoupled::DecoupledValues;
-use tandem::store::sha256_hex;
+use tandem::model::config::{Config, LIBRARY_CONTENT_PREFIX};
 use tandem::rmc::training::TrainingContext;
+use tandem::store::sha256_hex;
 use tandem::uncoordinated::{assemble, run_chunk, UncoordinatedContext, ValueTable};
 use tandem::RollLibrary;
 use tandem_e2e::*;

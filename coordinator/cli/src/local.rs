@@ -147,8 +147,8 @@ mod tests {
     //! instead of leaving the coordinator waiting forever (issue 11).
 
     use super::*;
-    use tandem::store::PolicyStore;
     use tandem::rmc::training::TrainingContext;
+    use tandem::store::PolicyStore;
     use tandem::RollLibrary;
     use tandem_coordinator::job::{open_job, JobOptions, Model, StartMode};
 

@@ -1,9 +1,9 @@
 //! What the policy and rollout benches share: random coefficients (timing
 //! does not depend on their values) and random states with random rolls.
 
-use tandem::strategy::closed_loop::initial_condition;
 use tandem::rmc::policy::StepQ;
 use tandem::rmc::training::TrainingContext;
+use tandem::strategy::closed_loop::initial_condition;
 use tandem::{State, Stream};
 
 /// `Q_k` with every coefficient uniform on [-1, 1].

@@ -9,12 +9,12 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::path::PathBuf;
 use std::sync::Arc;
-use tandem::strategy::closed_loop::GreedyStrategy;
-use tandem::strategy::Strategy;
 use tandem::eval::{sample_run, SampleRun};
+use tandem::strategy::closed_loop::GreedyStrategy;
 use tandem::strategy::rollout::{Rollout, RolloutError, RolloutParams};
 use tandem::strategy::standoff::StandoffStrategy;
 use tandem::strategy::uncoordinated::UncoordinatedStrategy;
+use tandem::strategy::Strategy;
 
 /// More steps than any study needs (a year of 2 s steps is 1.6e7): a
 /// typo should fail at once, not allocate gigabytes first.

@@ -13,9 +13,9 @@
 //! a longer horizon (the best decoupled policy is often K_u > K) supplies
 //! values with the same remaining horizon as the fit's response.
 
-use crate::store::codec::{self, CodecError, Schema};
 use crate::model::config::RegressionConfig;
 use crate::model::state::UavRel;
+use crate::store::codec::{self, CodecError, Schema};
 use crate::uncoordinated::{action_values, GridSpec, UncoordinatedContext, UncoordinatedError, ValueTable};
 use serde::{Deserialize, Serialize};
 

@@ -1,15 +1,15 @@
 //! Running the protocol: steady-state and transient runs of every
 //! strategy on common random numbers, accumulated per strategy.
 
-use crate::strategy::closed_loop::{run_closed_loop, run_stream};
-use crate::strategy::Strategy;
+use super::{histogram::*, plan::*, protocol::*, runs::*};
 use crate::model::config::Config;
 use crate::model::gec::CostKind;
 use crate::model::kernel::TransitionKernel;
 use crate::model::state::State;
+use crate::strategy::closed_loop::{run_closed_loop, run_stream};
+use crate::strategy::Strategy;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use super::{protocol::*, histogram::*, plan::*, runs::*};
 
 /// Transient statistics at times `t = 0, Ts, ..., transient_steps Ts`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

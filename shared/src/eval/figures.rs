@@ -1,7 +1,7 @@
 //! Figure data, derived from the results alone.
 
+use super::{evaluate::*, histogram::*, protocol::*, runs::*};
 use serde::{Deserialize, Serialize};
-use super::{protocol::*, evaluate::*, histogram::*, runs::*};
 
 /// A 1-D histogram with explicit edges and one count series per strategy.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

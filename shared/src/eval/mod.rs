@@ -22,20 +22,20 @@
 //! [`Summary`] and [`FigureData`] are both derived from [`EvalResults`]
 //! and nothing else; the figures are drawn from `FigureData` alone.
 
-mod protocol;
 mod evaluate;
 mod figures;
 mod histogram;
 mod plan;
+mod protocol;
 mod runs;
 mod summary;
 #[cfg(test)]
 mod tests;
 
 pub use evaluate::*;
-pub use protocol::*;
 pub use figures::*;
 pub use histogram::*;
 pub use plan::*;
+pub use protocol::*;
 pub use runs::*;
 pub use summary::*;

@@ -1,10 +1,10 @@
 //! What an evaluation runs: SPEC 8's numbers from the config, validated.
 
+use super::protocol::*;
 use crate::model::config::Config;
 use crate::model::roll::RollSet;
 use crate::model::state::{State, UavRel};
 use serde::{Deserialize, Serialize};
-use super::protocol::*;
 
 /// What to run. [`EvalPlan::from_config`] gives SPEC 8 with the config's
 /// numbers; callers override fields (runs, seed, ...) and [`evaluate`]

@@ -1,7 +1,6 @@
 //! The protocol's fixed numbers (run families, histogram grids, the
 //! sample trajectory's length) and why an evaluation cannot run.
 
-
 /// Experiment id of the steady state (its streams are those of
 /// `closed_loop::simulate_runs`).
 pub const STEADY: u64 = 0;

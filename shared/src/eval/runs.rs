@@ -1,15 +1,15 @@
 //! One run's records: time averages, per-step records, the sample run.
 
-use crate::strategy::closed_loop::{initial_condition, run_closed_loop, run_stream};
-use crate::strategy::Strategy;
+use super::protocol::*;
 use crate::model::config::Config;
 use crate::model::gec::CostKind;
 use crate::model::kernel::TransitionKernel;
 use crate::model::roll::RollSet;
 use crate::model::state::State;
 use crate::model::target::TargetState;
+use crate::strategy::closed_loop::{initial_condition, run_closed_loop, run_stream};
+use crate::strategy::Strategy;
 use serde::{Deserialize, Serialize};
-use super::protocol::*;
 
 /// Time averages of one steady-state run (over the steps after warm-up).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

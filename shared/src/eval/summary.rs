@@ -1,9 +1,9 @@
 //! The summary: per-strategy statistics and paired differences, against
 //! each other and the decoupled reference.
 
+use super::{evaluate::*, plan::*, runs::*};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use super::{evaluate::*, plan::*, runs::*};
 
 /// Per-strategy lines of the summary.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -1,11 +1,11 @@
 //! Tests of the evaluation protocol.
 use super::*;
 use crate::model::config::Config;
-use crate::strategy::closed_loop::initial_condition;
-use crate::strategy::Strategy;
-use crate::strategy::closed_loop::{simulate_runs, GreedyStrategy, RandomStrategy};
 use crate::num::rng::{Purpose, Stream};
+use crate::strategy::closed_loop::initial_condition;
+use crate::strategy::closed_loop::{simulate_runs, GreedyStrategy, RandomStrategy};
 use crate::strategy::standoff::StandoffStrategy;
+use crate::strategy::Strategy;
 
 use crate::model::kernel::quick_test_kernel as setup;
 

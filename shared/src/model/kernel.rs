@@ -15,13 +15,13 @@
 
 use crate::model::config::Config;
 use crate::model::gec::{CostKind, Gec};
-use crate::num::rng::Stream;
 use crate::model::roll::{RollIndex, RollLibrary};
 use crate::model::state::{JointAction, RollPair, State, UavRel};
 use crate::model::target::{TargetControl, TargetModel, TargetState, TargetStep};
+use crate::model::uav::UavModel;
+use crate::num::rng::Stream;
 use crate::num::trig::sin_cos;
 use crate::num::trig::wrap_angle;
-use crate::model::uav::UavModel;
 
 /// Everything one transition needs, built once per job.
 #[derive(Debug, Clone)]
@@ -519,9 +519,9 @@ pub(crate) fn quick_test_kernel() -> (Config, TransitionKernel) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::num::rng::{Purpose, StreamKey};
     use crate::model::target::TargetState;
     use crate::model::uav::UavPose;
+    use crate::num::rng::{Purpose, StreamKey};
 
     use super::quick_test_kernel as kernel;
 

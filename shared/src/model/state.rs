@@ -2,9 +2,9 @@
 
 use crate::model::roll::{RollIndex, RollSet};
 use crate::model::target::TargetState;
+use crate::model::uav::UavPose;
 use crate::num::trig::sin_cos;
 use crate::num::trig::wrap_angle;
-use crate::model::uav::UavPose;
 
 /// One UAV relative to the target, in the target's frame (x forward along
 /// the target's heading, y to its left), with relative heading and roll state.

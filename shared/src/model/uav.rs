@@ -10,8 +10,8 @@
 //! bounds the error against a fine RK4 integration.
 
 use crate::model::config::Config;
-use crate::num::rng::Stream;
 use crate::model::roll::{RollIndex, RollLibrary, RollSet, RollTrajectory};
+use crate::num::rng::Stream;
 use crate::num::trig::{cos, ln, sin_cos, tan};
 
 /// Degree of the airspeed interpolant of the displacement. Measured error

@@ -1458,8 +1458,8 @@ pub fn kkt_violation(chi: &[[f64; N_CHI]], y: &[f64], lambda: f64, fit: &CellFit
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::regress::basis::{eval_quadratic, quadratic_basis, N_BASIS};
     use crate::num::rng::{Purpose, Stream};
+    use crate::regress::basis::{eval_quadratic, quadratic_basis, N_BASIS};
     use faer::prelude::SolveLstsq;
     use faer::Mat;
     use std::f64::consts::PI;
@@ -2160,8 +2160,9 @@ mod tests {
         }
         let truth = random_truth(&mut rng, &CELL);
         let y = responses(&mut rng, &chi, &truth, 0.5);
-        let uses_v =
-            |k: usize| k == 7 || crate::regress::basis::product_pair(k).is_some_and(|(a, b)| a == 6 || b == 6);
+        let uses_v = |k: usize| {
+            k == 7 || crate::regress::basis::product_pair(k).is_some_and(|(a, b)| a == 6 || b == 6)
+        };
         let cols: Vec<usize> = (0..N_BASIS).filter(|&k| !uses_v(k)).collect();
         assert_eq!(cols.len(), 28);
         let prepared = prepare_cell(&mut LassoWorkspace::new(), &chi, &y).unwrap();

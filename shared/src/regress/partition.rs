@@ -673,9 +673,9 @@ fn split_level(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::num::rng::{Purpose, Stream};
     use crate::regress::mesh::quadrant;
     use crate::regress::mesh::test_support::cfg;
-    use crate::num::rng::{Purpose, Stream};
     use std::f64::consts::PI;
 
     const QUICK: [usize; 7] = [2, 2, 3, 2, 2, 3, 1];
@@ -716,8 +716,14 @@ mod tests {
                     assert_eq!(got, id, "{cells:?} point {p:?}");
                     seen[got as usize] += 1;
                     let (q1, q2) = part.cell_pair(id);
-                    assert_eq!(crate::regress::mesh::position_cell(p[0], p[1], cells[0], cells[1]), q1);
-                    assert_eq!(crate::regress::mesh::position_cell(p[3], p[4], cells[3], cells[4]), q2);
+                    assert_eq!(
+                        crate::regress::mesh::position_cell(p[0], p[1], cells[0], cells[1]),
+                        q1
+                    );
+                    assert_eq!(
+                        crate::regress::mesh::position_cell(p[3], p[4], cells[3], cells[4]),
+                        q2
+                    );
                 }
                 // The box is tight: each face is touched by a point.
                 for j in 0..7 {

@@ -8,9 +8,9 @@
 //! action is decided there and mapped back with the same element.
 
 use crate::model::config::Symmetry;
-use crate::regress::mesh::{kept_quadrant_pairs, quadrant};
 use crate::model::roll::RollSet;
 use crate::model::state::{reflect_angle, JointAction, RollPair, State, UavRel};
+use crate::regress::mesh::{kept_quadrant_pairs, quadrant};
 
 /// An element of `{I, R, S, RS}`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -11,16 +11,16 @@
 //! a magic header, a schema number and a postcard body; the content digest
 //! (SHA-256) covers coefficients, config, roll library and seed only.
 
-use crate::regress::basis::{quadratic_basis_lanes, N_BASIS, N_CHI};
-use crate::store::codec::{self, CodecError, Schema};
-use crate::model::config::Config;
 use crate::decoupled::{DecoupledValues, N_FEATURES};
+use crate::model::config::Config;
 use crate::model::kernel::StateBatch;
-use crate::regress::partition::{Partition, PartitionSpec, NO_CELL};
 pub use crate::model::provenance::{config_hash, Provenance};
 use crate::model::roll::{RollIndex, RollSet};
 use crate::model::state::{JointAction, RollPair, State, UavRel};
+use crate::regress::basis::{quadratic_basis_lanes, N_BASIS, N_CHI};
+use crate::regress::partition::{Partition, PartitionSpec, NO_CELL};
 use crate::regress::symmetry::{Symmetries, SymmetryMap};
+use crate::store::codec::{self, CodecError, Schema};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::sync::Arc;
@@ -1216,9 +1216,9 @@ impl QEvaluator {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::strategy::closed_loop::initial_condition;
-    use crate::regress::mesh::test_support::cfg;
     use crate::num::rng::{Purpose, Stream};
+    use crate::regress::mesh::test_support::cfg;
+    use crate::strategy::closed_loop::initial_condition;
 
     #[test]
     fn preset_config_hashes_are_pinned() {

@@ -8,11 +8,15 @@
 //! bits on any machine, thread count or retry. The coordinator of the
 //! distributed job farms exactly this function out.
 
-use crate::regress::basis::N_BASIS;
-use crate::model::config::Config;
 use crate::decoupled::{DecoupledValues, N_FEATURES};
+use crate::job::problem::{BackwardProblem, CommittedStep};
+use crate::model::config::Config;
 use crate::model::gec::CostKind;
 use crate::model::kernel::{StateBatch, TransitionKernel};
+use crate::model::roll::{RollLibrary, RollLibraryError};
+use crate::model::state::{JointAction, RollPair, State, UavRel};
+use crate::num::rng::{Purpose, Stream, StreamKey};
+use crate::regress::basis::N_BASIS;
 use crate::regress::lasso::{
     fit_cell_with_design, fit_cell_with_features, CellDesign, CellFit, FitDiagnostics, FitError,
     LassoWorkspace,
@@ -22,10 +26,6 @@ use crate::regress::partition::Partition;
 use crate::rmc::policy::{
     slot_action, PolicyData, Provenance, QEvaluator, StepBlob, StepFitSummary, StepQ, ACTION_SLOTS,
 };
-use crate::job::problem::{BackwardProblem, CommittedStep};
-use crate::num::rng::{Purpose, Stream, StreamKey};
-use crate::model::roll::{RollLibrary, RollLibraryError};
-use crate::model::state::{JointAction, RollPair, State, UavRel};
 use crate::store::JobKind;
 use rayon::prelude::*;
 use std::collections::BTreeMap;

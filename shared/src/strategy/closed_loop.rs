@@ -10,11 +10,11 @@
 use crate::model::config::Config;
 use crate::model::gec::CostKind;
 use crate::model::kernel::TransitionKernel;
-use crate::strategy::Strategy;
-use crate::num::rng::{Purpose, Stream, StreamKey};
 use crate::model::roll::RollSet;
 use crate::model::state::{JointAction, State, UavRel};
 use crate::model::target::TargetState;
+use crate::num::rng::{Purpose, Stream, StreamKey};
+use crate::strategy::Strategy;
 use rayon::prelude::*;
 
 /// Uniform over `U(r1) x U(r2)`.

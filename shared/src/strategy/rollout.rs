@@ -14,11 +14,11 @@
 //! (one [`StateBatch`] of `actions x N` states), so a decision costs about
 //! `9 N H` vectorised transitions and `9 N H` base decisions.
 
-use crate::strategy::Strategy;
 use crate::model::gec::CostKind;
 use crate::model::kernel::{StateBatch, TransitionKernel};
-use crate::num::rng::{Purpose, Stream, StreamKey};
 use crate::model::state::{JointAction, State};
+use crate::num::rng::{Purpose, Stream, StreamKey};
+use crate::strategy::Strategy;
 
 /// Rollout parameters (SPEC 7.1).
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -72,12 +72,12 @@
 //! 164 m, against about 50 m^2 at 89 m); set `[standoff] radius` to fly one
 //! fixed radius instead.
 
-use crate::strategy::Strategy;
 use crate::model::config::Config;
 use crate::model::roll::{RollIndex, RollSet};
 use crate::model::state::{JointAction, State, UavRel};
 use crate::num::trig::wrap_angle;
 use crate::num::trig::{atan2, sin_cos, tan};
+use crate::strategy::Strategy;
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
 
 /// Time step of the finite-difference feed-forward of the course, s.
@@ -311,10 +311,10 @@ impl Strategy for StandoffStrategy {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::strategy::closed_loop::run_closed_loop;
     use crate::model::kernel::TransitionKernel;
-    use crate::num::rng::{Purpose, Stream};
     use crate::model::roll::RollLibrary;
+    use crate::num::rng::{Purpose, Stream};
+    use crate::strategy::closed_loop::run_closed_loop;
 
     /// The quick preset made noiseless: one roll trajectory per pair with a
     /// fixed second-order response and no gust, a constant airspeed, and a

@@ -1,10 +1,10 @@
 //! The distributed job's blobs (checkpoints, committed steps, value
 //! tables) and the checks every worker result and stored table passes.
 
-use crate::store::codec::{self, CodecError, Schema};
-use crate::model::roll::RollIndex;
-use serde::{Deserialize, Serialize};
 use super::context::*;
+use crate::model::roll::RollIndex;
+use crate::store::codec::{self, CodecError, Schema};
+use serde::{Deserialize, Serialize};
 
 // --- The distributed job's blobs (coordinator checkpoints, committed steps).
 

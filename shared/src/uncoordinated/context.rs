@@ -2,12 +2,12 @@
 //! samples drawn once per (heading, roll, action, speed), the value tables,
 //! a chunk task and its result, and why a job or a result is refused.
 
+use super::grid::*;
 use crate::model::config::{Config, ConfigError};
 use crate::model::roll::RollSet;
 use crate::model::target::TargetModel;
 use crate::model::uav::UavModel;
 use serde::{Deserialize, Serialize};
-use super::grid::*;
 
 /// Version of the uncoordinated policy file schema; bump on any incompatible
 /// change (2: the config is embedded as TOML text, like policy schema 2).

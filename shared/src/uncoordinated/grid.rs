@@ -3,8 +3,8 @@
 
 use crate::model::config::Config;
 use crate::model::state::UavRel;
-use crate::num::trig::wrap_angle;
 use crate::num::trig::round_even;
+use crate::num::trig::wrap_angle;
 use serde::{Deserialize, Serialize};
 use std::f64::consts::{PI, TAU};
 

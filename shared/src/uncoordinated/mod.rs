@@ -46,7 +46,7 @@ pub(crate) mod tests;
 pub use blob::{ChunkBatch, StepTables};
 pub use context::*;
 pub use grid::{GridPoint, GridSpec};
+pub use policy::AltitudePolicy;
 pub use policy::UncoordinatedPolicy;
 pub use problem::{NextTables, UncoordinatedStep};
-pub use policy::AltitudePolicy;
 pub use solve::{action_values, assemble, run_chunk, solve, solve_altitude};

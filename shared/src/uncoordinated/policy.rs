@@ -1,12 +1,12 @@
 //! The uncoordinated policy: `pi_0` and `V_0` per altitude, its file
 //! format, digest and validation.
 
+use super::{blob::*, context::*, grid::*};
 use crate::model::config::Config;
 use crate::model::provenance::Provenance;
 use crate::model::roll::{RollIndex, RollSet};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
-use super::{context::*, blob::*, grid::*};
 
 /// `pi_0` and `V_0` of one altitude.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

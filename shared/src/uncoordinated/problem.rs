@@ -5,12 +5,12 @@
 //! small index naming them, and the policy is built from `V_0` / `pi_0`
 //! exactly as `solve` builds it.
 
-use std::collections::HashMap;
-use super::{context::*, blob::*, policy::*, solve::*};
-use crate::regress::lasso::LassoWorkspace;
+use super::{blob::*, context::*, policy::*, solve::*};
 use crate::job::problem::{part_names, BackwardProblem, CommittedStep};
+use crate::regress::lasso::LassoWorkspace;
 use crate::store::JobKind;
 use std::collections::BTreeMap;
+use std::collections::HashMap;
 use std::sync::Arc;
 
 /// `V_{k+1}` by altitude index: what a step's chunks read.

@@ -1,16 +1,16 @@
 //! The grid value iteration: the context (grid, samples, mirror
 //! reduction), one chunk task, a step's assembly, and the local solve.
 
+use super::{context::*, grid::*, policy::*, sampler::*};
 use crate::model::config::Config;
 use crate::model::gec::Gec;
-use crate::num::rng::{Purpose, Stream, StreamKey};
 use crate::model::roll::{RollIndex, RollLibrary, RollSet};
 use crate::model::target::{TargetControl, TargetModel};
-use crate::num::trig::sin_cos;
 use crate::model::uav::UavModel;
+use crate::num::rng::{Purpose, Stream, StreamKey};
+use crate::num::trig::sin_cos;
 use rayon::prelude::*;
 use std::collections::HashMap;
-use super::{context::*, grid::*, policy::*, sampler::*};
 
 /// The mirror permutation of a library: for each pair slot, `perm[j]` is the
 /// trajectory of the mirror pair equal to the negation of trajectory `j`.

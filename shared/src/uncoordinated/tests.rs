@@ -1,17 +1,17 @@
 //! Tests of the uncoordinated baseline.
 use super::*;
 use super::{blob::*, grid::*, sampler::*, solve::*};
+use crate::model::config::UncoordinatedConfig;
 use crate::model::config::{Config, ConfigError};
+use crate::model::kernel::TransitionKernel;
 use crate::model::roll::{RollLibrary, RollSet};
 use crate::model::state::{State, UavRel};
-use crate::num::rng::{Purpose, Stream, StreamKey};
-use crate::strategy::uncoordinated::UncoordinatedStrategy;
-use std::f64::consts::TAU;
-use crate::strategy::closed_loop::{initial_condition, simulate_runs, RandomStrategy};
-use crate::strategy::Strategy;
-use crate::model::config::UncoordinatedConfig;
-use crate::model::kernel::TransitionKernel;
 use crate::model::target::TargetState;
+use crate::num::rng::{Purpose, Stream, StreamKey};
+use crate::strategy::closed_loop::{initial_condition, simulate_runs, RandomStrategy};
+use crate::strategy::uncoordinated::UncoordinatedStrategy;
+use crate::strategy::Strategy;
+use std::f64::consts::TAU;
 
 /// A small grid on the quick models: 13 x 13 positions every 10 m, 8
 /// headings, 3 speeds, 5 rolls (20,280 states), K = 3.

@@ -15,8 +15,8 @@ use crate::local::{self, ServeOptions};
 use anyhow::{anyhow, bail, Context, Result};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use tandem::store::{JobKind, Manifest, PolicyStore, MANIFEST_SCHEMA};
 use tandem::rmc::training::TrainingContext;
+use tandem::store::{JobKind, Manifest, PolicyStore, MANIFEST_SCHEMA};
 use tandem::RollLibrary;
 use tandem_coordinator::job::{open_job, Job, JobOptions, Model, StartMode};
 

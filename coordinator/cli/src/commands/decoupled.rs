@@ -9,8 +9,8 @@
 use anyhow::{bail, Context, Result};
 use std::sync::Arc;
 use std::time::Instant;
-use tandem::model::config::Config;
 use tandem::decoupled::{DecoupledError, DecoupledValues};
+use tandem::model::config::Config;
 use tandem::store::PolicyStore;
 use tandem::uncoordinated::{StepTables, UncoordinatedContext};
 use tandem::RollLibrary;
@@ -67,6 +67,7 @@ pub fn resolve(
         t0.elapsed().as_secs_f64()
     );
     let mut stored = cfg.clone();
-    stored.regression.decoupled_values = Some(format!("{}{hex}", tandem::model::config::LIBRARY_CONTENT_PREFIX));
+    stored.regression.decoupled_values =
+        Some(format!("{}{hex}", tandem::model::config::LIBRARY_CONTENT_PREFIX));
     Ok((stored, Some(Arc::new(d))))
 }

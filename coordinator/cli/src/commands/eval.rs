@@ -10,13 +10,13 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::fmt::Write as _;
 use std::path::Path;
 use std::time::Instant;
-use tandem::strategy::closed_loop::GreedyStrategy;
-use tandem::strategy::Strategy;
 use tandem::eval::{evaluate, EvalPlan, EvalResults, FigureData, Summary};
 use tandem::rmc::policy::Controller;
+use tandem::strategy::closed_loop::GreedyStrategy;
 use tandem::strategy::rollout::Rollout;
 use tandem::strategy::standoff::StandoffStrategy;
 use tandem::strategy::uncoordinated::UncoordinatedStrategy;
+use tandem::strategy::Strategy;
 use tandem::{Config, TransitionKernel};
 
 /// Config fields (prefixes of `Config::diff` keys) of the model both

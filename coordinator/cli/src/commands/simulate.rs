@@ -4,12 +4,12 @@ use crate::cli::{RolloutBase, SimulateArgs, StrategyName};
 use crate::output;
 use anyhow::{anyhow, Result};
 use std::fmt::Write as _;
-use tandem::strategy::closed_loop::GreedyStrategy;
-use tandem::strategy::Strategy;
 use tandem::eval::{sample_run, SampleRun};
 use tandem::rmc::policy::Controller;
+use tandem::strategy::closed_loop::GreedyStrategy;
 use tandem::strategy::rollout::Rollout;
 use tandem::strategy::standoff::StandoffStrategy;
+use tandem::strategy::Strategy;
 use tandem::TransitionKernel;
 
 pub fn run(args: &SimulateArgs) -> Result<()> {

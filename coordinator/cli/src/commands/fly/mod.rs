@@ -85,7 +85,8 @@ pub fn run(args: &FlyArgs) -> Result<()> {
     // The deployment file carries Q_0, not the models: the config gives Ts,
     // the altitudes and the standoff fallback, so it must be the one the
     // policy was trained with.
-    let hash = tandem::rmc::policy::config_hash(&cfg.with_library_content(&deployed.provenance.roll_library_hash));
+    let hash =
+        tandem::rmc::policy::config_hash(&cfg.with_library_content(&deployed.provenance.roll_library_hash));
     if hash != deployed.provenance.config_hash {
         bail!(
             "--config/--preset: config hash {hash} is not the policy's ({}): give the config it was trained with (`tandem config show` of its job)",
