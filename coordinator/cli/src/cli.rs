@@ -358,19 +358,14 @@ impl RolloutArgs {
     }
 }
 
-/// Strategies `tandem simulate` can fly.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum StrategyName {
-    /// The job's trained policy (mu_0, receding horizon).
-    Coordinated,
-    /// Coordinated standoff tracking (Lyapunov guidance field, phase control).
-    Standoff,
-    /// One-step lookahead on the fused cost.
-    Greedy,
-    /// Each UAV's own single-UAV policy (needs --uncoordinated).
-    Uncoordinated,
-    /// Rollout (SPEC 7.1) on top of --rollout-base.
-    Rollout,
+/// `--strategy`: the names of the library's one strategy registry, each
+/// with its help line.
+fn strategy_names() -> clap::builder::PossibleValuesParser {
+    clap::builder::PossibleValuesParser::new(
+        tandem::strategy::registry::REGISTRY
+            .iter()
+            .map(|e| clap::builder::PossibleValue::new(e.name).help(e.help)),
+    )
 }
 
 #[derive(Debug, Args)]
@@ -393,8 +388,8 @@ pub struct SimulateArgs {
     /// Also draw the trajectory and time series (.png or .svg).
     #[arg(long, value_name = "FILE")]
     pub plot: Option<PathBuf>,
-    #[arg(long, value_enum, default_value = "coordinated")]
-    pub strategy: StrategyName,
+    #[arg(long, value_parser = strategy_names(), default_value = "coordinated")]
+    pub strategy: String,
     /// Uncoordinated job (for --strategy uncoordinated, and as the rollout
     /// base with --rollout-base uncoordinated).
     #[arg(long, value_name = "JOB")]

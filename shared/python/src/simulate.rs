@@ -10,9 +10,8 @@ use pyo3::types::PyDict;
 use std::path::PathBuf;
 use std::sync::Arc;
 use tandem::eval::{sample_run, SampleRun};
-use tandem::strategy::closed_loop::GreedyStrategy;
-use tandem::strategy::rollout::{Rollout, RolloutError, RolloutParams};
-use tandem::strategy::standoff::StandoffStrategy;
+use tandem::strategy::registry::{self, Need, RegistryError};
+use tandem::strategy::rollout::{RolloutError, RolloutParams};
 use tandem::strategy::uncoordinated::UncoordinatedStrategy;
 use tandem::strategy::Strategy;
 
@@ -20,28 +19,13 @@ use tandem::strategy::Strategy;
 /// typo should fail at once, not allocate gigabytes first.
 const MAX_STEPS: i64 = 100_000_000;
 
-/// The strategies `tandem simulate --strategy` flies.
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum Name {
-    Coordinated,
-    Standoff,
-    Greedy,
-    Uncoordinated,
-    Rollout,
-}
-
-fn name(s: &str) -> Result<Name> {
-    Ok(match s {
-        "coordinated" => Name::Coordinated,
-        "standoff" => Name::Standoff,
-        "greedy" => Name::Greedy,
-        "uncoordinated" => Name::Uncoordinated,
-        "rollout" => Name::Rollout,
-        _ => {
-            return Err(Error::value(format!(
-                "strategy = `{s}`: expected coordinated, standoff, greedy, uncoordinated or rollout"
-            )))
-        }
+/// A strategy of the library's registry, refused by its argument's name.
+fn name(s: &str) -> Result<&'static str> {
+    registry::lookup(s).map(|e| e.name).map_err(|_| {
+        Error::value(format!(
+            "strategy = `{s}`: expected {}",
+            registry::names().join(", ")
+        ))
     })
 }
 
@@ -66,10 +50,10 @@ fn rollout_params(futures: usize, horizon: usize, threshold: f64, seed: u64) -> 
 
 /// Everything a run needs, checked before it starts.
 struct Plan {
-    strategy: Name,
+    strategy: &'static str,
     steps: usize,
     seed: u64,
-    rollout_base: Name,
+    rollout_base: &'static str,
     rollout: Option<RolloutParams>,
 }
 
@@ -82,44 +66,27 @@ fn fly(
 ) -> Result<SampleRun> {
     let cfg = &model.config;
     let kernel = &model.kernel;
-    let need_policy = || controller.ok_or_else(|| Error::value("policy: this strategy needs a policy"));
-    let need_unc = || {
-        uncoordinated.ok_or_else(|| {
-            Error::value(
-                "uncoordinated: this strategy needs uncoordinated=JOB (a baseline job of the policy's store)",
-            )
-        })
+    let inputs = registry::Inputs {
+        config: cfg,
+        kernel,
+        seed: plan.seed,
+        coordinated: controller.map(|c| c as &dyn Strategy),
+        uncoordinated: uncoordinated.map(|u| u as &dyn Strategy),
+        rollout: plan.rollout.map(|p| (p, plan.rollout_base)),
     };
-    let standoff;
-    let greedy;
-    let rollout;
-    let strategy: &dyn Strategy = match plan.strategy {
-        Name::Coordinated => need_policy()?,
-        Name::Standoff => {
-            standoff = StandoffStrategy::new(cfg);
-            &standoff
-        }
-        Name::Greedy => {
-            greedy = GreedyStrategy {
-                kernel,
-                samples: cfg.evaluation.greedy_samples,
-                seed: plan.seed,
-            };
-            &greedy
-        }
-        Name::Uncoordinated => need_unc()?,
-        Name::Rollout => {
-            let base: &dyn Strategy = match plan.rollout_base {
-                Name::Uncoordinated => need_unc()?,
-                _ => need_policy()?,
-            };
-            let params = plan
-                .rollout
-                .ok_or_else(|| Error::value("internal: rollout without parameters"))?;
-            rollout = Rollout::new(kernel, base, params).map_err(|e| Error::value(e.to_string()))?;
-            &rollout
-        }
-    };
+    let strategy = registry::build(plan.strategy, &inputs).map_err(|e| match e {
+        RegistryError::Missing {
+            needs: Need::Policy, ..
+        } => Error::value("policy: this strategy needs a policy"),
+        RegistryError::Missing {
+            needs: Need::Uncoordinated,
+            ..
+        } => Error::value(
+            "uncoordinated: this strategy needs uncoordinated=JOB (a baseline job of the policy's store)",
+        ),
+        e => Error::value(e.to_string()),
+    })?;
+    let strategy = strategy.as_ref();
     Ok(sample_run(cfg, kernel, strategy, plan.seed, 0, plan.steps))
 }
 
@@ -173,8 +140,8 @@ pub fn simulate<'py>(
     };
     let strategy = name(strategy)?;
     let rollout_base = match rollout_base {
-        "coordinated" => Name::Coordinated,
-        "uncoordinated" => Name::Uncoordinated,
+        "coordinated" => "coordinated",
+        "uncoordinated" => "uncoordinated",
         other => {
             return Err(Error::value(format!(
                 "rollout_base = `{other}`: expected coordinated or uncoordinated"
@@ -183,7 +150,7 @@ pub fn simulate<'py>(
         }
     };
     let rollout = match strategy {
-        Name::Rollout => Some(rollout_params(
+        "rollout" => Some(rollout_params(
             count(rollout_futures, "rollout_futures")?,
             count(rollout_horizon, "rollout_horizon")?,
             rollout_threshold,
@@ -279,17 +246,17 @@ mod tests {
         let cfg = tandem::Config::preset("quick").expect("quick");
         let model = Model::from_config(&cfg).expect("model");
         let plan = Plan {
-            strategy: Name::Standoff,
+            strategy: "standoff",
             steps: 5,
             seed: 3,
-            rollout_base: Name::Coordinated,
+            rollout_base: "coordinated",
             rollout: None,
         };
         let r = fly(&model, None, None, &plan).expect("run");
         assert_eq!(r.len(), 6);
         assert!(r.cost.iter().all(|c| c.is_finite() && *c > 0.0));
         let plan = Plan {
-            strategy: Name::Coordinated,
+            strategy: "coordinated",
             ..plan
         };
         let Err(e) = fly(&model, None, None, &plan) else {

@@ -8,6 +8,7 @@ use crate::model::state::{JointAction, State};
 
 pub mod closed_loop;
 pub mod fitted;
+pub mod registry;
 pub mod rollout;
 pub mod standoff;
 pub mod uncoordinated;

@@ -12,9 +12,7 @@ use std::path::Path;
 use std::time::Instant;
 use tandem::eval::{evaluate, EvalPlan, EvalResults, FigureData, Summary};
 use tandem::rmc::policy::Controller;
-use tandem::strategy::closed_loop::GreedyStrategy;
-use tandem::strategy::rollout::Rollout;
-use tandem::strategy::standoff::StandoffStrategy;
+use tandem::strategy::registry;
 use tandem::strategy::uncoordinated::UncoordinatedStrategy;
 use tandem::strategy::Strategy;
 use tandem::{Config, TransitionKernel};
@@ -95,33 +93,43 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         })
         .collect::<Result<_>>()?;
     let params = args.rollout_params.params(plan.seed)?;
+    // Every strategy comes from the library's registry; the loaded
+    // policies are its inputs.
+    let inputs = registry::Inputs {
+        config: cfg,
+        kernel: &kernel,
+        seed: plan.seed,
+        coordinated: Some(&controller),
+        uncoordinated: None,
+        rollout: Some((params, "coordinated")),
+    };
     let mut rollouts = Vec::new();
     for base in &args.rollout {
-        let b: &dyn Strategy = if base == "coordinated" {
-            &controller
+        let i = if base == "coordinated" {
+            inputs
         } else if let Some((_, u)) = uncoordinated.iter().find(|(job, _)| job == base) {
-            u.as_ref()
+            registry::Inputs {
+                uncoordinated: Some(u.as_ref()),
+                rollout: Some((params, "uncoordinated")),
+                ..inputs
+            }
         } else {
             bail!("--rollout {base}: the base must be `coordinated` or one of the --uncoordinated jobs");
         };
-        rollouts.push(Rollout::new(&kernel, b, params)?);
+        rollouts.push(registry::build("rollout", &i)?);
     }
-    let standoff = StandoffStrategy::new(cfg);
-    let greedy = GreedyStrategy {
-        kernel: &kernel,
-        samples: cfg.evaluation.greedy_samples,
-        seed: plan.seed,
-    };
+    let standoff = registry::build("standoff", &inputs)?;
+    let greedy = registry::build("greedy", &inputs)?;
     // The first is the reference of the paired differences.
     let mut strategies: Vec<&dyn Strategy> = vec![&controller];
     for r in &rollouts {
-        strategies.push(r);
+        strategies.push(r.as_ref());
     }
     for (_, u) in &uncoordinated {
         strategies.push(u.as_ref());
     }
-    strategies.push(&standoff);
-    strategies.push(&greedy);
+    strategies.push(standoff.as_ref());
+    strategies.push(greedy.as_ref());
 
     let pool = {
         let mut b = rayon::ThreadPoolBuilder::new();

@@ -1,15 +1,12 @@
 //! `tandem simulate`: one closed-loop run, every vehicle's state per step.
 
-use crate::cli::{RolloutBase, SimulateArgs, StrategyName};
+use crate::cli::{RolloutBase, SimulateArgs};
 use crate::output;
 use anyhow::{anyhow, Result};
 use std::fmt::Write as _;
 use tandem::eval::{sample_run, SampleRun};
 use tandem::rmc::policy::Controller;
-use tandem::strategy::closed_loop::GreedyStrategy;
-use tandem::strategy::rollout::Rollout;
-use tandem::strategy::standoff::StandoffStrategy;
-use tandem::strategy::Strategy;
+use tandem::strategy::registry;
 use tandem::TransitionKernel;
 
 pub fn run(args: &SimulateArgs) -> Result<()> {
@@ -31,38 +28,30 @@ pub fn run(args: &SimulateArgs) -> Result<()> {
         )?),
         None => None,
     };
-    let need_uncoordinated = || {
-        uncoordinated
-            .as_deref()
-            .ok_or_else(|| anyhow!("--strategy {:?} needs --uncoordinated JOB", args.strategy))
+    let base = match args.rollout_base {
+        RolloutBase::Coordinated => "coordinated",
+        RolloutBase::Uncoordinated => "uncoordinated",
     };
-    let standoff;
-    let greedy;
-    let rollout;
-    let strategy: &dyn Strategy = match args.strategy {
-        StrategyName::Coordinated => &controller,
-        StrategyName::Standoff => {
-            standoff = StandoffStrategy::new(cfg);
-            &standoff
-        }
-        StrategyName::Greedy => {
-            greedy = GreedyStrategy {
-                kernel: &kernel,
-                samples: cfg.evaluation.greedy_samples,
-                seed: args.seed,
-            };
-            &greedy
-        }
-        StrategyName::Uncoordinated => need_uncoordinated()?,
-        StrategyName::Rollout => {
-            let base: &dyn Strategy = match args.rollout_base {
-                RolloutBase::Coordinated => &controller,
-                RolloutBase::Uncoordinated => need_uncoordinated()?,
-            };
-            rollout = Rollout::new(&kernel, base, args.rollout_params.params(args.seed)?)?;
-            &rollout
-        }
+    let inputs = registry::Inputs {
+        config: cfg,
+        kernel: &kernel,
+        seed: args.seed,
+        coordinated: Some(&controller),
+        uncoordinated: uncoordinated.as_deref(),
+        // The rollout flags are checked only where they are used.
+        rollout: match args.strategy.as_str() {
+            "rollout" => Some((args.rollout_params.params(args.seed)?, base)),
+            _ => None,
+        },
     };
+    let strategy = registry::build(&args.strategy, &inputs).map_err(|e| match e {
+        registry::RegistryError::Missing {
+            needs: registry::Need::Uncoordinated,
+            ..
+        } => anyhow!("--strategy {} needs --uncoordinated JOB", args.strategy),
+        e => e.into(),
+    })?;
+    let strategy = strategy.as_ref();
     let started = std::time::Instant::now();
     let rec = sample_run(cfg, &kernel, strategy, args.seed, 0, args.steps as usize);
     // The run is one thread; its time per step is the decision time plus
