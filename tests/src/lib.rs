@@ -537,26 +537,28 @@ pub struct S3Server {
 }
 
 impl S3Server {
-    /// Starts `moto_server` (PyPI `moto[server]`), installing it into
-    /// `target/ci-venv` first if it is on neither PATH nor there.
+    /// Starts moto's S3 server on one thread (`tests/moto_serial.py`: a
+    /// conditional put is then atomic, as on S3), installing `moto[server]`
+    /// into `target/ci-venv` first if no Python here has it.
     pub fn start() -> S3Server {
-        let moto = moto_server();
+        let python = moto_python();
+        let script = concat!(env!("CARGO_MANIFEST_DIR"), "/moto_serial.py");
         let port = {
             let l = std::net::TcpListener::bind("127.0.0.1:0").expect("free port");
             l.local_addr().expect("addr").port()
         };
-        let child = Command::new(&moto)
-            .args(["-H", "127.0.0.1", "-p", &port.to_string()])
+        let child = Command::new(&python)
+            .args([script, "127.0.0.1", &port.to_string()])
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
-            .unwrap_or_else(|e| panic!("cannot start {} ({e})", moto.display()));
+            .unwrap_or_else(|e| panic!("cannot start {script} with {} ({e})", python.display()));
         let endpoint = format!("http://127.0.0.1:{port}");
         let t0 = Instant::now();
         while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
             assert!(
                 t0.elapsed() < Duration::from_secs(30),
-                "moto_server did not start"
+                "moto S3 server did not start"
             );
             std::thread::sleep(Duration::from_millis(100));
         }
@@ -586,7 +588,11 @@ impl S3Server {
         .expect("write");
         let mut resp = String::new();
         let _ = s.read_to_string(&mut resp);
-        assert!(resp.starts_with("HTTP/1.1 200"), "create bucket: {resp}");
+        // HTTP/1.0 from a one-thread server (tests/moto_serial.py).
+        assert!(
+            resp.starts_with("HTTP/1.1 200") || resp.starts_with("HTTP/1.0 200"),
+            "create bucket: {resp}"
+        );
     }
 }
 
@@ -600,34 +606,41 @@ impl Drop for S3Server {
 /// The pin `.ci/run` installs too.
 const MOTO: &str = "moto[server]==5.2.5";
 
-fn moto_server() -> PathBuf {
-    if let Some(p) = std::env::var_os("PATH")
-        .iter()
-        .flat_map(std::env::split_paths)
-        .map(|d| d.join("moto_server"))
-        .find(|p| p.exists())
-    {
-        return p;
-    }
+/// A Python interpreter that imports moto: `target/ci-venv`'s (where
+/// `.ci/run` installs it), else `python3`'s, else the venv after
+/// installing moto into it.
+fn moto_python() -> PathBuf {
+    let has_moto = |py: &Path| {
+        Command::new(py)
+            .args(["-c", "import moto.moto_server.werkzeug_app, werkzeug"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .map(|s| s.success())
+            .unwrap_or(false)
+    };
     let target = tandem_bin()
         .parent()
         .and_then(Path::parent)
         .expect("target dir")
         .to_path_buf();
     let venv = target.join("ci-venv");
-    let exe = venv.join("bin").join("moto_server");
-    if exe.exists() {
-        return exe;
+    let py = venv.join("bin").join("python");
+    if has_moto(&py) {
+        return py;
+    }
+    if has_moto(Path::new("python3")) {
+        return PathBuf::from("python3");
     }
     let run = |cmd: &mut Command| cmd.status().map(|s| s.success()).unwrap_or(false);
-    let made = run(Command::new("python3").args(["-m", "venv"]).arg(&venv))
-        && run(Command::new(venv.join("bin").join("python")).args(["-m", "pip", "install", "-q", MOTO]));
+    let made = (py.exists() || run(Command::new("python3").args(["-m", "venv"]).arg(&venv)))
+        && run(Command::new(&py).args(["-m", "pip", "install", "-q", MOTO]));
     assert!(
-        made && exe.exists(),
+        made && has_moto(&py),
         "cannot install {MOTO} into {} (needs python3 with venv and PyPI)",
         venv.display()
     );
-    exe
+    py
 }
 
 /// Generous bound on any one scenario step (a slow CI machine).
