@@ -1,0 +1,34 @@
+//! What a config refuses: the error type (always naming the field), the
+//! helper that builds one, and the bound on a config file's size. The
+//! bottom of the config's files: loading and validation both report these.
+
+/// A configuration problem, always naming the field (dotted TOML path).
+/// Largest config file read (1 MiB).
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("config field `{field}`: {rule}")]
+    Invalid { field: String, rule: String },
+    #[error("config file {path}: {source}")]
+    Parse {
+        path: String,
+        #[source]
+        source: Box<toml::de::Error>,
+    },
+    #[error("config file {path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("unknown preset `{0}` (known: paper, quick)")]
+    UnknownPreset(String),
+}
+
+pub(super) fn invalid(field: &str, rule: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        field: field.to_string(),
+        rule: rule.into(),
+    }
+}

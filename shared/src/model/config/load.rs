@@ -1,0 +1,79 @@
+//! Reading a config: TOML text and stored bytes (parsed, then validated),
+//! files (bounded, a relative roll library resolved against the file's
+//! directory), and the stored form that names a library by content.
+
+use super::error::{invalid, ConfigError, MAX_CONFIG_BYTES};
+use super::sections::{Config, LIBRARY_CONTENT_PREFIX};
+use std::path::Path;
+
+impl Config {
+    /// Parses and validates TOML text; `origin` names the source in errors.
+    /// A config as stored bytes (a file, a job's config blob): strict
+    /// UTF-8, then [`from_toml_str`](Self::from_toml_str); errors name
+    /// `origin`. The one way every reader of a stored config decodes it.
+    pub fn from_toml_bytes(bytes: Vec<u8>, origin: &str) -> Result<Self, ConfigError> {
+        let text = String::from_utf8(bytes).map_err(|e| ConfigError::Io {
+            path: origin.to_string(),
+            source: std::io::Error::new(std::io::ErrorKind::InvalidData, format!("not UTF-8 text: {e}")),
+        })?;
+        Self::from_toml_str(&text, origin)
+    }
+
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: origin.to_string(),
+            source: Box::new(e),
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Reads, parses and validates a TOML file. A relative
+    /// `roll_library.file` is resolved against the file's directory (not
+    /// the working directory) and stored as an absolute path.
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let io = |e| ConfigError::Io {
+            path: path.display().to_string(),
+            source: e,
+        };
+        // Bounded, so a wrong path (`/dev/zero`, a disk image) fails at once.
+        let mut bytes = Vec::new();
+        std::io::Read::read_to_end(
+            &mut std::io::Read::take(std::fs::File::open(path).map_err(io)?, MAX_CONFIG_BYTES + 1),
+            &mut bytes,
+        )
+        .map_err(io)?;
+        if bytes.len() as u64 > MAX_CONFIG_BYTES {
+            return Err(io(std::io::Error::other(format!(
+                "larger than {MAX_CONFIG_BYTES} bytes: not a Tandem config (they are a few KB)"
+            ))));
+        }
+        let mut cfg = Self::from_toml_bytes(bytes, &path.display().to_string())?;
+        if let Some(file) = &cfg.roll_library.file {
+            if Path::new(file).is_relative() && !file.starts_with(LIBRARY_CONTENT_PREFIX) {
+                let dir = path.parent().unwrap_or(Path::new(""));
+                let resolved = std::path::absolute(dir.join(file)).map_err(io)?;
+                let resolved = resolved.to_str().ok_or_else(|| {
+                    invalid(
+                        "roll_library.file",
+                        format!("`{file}` resolved against the config's directory is not UTF-8"),
+                    )
+                })?;
+                cfg.roll_library.file = Some(resolved.to_string());
+            }
+        }
+        Ok(cfg)
+    }
+
+    /// The config as a job stores, hashes and digests it: an imported roll
+    /// library is named by its content hash (`sha256:<hex>`) instead of the
+    /// path it was read from, so one library behind two paths is one job.
+    /// A config without `roll_library.file` is returned unchanged.
+    pub fn with_library_content(&self, content_hash: &str) -> Config {
+        let mut c = self.clone();
+        if c.roll_library.file.is_some() {
+            c.roll_library.file = Some(format!("{LIBRARY_CONTENT_PREFIX}{content_hash}"));
+        }
+        c
+    }
+}

@@ -1,0 +1,26 @@
+//! Job configuration: every number of SPEC.md as a field, the embedded
+//! presets, and validation that names the field and the rule it breaks.
+//!
+//! Units at this edge are the ones a user writes (degrees, metres, seconds);
+//! the `*_rad` helpers convert for the models, which work in radians.
+
+mod error;
+mod load;
+mod plausible;
+mod presets;
+mod sections;
+mod toml_text;
+mod validate;
+
+pub use error::{ConfigError, MAX_CONFIG_BYTES};
+pub use plausible::{Plausible, PLAUSIBLE};
+pub use presets::PRESETS;
+pub use sections::{
+    Config, EvaluationConfig, MeshConfig, PartitionConfig, RegressionConfig, RollLibraryConfig, SensorConfig,
+    StandoffConfig, Symmetry, TargetConfig, Timing, UavConfig, UncoordinatedConfig, LIBRARY_CONTENT_PREFIX,
+    UNCOORDINATED_MAX_SIDE, UNCOORDINATED_MAX_STATES,
+};
+pub use toml_text::as_toml;
+
+#[cfg(test)]
+mod tests;
