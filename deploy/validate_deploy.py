@@ -56,7 +56,7 @@ WORKER_FLAGS = {
 # What a worker's S3 client needs from its environment when the coordinator
 # names an s3:// store (a worker opens the store URL the coordinator names).
 S3_ENV = ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_REGION")
-PRESETS = {"quick", "paper"}
+PRESETS = {"quick", "paper", "tiny"}
 KUSTOMIZATION_KEYS = {
     "apiVersion", "kind", "resources", "images", "namespace", "labels", "commonLabels",
     "commonAnnotations", "namePrefix", "nameSuffix", "configMapGenerator",

@@ -327,12 +327,10 @@ fn mutated_text(seed: &'static str) -> impl Strategy<Value = String> {
 
 // --- Valid seeds.
 
-/// The quick preset shrunk: 16 cells of 100 points, 3 steps, a 5 x 5
-/// uncoordinated grid with 4 headings and 3 speeds.
+/// The `tiny` preset at 100 points per cell and 4 trajectories, with a
+/// 5 x 5 uncoordinated grid of 4 headings and 3 speeds.
 fn tiny_toml() -> String {
-    let mut c = Config::preset("quick").expect("quick preset");
-    c.timing.horizon = 3;
-    c.partition.cells = [2, 2, 1, 2, 2, 1, 1];
+    let mut c = Config::preset("tiny").expect("tiny preset");
     c.partition.points_per_cell = 100;
     c.roll_library.trajectories = 4;
     c.uncoordinated.position_max = 20.0;

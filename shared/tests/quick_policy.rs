@@ -24,12 +24,20 @@ fn mean(r: &[RunResult]) -> f64 {
     r.iter().map(|x| x.mean_cost).sum::<f64>() / r.len() as f64
 }
 
+/// `tandem train`'s digest of the quick preset since 2026-12-16.
+const QUICK_DIGEST: &str = "5eb238ce";
+
 #[test]
 fn quick_policy_beats_random_and_greedy() {
     let cfg = Config::preset("quick").unwrap();
     let lib = RollLibrary::synthesize(&cfg).unwrap();
     let ctx = TrainingContext::new(&cfg, &lib).unwrap();
     let policy = ctx.backward_pass(&|_| {}, &mut |_, _| {}).unwrap();
+    // The default preset's bits (CHANGELOG.md, "Reference digests"): the
+    // in-process pass gives `tandem train`'s digest. A change of it is a
+    // change of every quick result and must be recorded there.
+    let digest = policy.digest();
+    assert!(digest.starts_with(QUICK_DIGEST), "quick's digest moved: {digest}");
     let controller = Controller::from_policy(&policy).unwrap();
 
     // 400 runs of 6 minutes, the first minute dropped (steady state, SPEC 8

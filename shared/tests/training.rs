@@ -7,11 +7,11 @@ use tandem::rmc::training::{state_at, TaskKey, TrainingContext};
 use tandem::strategy::closed_loop::initial_condition;
 use tandem::{Config, JointAction, Purpose, RollLibrary, Stream, StreamKey, Symmetry};
 
-/// A problem small enough for a test: short horizon, few cells.
+/// The `tiny` preset with the horizon, points per cell and symmetry a
+/// test varies.
 fn tiny(symmetry: Symmetry, horizon: usize, m: usize) -> Config {
-    let mut c = Config::preset("quick").unwrap();
+    let mut c = Config::preset("tiny").unwrap();
     c.timing.horizon = horizon;
-    c.partition.cells = [2, 2, 1, 2, 2, 1, 1];
     c.partition.points_per_cell = m;
     c.roll_library.trajectories = 20;
     c.regression.symmetry = symmetry;
@@ -276,4 +276,18 @@ fn common_random_numbers_replay_one_stream_for_every_action_of_a_point() {
     assert!(cfg.to_toml().contains("common_random_numbers = true"));
     cfg.regression.common_random_numbers = false;
     assert!(!cfg.to_toml().contains("common_random_numbers"));
+}
+
+/// Pinned bits: the `tiny` preset (least squares, as quick) and tiny with
+/// the paper's penalty (lambda = 3, the active-set lasso the paper preset
+/// runs). Any change of arithmetic in the mesh, the kernel, the decisions
+/// or either fit path moves one of them; such a change is recorded in
+/// CHANGELOG.md with the new digests.
+#[test]
+fn tiny_digests_are_pinned() {
+    let tiny = Config::preset("tiny").unwrap();
+    let mut lasso = tiny.clone();
+    lasso.regression.lambda = 3.0;
+    let got = [tiny, lasso].map(|c| train(&c, 2).1.digest()[..16].to_string());
+    assert_eq!(got, ["6299b12ede93dd3f", "81e942cd32994778"]);
 }

@@ -45,18 +45,8 @@ def tandem(*args, **kw):
 
 
 def small_config(path):
-    """The quick preset shrunk to seconds (tandem_e2e::small_quick): 3 steps,
-    16 cells of 150 points, 10 roll trajectories."""
-    text = tandem("config", "show", "--preset", "quick").stdout
-    subs = [
-        (r"(?m)^horizon = \d+$", "horizon = 3"),
-        (r"(?m)^cells = \[[^\]]*\]$", "cells = [2, 2, 1, 2, 2, 1, 1]"),
-        (r"(?m)^points_per_cell = \d+$", "points_per_cell = 150"),
-        (r"(?m)^trajectories = \d+$", "trajectories = 10"),
-    ]
-    for pat, rep in subs:
-        text, n = re.subn(pat, rep, text)
-        assert n == 1, f"config show no longer has one `{pat}`"
+    """The tests' one small problem, the `tiny` preset (shared/presets/tiny.toml)."""
+    text = tandem("config", "show", "--preset", "tiny").stdout
     path.write_text(text)
     return tomllib.loads(text)
 

@@ -78,7 +78,7 @@ pub fn digest(stdout: &str) -> String {
 /// starts are paced ([`TASK_DELAY_MS`]) to keep steps long enough for the
 /// fault scenarios to act mid-step.
 pub fn tiny_config(seed: u64) -> Config {
-    let mut c = small_quick(seed);
+    let mut c = tiny_preset(seed);
     c.uav.roll_set_deg = vec![-15.0, 0.0, 15.0];
     c.partition.points_per_cell = 120;
     // The transient start's rolls must be in the smaller roll set.
@@ -88,23 +88,18 @@ pub fn tiny_config(seed: u64) -> Config {
     c
 }
 
-/// The quick preset shrunk to seconds, for CLI tests: 3 steps, 16 cells
-/// of 150 points, 10 roll trajectories, quick's full roll set.
-pub fn small_quick(seed: u64) -> Config {
-    let mut c = Config::preset("quick").expect("quick preset");
+/// The tests' one small problem, the `tiny` preset (3 steps, 16 cells of
+/// 150 points, 10 roll trajectories, quick's models), with `seed`.
+pub fn tiny_preset(seed: u64) -> Config {
+    let mut c = Config::preset("tiny").expect("tiny preset");
     c.seed = seed;
-    c.timing.horizon = 3;
-    c.partition.cells = [2, 2, 1, 2, 2, 1, 1];
-    c.partition.points_per_cell = 150;
-    c.roll_library.trajectories = 10;
-    c.validate().expect("small quick config is valid");
     c
 }
 
-/// [`small_quick`] written to `dir/NAME`; its path.
-pub fn write_small_quick(dir: &Path, name: &str, seed: u64) -> String {
+/// [`tiny_preset`] written to `dir/NAME`; its path.
+pub fn write_tiny_preset(dir: &Path, name: &str, seed: u64) -> String {
     let p = dir.join(name);
-    std::fs::write(&p, small_quick(seed).to_toml()).expect("write config");
+    std::fs::write(&p, tiny_preset(seed).to_toml()).expect("write config");
     p.to_string_lossy().into_owned()
 }
 

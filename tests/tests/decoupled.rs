@@ -13,10 +13,10 @@ use tandem::uncoordinated::{assemble, run_chunk, UncoordinatedContext, ValueTabl
 use tandem::RollLibrary;
 use tandem_e2e::*;
 
-/// `small_quick` with a small uncoordinated grid (13 x 13 positions, 8
+/// `tiny_preset` with a small uncoordinated grid (13 x 13 positions, 8
 /// headings, 3 speeds), K_u = `ku`.
 fn config(seed: u64, ku: usize) -> Config {
-    let mut c = small_quick(seed);
+    let mut c = tiny_preset(seed);
     c.uncoordinated.position_max = 60.0;
     c.uncoordinated.position_step = 10.0;
     c.uncoordinated.heading_step_deg = 45.0;

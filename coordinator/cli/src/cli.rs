@@ -559,7 +559,7 @@ pub fn parse_state9(s: &str) -> Result<[f64; 9], String> {
 /// Where the configuration comes from: an embedded preset or a TOML file.
 #[derive(Debug, Clone, Args)]
 pub struct ConfigSource {
-    /// Embedded preset (paper, quick) [default: quick].
+    /// Embedded preset (paper, quick, tiny) [default: quick].
     #[arg(long, value_name = "NAME", conflicts_with = "config")]
     pub preset: Option<String>,
     /// TOML configuration file (see `tandem config show` for the format).

@@ -40,7 +40,7 @@ fn p(path: &Path) -> &str {
 /// The quick preset shrunk to seconds (as in train_cli.rs): 3 steps, 16
 /// cells of 150 points.
 fn tiny_config(dir: &Path) -> String {
-    tandem_e2e::write_small_quick(dir, "tiny.toml", 20240601)
+    tandem_e2e::write_tiny_preset(dir, "tiny.toml", 20240601)
 }
 
 /// Trains the tiny job `t` into `dir/store`.

@@ -26,7 +26,7 @@ fn manifests(store: &Path, job: &str) -> Vec<std::path::PathBuf> {
 
 /// The quick preset shrunk to seconds: 3 steps, 16 cells of 150 points.
 fn tiny_config(dir: &Path, seed: u64) -> String {
-    tandem_e2e::write_small_quick(dir, &format!("tiny{seed}.toml"), seed)
+    tandem_e2e::write_tiny_preset(dir, &format!("tiny{seed}.toml"), seed)
 }
 
 #[test]

@@ -1,7 +1,7 @@
 """Fixtures: the `tandem` CLI and a small policy trained with it.
 
-The policy is the quick preset shrunk to seconds (the Rust e2e tests'
-`small_quick`: 3 steps, 16 cells of 150 points, 10 roll trajectories),
+The policy is the tests' one small problem, the `tiny` preset
+(shared/presets/tiny.toml, which the Rust tests read too) with seed 11,
 trained with `tandem train` into a temporary store and exported with
 `tandem policy export`, once per session.
 """
@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[3]
-QUICK = REPO / "shared" / "presets" / "quick.toml"
+TINY = REPO / "shared" / "presets" / "tiny.toml"
 
 
 def tandem_bin() -> str:
@@ -32,19 +32,10 @@ def run(*args: str, check: bool = True) -> subprocess.CompletedProcess:
     return p
 
 
-def small_quick_toml(seed: int) -> str:
-    """quick.toml with `small_quick`'s edits (tests/src/lib.rs)."""
-    text = QUICK.read_text()
-    edits = [
-        (r"^seed\s*=.*$", f"seed = {seed}"),
-        (r"^horizon\s*=\s*10\b.*$", "horizon = 3"),
-        (r"^cells\s*=.*$", "cells = [2, 2, 1, 2, 2, 1, 1]"),
-        (r"^points_per_cell\s*=.*$", "points_per_cell = 150"),
-        (r"^trajectories\s*=.*$", "trajectories = 10"),
-    ]
-    for pat, new in edits:
-        text, n = re.subn(pat, new, text, count=1, flags=re.M)
-        assert n == 1, f"quick.toml has no line matching {pat}"
+def tiny_toml(seed: int) -> str:
+    """The `tiny` preset with another seed."""
+    text, n = re.subn(r"^seed\s*=.*$", f"seed = {seed}", TINY.read_text(), count=1, flags=re.M)
+    assert n == 1, "tiny.toml has no seed line"
     return text
 
 
@@ -63,7 +54,7 @@ class Trained:
 @pytest.fixture(scope="session")
 def trained(tmp_path_factory) -> Trained:
     t = Trained(tmp_path_factory.mktemp("trained"))
-    t.config.write_text(small_quick_toml(seed=11))
+    t.config.write_text(tiny_toml(seed=11))
     run("train", "--config", str(t.config), "--job", t.job, "--store", t.store, "--quiet")
     out = run("policy", "export", t.job, "--store", t.store, "--out", str(t.tdp)).stdout
     m = re.search(r"^digest (\w+)$", out, flags=re.M)

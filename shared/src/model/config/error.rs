@@ -2,10 +2,10 @@
 //! helper that builds one, and the bound on a config file's size. The
 //! bottom of the config's files: loading and validation both report these.
 
-/// A configuration problem, always naming the field (dotted TOML path).
 /// Largest config file read (1 MiB).
 pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
 
+/// A configuration problem, always naming the field (dotted TOML path).
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("config field `{field}`: {rule}")]
@@ -22,7 +22,7 @@ pub enum ConfigError {
         #[source]
         source: std::io::Error,
     },
-    #[error("unknown preset `{0}` (known: paper, quick)")]
+    #[error("unknown preset `{0}` (known: paper, quick, tiny)")]
     UnknownPreset(String),
 }
 

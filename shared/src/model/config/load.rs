@@ -7,7 +7,6 @@ use super::sections::{Config, LIBRARY_CONTENT_PREFIX};
 use std::path::Path;
 
 impl Config {
-    /// Parses and validates TOML text; `origin` names the source in errors.
     /// A config as stored bytes (a file, a job's config blob): strict
     /// UTF-8, then [`from_toml_str`](Self::from_toml_str); errors name
     /// `origin`. The one way every reader of a stored config decodes it.
@@ -19,6 +18,7 @@ impl Config {
         Self::from_toml_str(&text, origin)
     }
 
+    /// Parses and validates TOML text; `origin` names the source in errors.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
         let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
             path: origin.to_string(),

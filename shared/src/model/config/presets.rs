@@ -6,9 +6,11 @@ use super::sections::Config;
 
 const PAPER_TOML: &str = include_str!("../../../presets/paper.toml");
 const QUICK_TOML: &str = include_str!("../../../presets/quick.toml");
+const TINY_TOML: &str = include_str!("../../../presets/tiny.toml");
 
-/// Names of the embedded presets.
-pub const PRESETS: [&str; 2] = ["paper", "quick"];
+/// Names of the embedded presets. `tiny` is the tests' one small problem
+/// (seconds to train), and a smoke test for users.
+pub const PRESETS: [&str; 3] = ["paper", "quick", "tiny"];
 
 impl Config {
     /// An embedded preset, validated.
@@ -16,6 +18,7 @@ impl Config {
         let text = match name {
             "paper" => PAPER_TOML,
             "quick" => QUICK_TOML,
+            "tiny" => TINY_TOML,
             other => return Err(ConfigError::UnknownPreset(other.to_string())),
         };
         Self::from_toml_str(text, &format!("<preset {name}>"))

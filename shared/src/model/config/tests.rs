@@ -290,3 +290,26 @@ fn relative_roll_library_file_resolves_from_the_config_directory() {
     assert_eq!(c.with_library_content("ab"), d.with_library_content("ab"));
     assert_eq!(paper().with_library_content("ab"), paper());
 }
+
+/// `tiny` is quick on a small regression problem and nothing else, so the
+/// tests that run it exercise quick's models, cost and protocol.
+#[test]
+fn tiny_is_quick_with_a_small_regression_problem() {
+    let (quick, tiny) = (Config::preset("quick").unwrap(), Config::preset("tiny").unwrap());
+    let fields: Vec<String> = quick
+        .diff(&tiny)
+        .iter()
+        .map(|d| d.split(':').next().unwrap_or_default().to_string())
+        .collect();
+    assert_eq!(
+        fields,
+        [
+            "partition.cells",
+            "partition.points_per_cell",
+            "roll_library.trajectories",
+            "timing.horizon"
+        ],
+        "{:?}",
+        quick.diff(&tiny)
+    );
+}

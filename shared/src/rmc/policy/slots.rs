@@ -7,7 +7,6 @@ use crate::model::roll::{RollIndex, RollSet};
 use crate::model::state::{JointAction, RollPair};
 use crate::regress::basis::N_BASIS;
 
-/// Length of the SHA-256 trailer.
 /// Joint action slots per roll pair: `(u1 - r1 + 1) * 3 + (u2 - r2 + 1)`.
 pub const ACTION_SLOTS: usize = 9;
 

@@ -559,7 +559,7 @@ mod tests {
         use std::sync::OnceLock;
         static P: OnceLock<(DeployedPolicy, tandem::Config)> = OnceLock::new();
         let (d, cfg) = P.get_or_init(|| {
-            let mut cfg = tandem_e2e::small_quick(5);
+            let mut cfg = tandem_e2e::tiny_preset(5);
             cfg.timing.horizon = 1;
             cfg.validate().unwrap();
             let lib = tandem::RollLibrary::for_config(&cfg).unwrap();
