@@ -1,0 +1,33 @@
+//! One training job on the coordinator: opening it in the store (new or
+//! resumed), the step driver (lease table -> checkpoints -> step commits ->
+//! the final policy), and the status it reports.
+//!
+//! Two kinds of job share the machinery (lease table, checkpoints,
+//! commits, resume): the coordinated policy (cell tasks, `StepQ` steps)
+//! and the uncoordinated baseline (grid chunk tasks; each step is a small
+//! `StepTables` index blob naming one `ValueTable` blob per altitude).
+//!
+//! The driver is the only writer of the job's manifests. Every commit is a
+//! new manifest written with `PutMode::Create`; losing that race means
+//! another coordinator is writing the same job, and the job stops rather
+//! than interleave.
+//!
+//! One file a concern: `context` (the job's kind: [`Model`], the lease
+//! [`Table`] of its kind and [`StepKind`], the little a kind adds),
+//! `open` ([`open_job`]: the inputs stored, the manifest found or made,
+//! the job lease), `inputs` (what workers are told at registration),
+//! `status` (what the job reports) and `driver` ([`Job`]: the step loop,
+//! checkpoints and commits).
+
+mod context;
+mod driver;
+mod inputs;
+mod open;
+mod status;
+
+pub(crate) use context::with_model;
+pub use context::{CellTable, ChunkTable, Model, StepKind, Table};
+pub use driver::{Job, JobOptions, JobState};
+pub use inputs::JobInputs;
+pub use open::{open_job, OpenedJob, StartMode, JOB_LEASE_TTL};
+pub use status::{JobStatus, Phase, WorkerStatus};
