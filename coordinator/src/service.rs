@@ -2,7 +2,7 @@
 //! sent, then makes one call on the lease table under the job's lock. No
 //! handler does CPU work or I/O while holding the lock.
 
-use crate::job::{with_model, Job, JobInputs, JobState, JobStatus, Phase, StepKind};
+use crate::job::{with_context, Job, JobInputs, JobState, JobStatus, Phase, StepKind};
 use crate::lease::{FailureKind, Grant, LeaseOutcome, TableError};
 use std::collections::BTreeSet;
 use std::net::SocketAddr;
@@ -55,7 +55,7 @@ impl CoordinatorService {
                 outcome: Some(pb::lease_reply::Outcome::Done(done)),
             }));
         }
-        let lease = with_model!(&self.job.model, ctx => self.lease_as(&**ctx, &mut st, r)?);
+        let lease = with_context!(&self.job.context, ctx => self.lease_as(&**ctx, &mut st, r)?);
         Ok(lease.map(|l| pb::LeaseReply {
             outcome: Some(pb::lease_reply::Outcome::Lease(l)),
         }))
@@ -266,7 +266,7 @@ impl Coordinator for CoordinatorService {
 
     async fn submit(&self, req: Request<pb::SubmitRequest>) -> Result<Response<pb::SubmitReply>, Status> {
         let r = req.into_inner();
-        let reply = with_model!(&self.job.model, ctx => self.submit_as(&**ctx, &r)?);
+        let reply = with_context!(&self.job.context, ctx => self.submit_as(&**ctx, &r)?);
         Ok(Response::new(reply))
     }
 

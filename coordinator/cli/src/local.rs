@@ -150,7 +150,7 @@ mod tests {
     use tandem::rmc::training::TrainingContext;
     use tandem::store::PolicyStore;
     use tandem::RollLibrary;
-    use tandem_coordinator::job::{open_job, JobOptions, Model, StartMode};
+    use tandem_coordinator::job::{open_job, JobContext, JobOptions, StartMode};
 
     #[test]
     fn a_local_worker_that_dies_fails_the_job() {
@@ -177,7 +177,7 @@ mod tests {
         let job = Job::new(
             store.clone(),
             &opened,
-            Model::Coordinated(Arc::new(ctx)),
+            JobContext::Coordinated(Arc::new(ctx)),
             JobOptions::default(),
         );
         let opts = ServeOptions {

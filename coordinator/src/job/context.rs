@@ -1,5 +1,5 @@
 //! A job's kind where it meets the coordinator: the context its tasks run
-//! in ([`Model`], matched in one macro), its lease table ([`Table`]) and
+//! in ([`JobContext`], matched in one macro), its lease table ([`Table`]) and
 //! what the kind adds to the driver and the service ([`StepKind`]).
 
 use super::driver::JobState;
@@ -16,32 +16,35 @@ use tandem::store::{JobKind, Manifest};
 use tandem::uncoordinated::{ChunkResult, UncoordinatedContext, UncoordinatedStep, UncoordinatedTask};
 use tandem_proto::{WireProblem, MAX_RESULT_BYTES};
 
-/// What a job trains, with the context its tasks run in.
-pub enum Model {
+/// What a job trains: its kind, with the context its tasks run in. A new
+/// job kind enters here and nowhere else: one variant (its arm in
+/// `with_context!`), its [`StepKind`] (and the service's `ServeKind`)
+/// impl, and its [`Table`].
+pub enum JobContext {
     Coordinated(Arc<TrainingContext>),
     Uncoordinated(Arc<UncoordinatedContext>),
 }
 
-/// `$e` on the model's context, whatever its kind: the one place a job's
+/// `$e` on the job's context, whatever its kind: the one place a job's
 /// kind is matched (each arm is the same generic code, typed by its kind).
-macro_rules! with_model {
-    ($model:expr, $ctx:ident => $e:expr) => {
-        match $model {
-            $crate::job::Model::Coordinated($ctx) => $e,
-            $crate::job::Model::Uncoordinated($ctx) => $e,
+macro_rules! with_context {
+    ($context:expr, $ctx:ident => $e:expr) => {
+        match $context {
+            $crate::job::JobContext::Coordinated($ctx) => $e,
+            $crate::job::JobContext::Uncoordinated($ctx) => $e,
         }
     };
 }
-pub(crate) use with_model;
+pub(crate) use with_context;
 
 fn kind_of<P: BackwardProblem>(_: &P) -> JobKind {
     P::KIND
 }
 
-impl Model {
-    /// The uncoordinated model, refused if one chunk's result could not
-    /// travel in one submission.
-    pub fn uncoordinated(ctx: UncoordinatedContext) -> Result<Model> {
+impl JobContext {
+    /// The uncoordinated baseline's context, refused if one chunk's result
+    /// could not travel in one submission.
+    pub fn uncoordinated(ctx: UncoordinatedContext) -> Result<JobContext> {
         if ctx.max_chunk_bytes() > MAX_RESULT_BYTES {
             bail!(
                 "uncoordinated.chunk_states = {}: a chunk's result would be {} bytes, over the {MAX_RESULT_BYTES}-byte submission limit (5 bytes a state): use at most {}",
@@ -50,20 +53,20 @@ impl Model {
                 MAX_RESULT_BYTES / 5
             );
         }
-        Ok(Model::Uncoordinated(Arc::new(ctx)))
+        Ok(JobContext::Uncoordinated(Arc::new(ctx)))
     }
 
     pub fn kind(&self) -> JobKind {
-        with_model!(self, c => kind_of(&**c))
+        with_context!(self, c => kind_of(&**c))
     }
 
     pub fn horizon(&self) -> usize {
-        with_model!(self, c => BackwardProblem::horizon(&**c))
+        with_context!(self, c => BackwardProblem::horizon(&**c))
     }
 
     /// Work of step `k` (transitions, or grid lookups) and its task count.
     pub(super) fn step_work(&self, k: usize) -> (u64, u64) {
-        with_model!(self, c => c.step_work(k))
+        with_context!(self, c => c.step_work(k))
     }
 }
 
@@ -91,7 +94,7 @@ pub trait StepKind: WireProblem {
 }
 
 /// This kind's table of the job, or the internal error that the job's
-/// model and table differ in kind (they are built together in
+/// context and table differ in kind (they are built together in
 /// [`Job::new`](super::Job::new)).
 pub(super) fn table_of<P: StepKind>(t: &mut Table) -> Result<&mut LeaseTable<P::Task, P::Result>> {
     P::table(t).ok_or_else(|| anyhow!("internal: a {} job without its lease table", P::KIND))

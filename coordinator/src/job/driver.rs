@@ -2,8 +2,8 @@
 //! the step loop written once over [`StepKind`] (lease table ->
 //! checkpoints -> step commits -> the final policy).
 
-use super::context::with_model;
-use super::context::{table_of, Model, StepKind, Table};
+use super::context::with_context;
+use super::context::{table_of, JobContext, StepKind, Table};
 use super::inputs::JobInputs;
 use super::open::OpenedJob;
 use super::status::Phase;
@@ -66,11 +66,12 @@ pub struct JobState {
 pub struct Job {
     pub name: String,
     pub store: PolicyStore,
-    pub model: Model,
+    /// What the job trains: its kind and the context its tasks run in.
+    pub context: JobContext,
     pub inputs: JobInputs,
     /// Most tasks in one lease, so that their results stay within
     /// `MAX_RESULT_BYTES` (binding for uncoordinated chunks; at least 1,
-    /// see `Model::uncoordinated`).
+    /// see `JobContext::uncoordinated`).
     pub max_tasks_per_lease: usize,
     pub opts: JobOptions,
     state: Mutex<JobState>,
@@ -88,15 +89,15 @@ pub struct Job {
 }
 
 impl Job {
-    pub fn new(store: PolicyStore, opened: &OpenedJob, model: Model, opts: JobOptions) -> Arc<Job> {
+    pub fn new(store: PolicyStore, opened: &OpenedJob, context: JobContext, opts: JobOptions) -> Arc<Job> {
         let m = &opened.manifest;
-        let horizon = model.horizon();
-        let work: Vec<(u64, u64)> = (0..horizon).map(|k| model.step_work(k)).collect();
+        let horizon = context.horizon();
+        let work: Vec<(u64, u64)> = (0..horizon).map(|k| context.step_work(k)).collect();
         let per_task: Vec<u64> = work.iter().map(|&(w, n)| w / n.max(1)).collect();
         let done: u64 = m.steps.keys().filter_map(|&k| work.get(k)).map(|w| w.0).sum();
-        let kind = model.kind();
+        let kind = context.kind();
         let max_tasks_per_lease =
-            with_model!(&model, c => (MAX_RESULT_BYTES / c.max_payload_bytes().max(1)).max(1));
+            with_context!(&context, c => (MAX_RESULT_BYTES / c.max_payload_bytes().max(1)).max(1));
         let inputs = JobInputs {
             job: m.job.clone(),
             store_url: opts.store_url.clone(),
@@ -110,7 +111,7 @@ impl Job {
             store,
             per_task,
             step_work: work.iter().map(|w| w.0).collect(),
-            model,
+            context,
             inputs,
             max_tasks_per_lease,
             state: Mutex::new(JobState {
@@ -366,7 +367,7 @@ impl Job {
             self.lock().phase = Phase::Complete { digest: d.clone() };
             return Ok(d.clone());
         }
-        let digest = with_model!(&self.model, ctx => self.drive_kind(Arc::clone(ctx), manifest).await?);
+        let digest = with_context!(&self.context, ctx => self.drive_kind(Arc::clone(ctx), manifest).await?);
         self.lock().phase = Phase::Complete {
             digest: digest.clone(),
         };

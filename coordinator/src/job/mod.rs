@@ -12,7 +12,7 @@
 //! another coordinator is writing the same job, and the job stops rather
 //! than interleave.
 //!
-//! One file a concern: `context` (the job's kind: [`Model`], the lease
+//! One file a concern: `context` (the job's kind: [`JobContext`], the lease
 //! [`Table`] of its kind and [`StepKind`], the little a kind adds),
 //! `open` ([`open_job`]: the inputs stored, the manifest found or made,
 //! the job lease), `inputs` (what workers are told at registration),
@@ -25,8 +25,8 @@ mod inputs;
 mod open;
 mod status;
 
-pub(crate) use context::with_model;
-pub use context::{CellTable, ChunkTable, Model, StepKind, Table};
+pub(crate) use context::with_context;
+pub use context::{CellTable, ChunkTable, JobContext, StepKind, Table};
 pub use driver::{Job, JobOptions, JobState};
 pub use inputs::JobInputs;
 pub use open::{open_job, OpenedJob, StartMode, JOB_LEASE_TTL};

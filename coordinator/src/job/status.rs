@@ -96,10 +96,10 @@ impl Job {
         };
         JobStatus {
             job: self.name.clone(),
-            kind: self.model.kind(),
+            kind: self.context.kind(),
             state,
             phase: st.phase.clone(),
-            horizon: self.model.horizon(),
+            horizon: self.context.horizon(),
             step: st.table.step().unwrap_or(0),
             steps_done: st.steps_done,
             step_tasks: total,

@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 use tandem::rmc::training::TrainingContext;
 use tandem::store::{JobKind, Manifest, PolicyStore, MANIFEST_SCHEMA};
 use tandem::RollLibrary;
-use tandem_coordinator::job::{open_job, Job, JobOptions, Model, StartMode};
+use tandem_coordinator::job::{open_job, Job, JobContext, JobOptions, StartMode};
 
 /// Iterations of [`reference_seconds`]' loops.
 const REFERENCE_ITERS: f64 = 5e7;
@@ -188,7 +188,7 @@ fn run_mode(cfg: &tandem::Config, mode: &str) -> Result<ModeResult> {
             checkpoint_interval: Duration::from_secs(5),
             ..JobOptions::default()
         };
-        let job = Job::new(store, &opened, Model::Coordinated(Arc::clone(&ctx)), opts);
+        let job = Job::new(store, &opened, JobContext::Coordinated(Arc::clone(&ctx)), opts);
         let serve = ServeOptions {
             listen: "127.0.0.1:0".into(),
             token: "bench".into(),

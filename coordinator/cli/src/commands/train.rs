@@ -15,7 +15,7 @@ use tandem::rmc::training::TrainingContext;
 use tandem::store::{JobKind, PolicyStore};
 use tandem::uncoordinated::UncoordinatedContext;
 use tandem::RollLibrary;
-use tandem_coordinator::job::{open_job, Job, JobOptions, Model, Phase, StartMode};
+use tandem_coordinator::job::{open_job, Job, JobContext, JobOptions, Phase, StartMode};
 use tandem_coordinator::lease::LeaseConfig;
 use tandem_coordinator::service::TlsFiles;
 
@@ -83,7 +83,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
                 ctx.n_combinations(),
                 t0.elapsed().as_secs_f64()
             );
-            Model::Coordinated(Arc::new(ctx))
+            JobContext::Coordinated(Arc::new(ctx))
         }
         JobKind::Uncoordinated => {
             let ctx = UncoordinatedContext::new(&cfg, &lib)?;
@@ -96,7 +96,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
                 ctx.horizon,
                 ctx.samples
             );
-            Model::uncoordinated(ctx)?
+            JobContext::uncoordinated(ctx)?
         }
     };
     let opts = JobOptions {
@@ -169,7 +169,7 @@ async fn show_progress(job: Arc<Job>, quiet: bool) {
     let (done, total) = job.transitions();
     let template = format!(
         "{{msg}} [{{elapsed_precise}}] {{wide_bar}} {{percent}}% {{tps}} {}/s, ETA {{eta}}",
-        unit(job.model.kind())
+        unit(job.context.kind())
     );
     let bar = ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::stderr());
     if quiet {
@@ -225,7 +225,7 @@ async fn show_progress(job: Arc<Job>, quiet: bool) {
                 s.horizon,
                 wall,
                 rate,
-                unit(job.model.kind()),
+                unit(job.context.kind()),
                 100.0 * cpu / wall.max(1e-9),
                 std::thread::available_parallelism().map_or(1, |n| n.get()),
                 eta
