@@ -16,7 +16,8 @@
 //! [`Table`] of its kind and [`StepKind`], the little a kind adds),
 //! `open` ([`open_job`]: the inputs stored, the manifest found or made,
 //! the job lease), `inputs` (what workers are told at registration),
-//! `status` (what the job reports) and `driver` ([`Job`]: the step loop,
+//! `status` (what the job reports), `stored` (a finished job's policy
+//! read back by reference, verified) and `driver` ([`Job`]: the step loop,
 //! checkpoints and commits).
 
 mod context;
@@ -24,10 +25,11 @@ mod driver;
 mod inputs;
 mod open;
 mod status;
+pub mod stored;
 
 pub(crate) use context::with_context;
 pub use context::{CellTable, ChunkTable, JobContext, StepKind, Table};
 pub use driver::{Job, JobOptions, JobState};
-pub use inputs::JobInputs;
+pub use inputs::{same_model, JobInputs};
 pub use open::{open_job, OpenedJob, StartMode, JOB_LEASE_TTL};
 pub use status::{JobStatus, Phase, WorkerStatus};

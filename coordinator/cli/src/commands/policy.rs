@@ -9,118 +9,11 @@ use tandem::rmc::policy::{Controller, DeployedPolicy, PolicyData, Provenance};
 use tandem::store::{JobKind, Manifest, PolicyStore};
 use tandem::uncoordinated::UncoordinatedPolicy;
 use tandem::{RollLibrary, RollSet, State, UavRel};
+use tandem_coordinator::job::stored;
 
-/// Splits `JOB[@VERSION]`.
-fn parse_job_ref(s: &str) -> Result<(&str, Option<u64>)> {
-    match s.split_once('@') {
-        None => Ok((s, None)),
-        Some((job, v)) => {
-            let v: u64 = v
-                .parse()
-                .map_err(|_| anyhow::anyhow!("`{s}`: version after '@' must be a manifest number"))?;
-            Ok((job, Some(v)))
-        }
-    }
-}
-
+/// The manifest a job reference (`JOB[@VERSION]`) names.
 fn manifest(store: &PolicyStore, rt: &tokio::runtime::Runtime, job_ref: &str) -> Result<Manifest> {
-    let (job, version) = parse_job_ref(job_ref)?;
-    rt.block_on(async {
-        match version {
-            Some(v) => Ok(store.manifest(job, v).await?),
-            None => store
-                .latest(job)
-                .await?
-                .ok_or_else(|| anyhow::anyhow!("job `{job}` not found in {}", store.url())),
-        }
-    })
-}
-
-/// A job kind's finished policy as the store holds it: what one loader
-/// needs to refuse the wrong kind, an unfinished job or a damaged blob.
-trait StoredPolicy: Sized {
-    const KIND: JobKind;
-    /// How the manifest's job is named in the "not complete" error.
-    const LABEL: &'static str;
-    /// Why `m`, a job of another kind, is refused, and what to do instead.
-    fn wrong_kind(m: &Manifest) -> String;
-    /// The command that resumes `job`.
-    fn resume(job: &str) -> String;
-    fn decode(bytes: &[u8]) -> Result<Self>;
-    fn digest(&self) -> String;
-}
-
-impl StoredPolicy for PolicyData {
-    const KIND: JobKind = JobKind::Coordinated;
-    const LABEL: &'static str = "job";
-    fn wrong_kind(m: &Manifest) -> String {
-        format!(
-            "job `{}` is an {} baseline job, not a coordinated policy: evaluate it with `tandem eval --job COORDINATED_JOB --uncoordinated {}`",
-            m.job, m.kind, m.job
-        )
-    }
-    fn resume(job: &str) -> String {
-        format!("tandem train --resume --job {job}")
-    }
-    fn decode(bytes: &[u8]) -> Result<Self> {
-        Ok(PolicyData::from_bytes(bytes)?)
-    }
-    fn digest(&self) -> String {
-        PolicyData::digest(self)
-    }
-}
-
-impl StoredPolicy for UncoordinatedPolicy {
-    const KIND: JobKind = JobKind::Uncoordinated;
-    const LABEL: &'static str = "uncoordinated job";
-    fn wrong_kind(m: &Manifest) -> String {
-        format!(
-            "job `{}` is a {} job, not an uncoordinated baseline (train one with `tandem train --baseline uncoordinated --job NAME`)",
-            m.job, m.kind
-        )
-    }
-    fn resume(job: &str) -> String {
-        format!("tandem train --baseline uncoordinated --resume --job {job}")
-    }
-    fn decode(bytes: &[u8]) -> Result<Self> {
-        Ok(UncoordinatedPolicy::from_bytes(bytes)?)
-    }
-    fn digest(&self) -> String {
-        UncoordinatedPolicy::digest(self)
-    }
-}
-
-/// The complete policy of a job reference, of kind `P`, verified (blob
-/// hash, content checks, digest against the manifest).
-fn load_stored<P: StoredPolicy>(
-    store: &PolicyStore,
-    rt: &tokio::runtime::Runtime,
-    job_ref: &str,
-) -> Result<(Manifest, P)> {
-    let m = manifest(store, rt, job_ref)?;
-    if m.kind != P::KIND {
-        bail!("{}", P::wrong_kind(&m));
-    }
-    let Some(hex) = &m.policy_blob else {
-        bail!(
-            "{} `{}` manifest {} is not complete: {} steps committed (resume it with `{}`)",
-            P::LABEL,
-            m.job,
-            m.version,
-            m.steps.len(),
-            P::resume(&m.job)
-        );
-    };
-    let bytes = rt.block_on(store.get_blob(hex))?;
-    let p = P::decode(&bytes).with_context(|| format!("policy blob {hex} of job `{}`", m.job))?;
-    let digest = p.digest();
-    if m.policy_digest.as_deref() != Some(digest.as_str()) {
-        bail!(
-            "policy blob {hex} of job `{}`: content digest {digest} does not match the manifest's",
-            m.job
-        );
-    }
-    Ok((m, p))
+    rt.block_on(stored::manifest(store, job_ref))
 }
 
 /// The complete coordinated policy of a job reference, verified.
@@ -129,7 +22,7 @@ fn load_policy(
     rt: &tokio::runtime::Runtime,
     job_ref: &str,
 ) -> Result<(Manifest, PolicyData)> {
-    load_stored(store, rt, job_ref)
+    rt.block_on(stored::load_stored(store, job_ref))
 }
 
 /// The complete uncoordinated baseline policy of a job reference, verified.
@@ -138,26 +31,18 @@ pub(crate) fn load_uncoordinated_policy(
     rt: &tokio::runtime::Runtime,
     job_ref: &str,
 ) -> Result<(Manifest, UncoordinatedPolicy)> {
-    load_stored(store, rt, job_ref)
+    rt.block_on(stored::load_stored(store, job_ref))
 }
 
-/// Refuses a baseline whose model fields differ from `cfg`'s, naming
-/// them; `what` is the flag or field that chose it, `whose` the job it
-/// serves ("the evaluated job's").
+/// Refuses a baseline whose model fields differ from `cfg`'s (the
+/// coordinator's check, which a job's inputs go through too).
 pub(crate) fn same_model(
     what: &str,
     baseline: &tandem::Config,
     cfg: &tandem::Config,
     whose: &str,
 ) -> Result<()> {
-    let differ = baseline.model_differences(cfg);
-    if !differ.is_empty() {
-        bail!(
-            "{what}: its model differs from {whose} ({}; uncoordinated -> coordinated): train the baseline on the same model",
-            differ.join("; ")
-        );
-    }
-    Ok(())
+    tandem_coordinator::job::same_model(what, baseline, cfg, whose)
 }
 
 /// An uncoordinated baseline job's policy from the store, verified.
