@@ -15,7 +15,9 @@
 //! One file a concern: `context` (the job's kind: [`JobContext`], the lease
 //! [`Table`] of its kind and [`StepKind`], the little a kind adds),
 //! `open` ([`open_job`]: the inputs stored, the manifest found or made,
-//! the job lease), `inputs` (what workers are told at registration),
+//! the job lease), `inputs` (the one home of a job's inputs: config, roll
+//! library and what it takes from other jobs by content, resolved and
+//! checked by [`resolve_inputs`]; what workers are told at registration),
 //! `status` (what the job reports), `stored` (a finished job's policy
 //! read back by reference, verified) and `driver` ([`Job`]: the step loop,
 //! checkpoints and commits).
@@ -30,6 +32,6 @@ pub mod stored;
 pub(crate) use context::with_context;
 pub use context::{CellTable, ChunkTable, JobContext, StepKind, Table};
 pub use driver::{Job, JobOptions, JobState};
-pub use inputs::{same_model, JobInputs};
+pub use inputs::{resolve_inputs, same_model, Dependencies, Dependency, JobInputs, ResolvedInputs};
 pub use open::{open_job, OpenedJob, StartMode, JOB_LEASE_TTL};
 pub use status::{JobStatus, Phase, WorkerStatus};

@@ -1,7 +1,9 @@
-//! Opening a job in the store: its inputs stored, its newest manifest
+//! Opening a job in the store: its inputs resolved
+//! ([`resolve_inputs`]) and stored, its newest manifest
 //! found (or a fresh one made) under the start mode's rules, a damaged
 //! policy blob noticed, and the job lease taken.
 
+use super::inputs::{resolve_inputs, ResolvedInputs};
 use anyhow::{bail, Result};
 use std::collections::BTreeMap;
 use std::time::Duration;
@@ -23,11 +25,12 @@ pub enum StartMode {
     ResumeIfExists,
 }
 
-/// The job's inputs stored and its newest manifest (a fresh one if new).
+/// The job's inputs resolved and stored, and its newest manifest (a
+/// fresh one if new).
 pub struct OpenedJob {
     pub manifest: Manifest,
-    pub config: Config,
-    pub library: RollLibrary,
+    /// What the job's context is built from.
+    pub inputs: ResolvedInputs,
     /// This coordinator's hold on the job; `None` when the job is complete
     /// (nothing will be written).
     pub lease: Option<JobLease>,
@@ -38,7 +41,9 @@ pub struct OpenedJob {
 /// for at most this long.
 pub const JOB_LEASE_TTL: Duration = Duration::from_secs(30);
 
-/// Stores the job inputs and finds or creates the job's manifest.
+/// Resolves the job's inputs (`cfg`, `lib` and what `cfg` takes from
+/// other jobs, refused for a `kind` that does not take it), stores them,
+/// and finds or creates the job's manifest.
 pub async fn open_job(
     store: &PolicyStore,
     job: &str,
@@ -47,8 +52,12 @@ pub async fn open_job(
     kind: JobKind,
     mode: StartMode,
 ) -> Result<OpenedJob> {
+    // Every input resolved to content first: a dependency's blob is
+    // stored before the config naming it.
+    let inputs = resolve_inputs(store, cfg, lib, kind).await?;
+    let lib = &inputs.library;
     // The stored config names an imported library by content, not path.
-    let cfg = &cfg.with_library_content(&lib.content_hash());
+    let cfg = &inputs.stored_config();
     // Inputs first, so a manifest never names a blob that is not there.
     let config_blob = store.put_blob(cfg.to_toml().as_bytes()).await?;
     let roll_library_blob = store.put_blob(lib.to_csv().as_bytes()).await?;
@@ -128,8 +137,7 @@ pub async fn open_job(
     };
     Ok(OpenedJob {
         manifest,
-        config: cfg.clone(),
-        library: lib.clone(),
+        inputs,
         lease,
     })
 }

@@ -4,7 +4,6 @@
 pub mod bench;
 pub mod config;
 pub mod cost;
-pub mod decoupled;
 pub mod eval;
 pub mod fly;
 pub mod policy;

@@ -26,7 +26,7 @@ fn load_policy(
 }
 
 /// The complete uncoordinated baseline policy of a job reference, verified.
-pub(crate) fn load_uncoordinated_policy(
+fn load_uncoordinated_policy(
     store: &PolicyStore,
     rt: &tokio::runtime::Runtime,
     job_ref: &str,

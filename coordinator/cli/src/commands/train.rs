@@ -52,15 +52,8 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         Some(Baseline::Uncoordinated) => JobKind::Uncoordinated,
     };
     let rt = super::server_runtime()?;
-    // Decoupled-value features (SPEC 6.1): the baseline job resolved to
-    // its tables, before the job is opened with the config naming them.
-    let (cfg, decoupled) = match kind {
-        JobKind::Coordinated => super::decoupled::resolve(&store, &rt, &cfg)?,
-        JobKind::Uncoordinated if cfg.regression.decoupled_values.is_some() => {
-            bail!("regression.decoupled_values: only a coordinated job takes decoupled-value features (remove it for --baseline uncoordinated)")
-        }
-        JobKind::Uncoordinated => (cfg, None),
-    };
+    // The coordinator resolves the job's inputs (decoupled-value features,
+    // SPEC 6.1: the baseline job's tables, by content) as it opens it.
     let opened = rt.block_on(open_job(&store, &job_name, &cfg, &lib, kind, mode))?;
     if let Some(d) = &opened.manifest.policy_digest {
         println!(
@@ -71,10 +64,12 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     }
 
     let t0 = Instant::now();
-    let model = match kind {
+    let inputs = &opened.inputs;
+    let (cfg, lib) = (&inputs.config, &inputs.library);
+    let context = match kind {
         JobKind::Coordinated => {
             eprintln!("building the stochastic mesh and partition ...");
-            let ctx = TrainingContext::with_decoupled(&cfg, &lib, decoupled)?;
+            let ctx = TrainingContext::with_decoupled(cfg, lib, inputs.dependencies.decoupled.clone())?;
             eprintln!(
                 "mesh: {} points, {} cells, {} roll pairs, {} (roll pair, action) combinations; {:.1} s",
                 ctx.mesh.len(),
@@ -86,7 +81,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             JobContext::Coordinated(Arc::new(ctx))
         }
         JobKind::Uncoordinated => {
-            let ctx = UncoordinatedContext::new(&cfg, &lib)?;
+            let ctx = UncoordinatedContext::new(cfg, lib)?;
             eprintln!(
                 "uncoordinated grid: {} states per altitude ({} computed, mirror mode {:?}), {} chunks per altitude and step, K = {}, N_s = {}",
                 ctx.grid.n_states(),
@@ -112,7 +107,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         checkpoint_interval: Duration::from_millis(args.checkpoint_ms),
         store_url: store.url().to_string(),
     };
-    let job = Job::new(store.clone(), &opened, model, opts);
+    let job = Job::new(store.clone(), &opened, context, opts);
     let listen = args.listen.clone().unwrap_or_else(|| {
         if local {
             "127.0.0.1:0".into()
