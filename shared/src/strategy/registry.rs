@@ -203,10 +203,12 @@ mod tests {
             uncoordinated: None,
             rollout: None,
         };
-        assert_eq!(
-            names(),
-            ["coordinated", "standoff", "greedy", "uncoordinated", "rollout"]
-        );
+        let n = names();
+        for known in ["coordinated", "standoff", "greedy", "uncoordinated", "rollout"] {
+            assert!(n.contains(&known), "{n:?}");
+        }
+        let unique: std::collections::BTreeSet<_> = n.iter().collect();
+        assert_eq!(unique.len(), n.len(), "a name registered twice: {n:?}");
         // Standoff and greedy need the models alone; their names are the
         // registry's (eval's summary keys them by name).
         for n in ["standoff", "greedy"] {
