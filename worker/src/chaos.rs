@@ -1,5 +1,6 @@
-//! Test-only fault injection and pacing (the end-to-end fault tests drive
-//! real processes with these).
+//! Test-only fault injection and pacing, compiled only with the
+//! `test-hooks` feature (the end-to-end fault tests drive real processes
+//! with these; a release build has none of it).
 
 use crate::heartbeat::AbortOnDrop;
 use crate::session::Outcome;
@@ -41,7 +42,7 @@ impl std::str::FromStr for Chaos {
 impl Worker {
     /// The chaos to apply to the first result of a lease, once per process.
     fn chaos_now(&mut self) -> Chaos {
-        match self.opts.chaos {
+        match self.opts.hooks.chaos {
             c @ (Chaos::FailOnce | Chaos::Malformed) if !self.chaos_used => {
                 self.chaos_used = true;
                 c
@@ -85,7 +86,7 @@ impl Worker {
     /// [`Chaos::Hang`]: once a lease is granted, stop heartbeating and
     /// never return (a hung process that still holds its connection).
     pub(crate) async fn hang_if_asked(&mut self, heartbeats: &AbortOnDrop) {
-        if self.opts.chaos == Chaos::Hang {
+        if self.opts.hooks.chaos == Chaos::Hang {
             tracing::warn!("chaos: hanging with a lease");
             self.hung = true;
             heartbeats.0.abort();
@@ -94,7 +95,7 @@ impl Worker {
     }
 }
 
-/// The test-only pause of [`crate::WorkerOptions::task_delay`].
+/// The test-only pause of [`crate::TestHooks::task_delay`].
 pub(crate) fn pace(delay: Duration) {
     if !delay.is_zero() {
         std::thread::sleep(delay);

@@ -20,10 +20,12 @@
 //! `cache` (the job context and the later-step and value-table caches),
 //! `session` (the pipelined lease loop, one lease's computation on the
 //! pool), `rpc` (a lease request, a submission), `heartbeat` (the
-//! session's heartbeat task), `sizer` (how many tasks to ask for) and
-//! `chaos` (the end-to-end tests' fault injection and pacing).
+//! session's heartbeat task), `sizer` (how many tasks to ask for) and,
+//! with the `test-hooks` feature only, `chaos` (the end-to-end tests'
+//! fault injection and pacing).
 
 mod cache;
+#[cfg(feature = "test-hooks")]
 mod chaos;
 mod heartbeat;
 mod options;
@@ -32,8 +34,9 @@ mod rpc;
 mod session;
 mod sizer;
 
+#[cfg(feature = "test-hooks")]
 pub use chaos::Chaos;
-pub use options::{StoreChoice, WorkerOptions};
+pub use options::{StoreChoice, TestHooks, WorkerOptions};
 
 use anyhow::{anyhow, bail, Context, Result};
 use cache::{JobCache, JobModel};
@@ -57,8 +60,10 @@ pub struct Worker {
     pool: Arc<rayon::ThreadPool>,
     cache: Option<JobCache>,
     /// The once-per-process chaos was applied.
+    #[cfg(feature = "test-hooks")]
     chaos_used: bool,
     /// Hanging on purpose ([`Chaos::Hang`]).
+    #[cfg(feature = "test-hooks")]
     hung: bool,
 }
 
@@ -81,7 +86,9 @@ impl Worker {
             opts,
             pool: Arc::new(pool),
             cache: None,
+            #[cfg(feature = "test-hooks")]
             chaos_used: false,
+            #[cfg(feature = "test-hooks")]
             hung: false,
         })
     }

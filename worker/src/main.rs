@@ -6,7 +6,9 @@ use anyhow::{Context, Result};
 use clap::Parser;
 use std::process::ExitCode;
 use std::time::Duration;
-use tandem_worker::{init_tracing, Chaos, Exit, StoreChoice, Worker, WorkerOptions};
+#[cfg(feature = "test-hooks")]
+use tandem_worker::Chaos;
+use tandem_worker::{init_tracing, Exit, StoreChoice, TestHooks, Worker, WorkerOptions};
 
 /// Leases training tasks from a Tandem coordinator, simulates and fits
 /// them. The job token comes from TANDEM_TOKEN.
@@ -39,10 +41,14 @@ struct Args {
     /// JSON log lines (for clusters).
     #[arg(long)]
     log_json: bool,
-    /// Fault injection for the end-to-end tests.
+    /// Fault injection for the end-to-end tests (the `test-hooks` feature
+    /// only: a release build has no such flag and reads no such variable).
+    #[cfg(feature = "test-hooks")]
     #[arg(long, hide = true, env = "TANDEM_CHAOS", default_value = "none")]
     chaos: Chaos,
-    /// Test-only pacing: every task also sleeps this many milliseconds.
+    /// Test-only pacing: every task also sleeps this many milliseconds
+    /// (the `test-hooks` feature only).
+    #[cfg(feature = "test-hooks")]
     #[arg(long, hide = true, env = "TANDEM_TEST_TASK_DELAY_MS", default_value_t = 0)]
     task_delay_ms: u64,
 }
@@ -67,7 +73,18 @@ fn main() -> ExitCode {
     }
 }
 
+#[cfg(feature = "test-hooks")]
+fn test_hooks(args: &Args) -> TestHooks {
+    TestHooks::new(args.chaos, Duration::from_millis(args.task_delay_ms))
+}
+
+#[cfg(not(feature = "test-hooks"))]
+fn test_hooks(_: &Args) -> TestHooks {
+    TestHooks::default()
+}
+
 fn run(args: Args) -> Result<Exit> {
+    let hooks = test_hooks(&args);
     let token = std::env::var(tandem_proto::TOKEN_ENV)
         .context("TANDEM_TOKEN is not set: workers must present the job's token")?;
     let ca_cert = match &args.ca_cert {
@@ -91,8 +108,7 @@ fn run(args: Args) -> Result<Exit> {
         ca_cert,
         max_tasks: args.max_tasks,
         give_up_after: Duration::from_secs(args.give_up_after),
-        chaos: args.chaos,
-        task_delay: Duration::from_millis(args.task_delay_ms),
+        hooks,
     };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

@@ -40,6 +40,9 @@ impl Worker {
         let hb = Duration::from_millis(reg.heartbeat_interval_ms.clamp(50, 60_000) as u64);
         let mut sizer = LeaseSizer::new(self.opts.max_tasks, self.opts.threads);
         let held = Held::default();
+        // Held to the session's end (dropping it stops the heartbeats);
+        // only the test hooks' hang touches it otherwise.
+        #[cfg_attr(not(feature = "test-hooks"), allow(unused_variables))]
         let heartbeats = AbortOnDrop(spawn_heartbeats(client.clone(), worker_id, hb, held.clone()));
         let mut ask = LeaseAsk {
             client: client.clone(),
@@ -81,6 +84,7 @@ impl Worker {
                     }
                 }
             };
+            #[cfg(feature = "test-hooks")]
             self.hang_if_asked(&heartbeats).await;
             let lost = Arc::new(AtomicBool::new(false));
             lock(&held).insert(lease.lease_id, Arc::clone(&lost));
@@ -183,6 +187,7 @@ impl Worker {
                 .await
             }
         };
+        #[cfg(feature = "test-hooks")]
         let results = self.chaos(results, P::malform);
         let mut out = vec![pb::SubmitRequest::default()];
         let mut bytes = 0usize;
@@ -213,7 +218,8 @@ impl Worker {
     /// Runs a lease's tasks on the pool, each with `run` (given a fit
     /// workspace, which grid chunks leave unused): what both kinds share.
     /// Tasks of a lease the coordinator took back are skipped, the test
-    /// pause applies, and a panic fails every task deterministically.
+    /// pause applies (the `test-hooks` feature), and a panic fails every
+    /// task deterministically.
     async fn run_tasks<K, R>(
         &self,
         tasks: &[(K, u32)],
@@ -226,7 +232,8 @@ impl Worker {
     {
         let lost2 = Arc::clone(lost);
         let tasks2 = tasks.to_vec();
-        let delay = self.opts.task_delay;
+        #[cfg(feature = "test-hooks")]
+        let delay = self.opts.hooks.task_delay;
         let computed = on_pool(&self.pool, move || {
             tasks2
                 .par_iter()
@@ -234,6 +241,7 @@ impl Worker {
                     if lost2.load(Ordering::Relaxed) {
                         return (t, a, None);
                     }
+                    #[cfg(feature = "test-hooks")]
                     crate::chaos::pace(delay);
                     (t, a, Some(run(ws, t)))
                 })
@@ -290,7 +298,8 @@ impl LeaseKind for UncoordinatedContext {
 }
 
 /// A lease's outcomes as what to send: a result with its attempt, or a
-/// failure (this process's chaos was applied to them before).
+/// failure (this process's chaos, with the `test-hooks` feature, was
+/// applied to them before).
 fn outcomes_to_send<K: Copy, R>(
     results: Vec<Outcome<K, R>>,
     id: impl Fn(K) -> TaskId,

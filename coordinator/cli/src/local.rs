@@ -8,7 +8,7 @@ use std::time::Duration;
 use tandem::store::Manifest;
 use tandem_coordinator::job::Job;
 use tandem_coordinator::service::{bind, serve, server, TlsFiles};
-use tandem_worker::{Chaos, Exit, StoreChoice, Worker, WorkerOptions};
+use tandem_worker::{Exit, StoreChoice, TestHooks, Worker, WorkerOptions};
 use tokio::task::JoinSet;
 
 pub struct ServeOptions {
@@ -78,8 +78,7 @@ pub async fn run(
             ca_cert: None,
             max_tasks: None,
             give_up_after: Duration::from_secs(30),
-            chaos: Chaos::None,
-            task_delay: Duration::ZERO,
+            hooks: TestHooks::default(),
         };
         let rx = stop_rx.clone();
         workers.spawn(async move { (name, async move { Worker::new(w)?.run(rx).await }.await) });

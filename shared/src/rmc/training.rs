@@ -489,6 +489,7 @@ impl BackwardProblem for TrainingContext {
             .map(|f| FitRecord::new(task, &f))
     }
 
+    #[cfg(feature = "test-hooks")]
     fn malform(record: &mut FitRecord) {
         record.coef.pop();
     }

@@ -63,6 +63,7 @@ impl BackwardProblem for UncoordinatedContext {
         }
     }
 
+    #[cfg(feature = "test-hooks")]
     fn malform(record: &mut ChunkResult) {
         record.values.pop();
     }
