@@ -41,7 +41,24 @@ pub fn tandem_bin() -> PathBuf {
 }
 
 pub fn worker_bin() -> PathBuf {
-    bin("tandem-worker")
+    let p = bin("tandem-worker");
+    // The fault scenarios need the worker's test hooks (TANDEM_CHAOS,
+    // TANDEM_TEST_TASK_DELAY_MS), which only a test build of it has: a
+    // binary left by a plain `cargo build` would ignore them silently.
+    static HOOKS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    let hooks = *HOOKS.get_or_init(|| {
+        Command::new(&p)
+            .args(["--chaos", "none", "--version"])
+            .output()
+            .is_ok_and(|o| o.status.success())
+    });
+    assert!(
+        hooks,
+        "{} has no test hooks (the `test-hooks` feature; a plain `cargo build` leaves them out): \
+         run the tests with `cargo test --workspace`, which builds it with them",
+        p.display()
+    );
+    p
 }
 
 /// `tandem ARGS`, waited for.

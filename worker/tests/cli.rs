@@ -35,6 +35,25 @@ fn bad_flags_name_the_flag() {
     assert!(e.contains("--coordinator"), "{e}");
 }
 
+/// `cargo test` builds this binary with the `test-hooks` feature (the
+/// crate's dev-dependency on itself): the end-to-end fault tests need
+/// `--chaos` (TANDEM_CHAOS). A release build has no such flag.
+#[test]
+fn the_test_build_has_the_test_hooks() {
+    let o = worker(
+        &["--coordinator", "http://127.0.0.1:9", "--chaos", "bogus"],
+        Some("t"),
+    );
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("unknown chaos mode `bogus`"), "{e}");
+    let o = Command::new(env!("CARGO_BIN_EXE_tandem-worker"))
+        .args(["--chaos", "none", "--task-delay-ms", "1", "--version"])
+        .output()
+        .expect("run tandem-worker");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
 #[test]
 fn unreachable_coordinator_gives_up_with_a_clear_error() {
     let o = worker(
