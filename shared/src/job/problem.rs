@@ -54,9 +54,9 @@ pub trait BackwardProblem: Send + Sync + Sized + 'static {
         task: Self::Task,
     ) -> Result<Self::Record, Self::Error>;
     /// Breaks a record the way a faulty worker might (the e2e tests'
-    /// fault injection, with the `test-hooks` feature only): [`Self::check`]
+    /// fault injection: only tandem-worker's `test-hooks` feature calls it,
+    /// so no build a user runs has a caller): [`Self::check`]
     /// must refuse the result.
-    #[cfg(feature = "test-hooks")]
     fn malform(record: &mut Self::Record);
     /// A record of step `k` from a worker or a checkpoint, checked (task of
     /// this step, dimensions, finiteness, ranges) and converted.

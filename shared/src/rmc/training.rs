@@ -489,7 +489,6 @@ impl BackwardProblem for TrainingContext {
             .map(|f| FitRecord::new(task, &f))
     }
 
-    #[cfg(feature = "test-hooks")]
     fn malform(record: &mut FitRecord) {
         record.coef.pop();
     }

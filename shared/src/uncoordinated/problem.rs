@@ -63,7 +63,6 @@ impl BackwardProblem for UncoordinatedContext {
         }
     }
 
-    #[cfg(feature = "test-hooks")]
     fn malform(record: &mut ChunkResult) {
         record.values.pop();
     }
