@@ -22,7 +22,7 @@ else
 fi
 if ! "$py" -c 'import maturin, numpy, pytest' >/dev/null 2>&1; then
   "${pip[@]}" install -q --disable-pip-version-check --no-input \
-    'maturin==1.13.1' 'numpy>=1.21,<3' 'pytest>=7,<9'
+    'maturin==1.13.1' 'numpy>=1.21,<3' 'pytest==9.2.0'
 fi
 
 # The dev profile is optimised in this workspace (Cargo.toml) and is what
