@@ -1,4 +1,4 @@
-//! Cost of one per-cell regression (SPEC.md section 6 "Fit") at the paper
+//! Cost of one per-cell regression (docs/model.md section 6 "Fit") at the paper
 //! preset's cell size, m = 10,000 points x 36 basis functions.
 //!
 //! Run: `cargo bench -p tandem --bench lasso`. Groups:

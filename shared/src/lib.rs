@@ -1,6 +1,6 @@
 //! Tandem: optimal coordination of two camera UAVs tracking a ground target.
 //!
-//! This crate is the library every binary stands on: the models of SPEC.md
+//! This crate is the library every binary stands on: the models of docs/model.md
 //! (UAV roll library and kinematics, target, fused geolocation error), the
 //! configuration, the random streams and the batched transition kernel. It
 //! knows no RPC, no CLI and no async runtime: everything is a plain function

@@ -1,4 +1,4 @@
-//! The per-cell regression basis of SPEC.md section 6: intercept, the 7
+//! The per-cell regression basis of docs/model.md section 6: intercept, the 7
 //! coordinates of `chi = (x1, y1, psir1, x2, y2, psir2, v)` and their 28
 //! products `chi_a chi_b` (a <= b), 36 functions in all.
 //!

@@ -1,4 +1,4 @@
-//! Job configuration: every number of SPEC.md as a field, the embedded
+//! Job configuration: every number of docs/model.md as a field, the embedded
 //! presets, and validation that names the field and the rule it breaks.
 //!
 //! Units at this edge are the ones a user writes (degrees, metres, seconds);

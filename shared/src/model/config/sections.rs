@@ -1,5 +1,5 @@
 //! The sections of a job's configuration as serde structs: every number
-//! of SPEC.md as a field with its unit, the section defaults, and the few
+//! of docs/model.md as a field with its unit, the section defaults, and the few
 //! derived quantities the models read (`*_rad` conversions and the like).
 //! Plain data: how a config is read, checked and compared lives apart.
 

@@ -1,4 +1,4 @@
-//! Per-cell regression of SPEC.md section 6 ("Basis", "Fit"): the
+//! Per-cell regression of docs/model.md section 6 ("Basis", "Fit"): the
 //! square-root lasso
 //!
 //! ```text
