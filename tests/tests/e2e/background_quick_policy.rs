@@ -27,8 +27,32 @@ fn mean(r: &[RunResult]) -> f64 {
 /// `tandem train`'s digest of the quick preset since 2026-12-16.
 const QUICK_DIGEST: &str = "5eb238ce";
 
+/// A rayon pool whose threads run at the lowest CPU priority (nice 19):
+/// this test shares its binary with the process tests, which hold
+/// `serial()` and time leases in wall time. At nice 19 the training soaks
+/// up the cores they leave idle and yields whenever they run, so neither
+/// blurs the other's timeouts. Bits do not depend on the pool (SPEC 9).
+fn background_pool() -> rayon::ThreadPool {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(std::thread::available_parallelism().map_or(2, |n| n.get()))
+        .start_handler(|_| {
+            // SAFETY: setpriority takes integers only and touches no memory
+            // of ours; on Linux `who = 0` with PRIO_PROCESS names the calling
+            // thread. A failure leaves the priority as it was (harmless).
+            unsafe {
+                libc::setpriority(libc::PRIO_PROCESS, 0, 19);
+            }
+        })
+        .build()
+        .expect("a rayon pool")
+}
+
 #[test]
 fn quick_policy_beats_random_and_greedy() {
+    background_pool().install(quick_policy_body);
+}
+
+fn quick_policy_body() {
     let cfg = Config::preset("quick").unwrap();
     let lib = RollLibrary::synthesize(&cfg).unwrap();
     let ctx = TrainingContext::new(&cfg, &lib).unwrap();

@@ -6,7 +6,7 @@
 //! random values for config fields). Property: no panic, no hang, no
 //! absurd allocation; the answer is `Ok` or an error that says something.
 //!
-//! `PROPTEST_CASES=200000 cargo test -p tandem --test fuzz` runs
+//! `PROPTEST_CASES=200000 cargo test -p tandem --test library fuzz::` runs
 //! longer (the default 256 cases a decoder keep CI cheap); the dev profile
 //! is optimised and keeps the overflow checks `--release` drops.
 
