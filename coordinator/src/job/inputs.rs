@@ -170,7 +170,12 @@ async fn decoupled_values(
     let lib_bytes = store.get_blob(&m.roll_library_blob).await?;
     let origin = format!("roll library blob {} of job `{name}`", m.roll_library_blob);
     let lib = RollLibrary::from_csv_bytes(lib_bytes, &origin, &p.config)?;
-    let horizon = cfg.timing.horizon;
+    let steps = if cfg.iteration.is_some() {
+        1
+    } else {
+        cfg.timing.horizon
+    };
+    let job_cfg = cfg.clone();
     // The build is CPU work, off the runtime; it reads the job's tables
     // one step at a time as it goes (two held at once), through the
     // runtime's handle.
@@ -183,8 +188,8 @@ async fn decoupled_values(
             let ctx = UncoordinatedContext::new(&p.config, &lib)?;
             let t0 = Instant::now();
             eprintln!(
-                "decoupled-value features: Q_unc of job `{name}` (K = {}) for {} steps ...",
-                ctx.horizon, horizon
+                "decoupled-value features: Q_unc of job `{name}` (K = {}) for {steps} steps ...",
+                ctx.horizon
             );
             let read = |t: usize, a: usize| -> Result<ValueTable> {
                 if t == ctx.horizon {
@@ -197,7 +202,7 @@ async fn decoupled_values(
                 let bytes = rt.block_on(blobs.get_blob(&tables.tables[a]))?;
                 Ok(ctx.decode_table(&bytes, a, t)?)
             };
-            let d = DecoupledValues::build(&ctx, &p.digest(), horizon, |t, a| {
+            let d = DecoupledValues::build_for(&job_cfg, &ctx, &p.digest(), |t, a| {
                 read(t, a).map_err(|e| DecoupledError::Invalid(format!("{e:#}")))
             })
             .with_context(|| what)?;

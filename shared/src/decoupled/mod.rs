@@ -11,10 +11,14 @@
 //! Steps are matched by *steps to go*: coordinated step `k` of horizon `K`
 //! uses the uncoordinated step `k + (K_u - K)`, so a baseline trained over
 //! a longer horizon (the best decoupled policy is often K_u > K) supplies
-//! values with the same remaining horizon as the fit's response.
+//! values with the same remaining horizon as the fit's response. A
+//! policy-iteration job (SPEC 7.2, `[iteration]`) reads the first step
+//! alone: `pi_0`'s values, both as features and as the base policy it
+//! follows ([`DecoupledValues::decide`]).
 
-use crate::model::config::RegressionConfig;
-use crate::model::state::UavRel;
+use crate::model::config::{Config, RegressionConfig};
+use crate::model::roll::RollIndex;
+use crate::model::state::{JointAction, State, UavRel};
 use crate::store::codec::{self, CodecError, Schema};
 use crate::uncoordinated::{action_values, GridSpec, UncoordinatedContext, UncoordinatedError, ValueTable};
 use serde::{Deserialize, Serialize};
@@ -30,6 +34,17 @@ pub fn n_features(r: &RegressionConfig) -> usize {
     } else {
         0
     }
+}
+
+/// The uncoordinated step of coordinated step 0 when steps are matched by
+/// steps to go (`K_u - K`); refused when the baseline plans over fewer.
+fn steps_to_go_offset(ku: usize, horizon: usize) -> Result<usize, DecoupledError> {
+    ku.checked_sub(horizon).ok_or_else(|| {
+        DecoupledError::Invalid(format!(
+            "the uncoordinated job plans over {ku} steps, fewer than the coordinated job's {horizon}: \
+             train the baseline with uncoordinated.horizon >= {horizon}"
+        ))
+    })
 }
 
 const MAGIC: &[u8; 8] = b"TANDEMA\x01";
@@ -113,18 +128,46 @@ impl DecoupledValues {
         ctx: &UncoordinatedContext,
         source_digest: &str,
         horizon: usize,
+        v_next: impl FnMut(usize, usize) -> Result<ValueTable, DecoupledError>,
+    ) -> Result<Self, DecoupledError> {
+        let offset = steps_to_go_offset(ctx.horizon, horizon)?;
+        Self::build_span(ctx, source_digest, offset, horizon, v_next)
+    }
+
+    /// The tables a job with config `cfg` reads of an uncoordinated job:
+    /// a backward pass's `K` steps matched by steps to go, or, for policy
+    /// iteration, the first step alone (`pi_0`, the decoupled policy).
+    pub fn build_for(
+        cfg: &Config,
+        ctx: &UncoordinatedContext,
+        source_digest: &str,
+        v_next: impl FnMut(usize, usize) -> Result<ValueTable, DecoupledError>,
+    ) -> Result<Self, DecoupledError> {
+        if cfg.iteration.is_some() {
+            Self::build_span(ctx, source_digest, 0, 1, v_next)
+        } else {
+            Self::build(ctx, source_digest, cfg.timing.horizon, v_next)
+        }
+    }
+
+    /// Tables for coordinated steps `0..steps`, step `k` from uncoordinated
+    /// step `k + offset` (`offset + steps <= K_u`).
+    pub fn build_span(
+        ctx: &UncoordinatedContext,
+        source_digest: &str,
+        offset: usize,
+        steps: usize,
         mut v_next: impl FnMut(usize, usize) -> Result<ValueTable, DecoupledError>,
     ) -> Result<Self, DecoupledError> {
-        let ku = ctx.horizon;
-        if ku < horizon {
+        if offset + steps > ctx.horizon {
             return Err(DecoupledError::Invalid(format!(
-                "the uncoordinated job plans over {ku} steps, fewer than the coordinated job's {horizon}: \
-                 train the baseline with uncoordinated.horizon >= {horizon}"
+                "steps {offset}..{} of an uncoordinated job that plans over {}",
+                offset + steps,
+                ctx.horizon
             )));
         }
-        let offset = ku - horizon;
-        let mut tables = Vec::with_capacity(horizon);
-        for k in 0..horizon {
+        let mut tables = Vec::with_capacity(steps);
+        for k in 0..steps {
             let t = k + offset;
             let mut pair = [Vec::new(), Vec::new()];
             for (a, q) in pair.iter_mut().enumerate() {
@@ -148,6 +191,28 @@ impl DecoupledValues {
             tables: self.tables.iter().take(1).cloned().collect(),
             ..self.clone()
         }
+    }
+
+    /// The decoupled policy at state `s`: each UAV the action of least
+    /// `Q_unc` at the first step's tables (ties to the lower roll), which
+    /// is the uncoordinated job's own `pi_0` when the tables start at its
+    /// step 0 (up to the tables' f32 rounding of near-ties). A UAV off the
+    /// grid's roll set holds its roll.
+    pub fn decide(&self, s: &State) -> JointAction {
+        JointAction(std::array::from_fn(|j| {
+            let u = &s.uav[j];
+            let q = self.lookup(self.first_k, j, u, s.v);
+            let mut best: Option<(usize, f64)> = None;
+            for (slot, &x) in q.iter().enumerate() {
+                // NaN marks a slot not allowed from this roll.
+                if !x.is_nan() && best.is_none_or(|(_, b)| x < b) {
+                    best = Some((slot, x));
+                }
+            }
+            // Slot d is roll r + d - 1; d = 0 from roll 0 is NaN above.
+            best.and_then(|(slot, _)| (u.roll as usize + slot).checked_sub(1))
+                .map_or(u.roll, |r| r as RollIndex)
+        }))
     }
 
     /// Whether coordinated step `k` has tables.
@@ -315,6 +380,56 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Policy iteration's base: the first step of `build_for` an
+    /// `[iteration]` config is the solver's step 0 (offset 0), and `decide`
+    /// at every grid state (both UAVs there) picks a slot of least `Q_unc`,
+    /// which is `pi_0`'s own wherever that minimum is unique.
+    #[test]
+    fn decide_is_pi_0_of_the_first_table() {
+        let (mut cfg, ctx) = small();
+        cfg.timing.horizon = 1;
+        cfg.iteration = Some(crate::model::config::IterationConfig { horizon: 10 });
+        let v = values(&ctx);
+        let d = DecoupledValues::build_for(&cfg, &ctx, "src", |t, a| Ok(v[t][a].clone())).unwrap();
+        assert_eq!((d.first_k, d.offset, d.tables.len()), (0, 0, 1));
+        d.check_grid(&cfg.uav.roll_set_deg, 1).unwrap();
+        let g = &ctx.grid;
+        let (mut unique, mut agree) = (0, 0);
+        for s in 0..g.n_states() {
+            let p = g.point(s);
+            let u = UavRel {
+                x: g.position(p.ix),
+                y: g.position(p.iy),
+                psi: g.heading(p.ih),
+                roll: p.ir as RollIndex,
+            };
+            let a = d.decide(&State {
+                uav: [u, u],
+                v: g.speed(p.iv),
+            });
+            for (j, solved) in v[0].iter().enumerate() {
+                let q = &d.tables[0][j][3 * s..3 * s + 3];
+                let slot = a.0[j] as usize + 1 - p.ir;
+                let min = q
+                    .iter()
+                    .copied()
+                    .filter(|x| !x.is_nan())
+                    .fold(f32::INFINITY, f32::min);
+                assert_eq!(q[slot].to_bits(), min.to_bits(), "state {s}, UAV {j}");
+                if q.iter().filter(|x| **x == min).count() == 1 {
+                    unique += 1;
+                    agree += usize::from(a.0[j] == solved.actions[s]);
+                }
+            }
+        }
+        assert!(unique > 0);
+        assert_eq!(agree, unique, "decide differs from pi_0 at a unique minimum");
+        // A span past the baseline's horizon is refused.
+        assert!(
+            DecoupledValues::build_span(&ctx, "src", ctx.horizon, 1, |t, a| Ok(v[t][a].clone())).is_err()
+        );
     }
 
     /// Round trip; a flipped bit, a short horizon, the wrong roll set or a

@@ -248,7 +248,10 @@ impl TrainingContext {
 
     /// Transitions simulated by all tasks of step `k`.
     pub fn transitions(&self, k: usize) -> u64 {
-        let per_point = (self.config.timing.horizon - k) as u64;
+        let per_point = match &self.config.iteration {
+            Some(it) => it.horizon as u64,
+            None => (self.config.timing.horizon - k) as u64,
+        };
         per_point * self.mesh.len() as u64 * self.n_combinations() as u64
     }
 
@@ -284,6 +287,21 @@ impl TrainingContext {
         for qt in later {
             self.eval.decide_all(qt, &batch, &mut actions);
             self.step_all(&mut batch, &actions, &mut streams, &mut costs, &mut q)?;
+        }
+        if let Some(it) = &self.config.iteration {
+            // SPEC 7.2: after the task's action, the base policy for the
+            // rest of the path (validated: a decoupled base is present).
+            let base = self.decoupled.as_deref().ok_or_else(|| {
+                TrainingError::Decoupled(
+                    "policy iteration follows the decoupled policy: no tables given".into(),
+                )
+            })?;
+            for _ in 1..it.horizon {
+                for (i, a) in actions.iter_mut().enumerate() {
+                    *a = base.decide(&batch.get(i));
+                }
+                self.step_all(&mut batch, &actions, &mut streams, &mut costs, &mut q)?;
+            }
         }
         Ok(q)
     }

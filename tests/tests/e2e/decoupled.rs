@@ -6,7 +6,7 @@
 
 use std::path::Path;
 use tandem::decoupled::DecoupledValues;
-use tandem::model::config::{Config, LIBRARY_CONTENT_PREFIX};
+use tandem::model::config::{Config, IterationConfig, LIBRARY_CONTENT_PREFIX};
 use tandem::rmc::training::TrainingContext;
 use tandem::store::sha256_hex;
 use tandem::uncoordinated::{assemble, run_chunk, UncoordinatedContext, ValueTable};
@@ -55,10 +55,8 @@ fn reference(baseline: &Config, coordinated: &Config) -> String {
         );
     }
     let policy = tandem::uncoordinated::solve(&uctx, &|_| {}).unwrap();
-    let d = DecoupledValues::build(&uctx, &policy.digest(), coordinated.timing.horizon, |t, a| {
-        Ok(v[t][a].clone())
-    })
-    .unwrap();
+    let d =
+        DecoupledValues::build_for(coordinated, &uctx, &policy.digest(), |t, a| Ok(v[t][a].clone())).unwrap();
     let mut stored = coordinated.clone();
     stored.regression.decoupled_values = Some(format!(
         "{LIBRARY_CONTENT_PREFIX}{}",
@@ -108,6 +106,29 @@ fn decoupled_features_train_deterministically_and_are_refused_by_name() {
         &[],
     )));
     assert_ne!(one, plain, "the features change the fit");
+
+    // Policy iteration (SPEC 7.2) on the same baseline: one stationary
+    // step fitted from paths that follow the decoupled policy after the
+    // action. 1 and 2 workers and the in-process pass agree; the tables
+    // it reads are pi_0's (offset 0), so K_u may exceed the paths' length.
+    let mut pi = config(5, 4);
+    pi.timing.horizon = 1;
+    pi.iteration = Some(IterationConfig { horizon: 3 });
+    pi.regression.decoupled_values = Some("u".into());
+    let pi_path = write(dir.path(), "pi.toml", &pi);
+    let pi_one = digest(&ok(&train(&pi_path, "pi1", "1", &[])));
+    let pi_two = digest(&ok(&train(&pi_path, "pi2", "2", &[])));
+    assert_eq!(pi_one, pi_two, "policy iteration on 1 and 2 workers");
+    assert_eq!(pi_one, reference(&base, &pi), "policy iteration in process");
+    let mut pi_longer = pi.clone();
+    pi_longer.iteration = Some(IterationConfig { horizon: 4 });
+    let longer_paths = digest(&ok(&train(
+        &write(dir.path(), "pi4.toml", &pi_longer),
+        "pi4",
+        "1",
+        &[],
+    )));
+    assert_ne!(pi_one, longer_paths, "the paths' length is part of the job");
 
     // The exported policy carries Q_0's tables and decides on its own.
     let tdp = dir.path().join("c.tdp").to_string_lossy().into_owned();

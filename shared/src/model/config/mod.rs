@@ -16,9 +16,9 @@ pub use error::{ConfigError, MAX_CONFIG_BYTES};
 pub use plausible::{Plausible, PLAUSIBLE};
 pub use presets::PRESETS;
 pub use sections::{
-    Config, EvaluationConfig, MeshConfig, PartitionConfig, RegressionConfig, RollLibraryConfig, SensorConfig,
-    StandoffConfig, Symmetry, TargetConfig, Timing, UavConfig, UncoordinatedConfig, LIBRARY_CONTENT_PREFIX,
-    UNCOORDINATED_MAX_SIDE, UNCOORDINATED_MAX_STATES,
+    Config, EvaluationConfig, IterationConfig, MeshConfig, PartitionConfig, RegressionConfig,
+    RollLibraryConfig, SensorConfig, StandoffConfig, Symmetry, TargetConfig, Timing, UavConfig,
+    UncoordinatedConfig, LIBRARY_CONTENT_PREFIX, UNCOORDINATED_MAX_SIDE, UNCOORDINATED_MAX_STATES,
 };
 pub use toml_text::as_toml;
 

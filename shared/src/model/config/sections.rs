@@ -28,6 +28,26 @@ pub struct Config {
     /// paper's values so configs written before the section existed load.
     #[serde(default)]
     pub standoff: StandoffConfig,
+    /// SPEC 7.2 approximate policy iteration: when present, the job fits
+    /// one stationary `Q^pi(z, u)` from paths that apply `u` and then
+    /// follow a base policy, instead of SPEC 6's backward pass. Left out
+    /// of the TOML when absent, so existing configs and digests stand.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub iteration: Option<IterationConfig>,
+}
+
+/// One step of approximate policy iteration (SPEC 7.2): the target of
+/// mesh point `z` and joint action `u` is the fused cost of `z`, of the
+/// state `u` reaches, and of `horizon - 1` more periods under the base
+/// policy: the decoupled policy (each UAV the `argmin` of its own
+/// `Q_unc_0`, the tables `regression.decoupled_values` names). The job
+/// has one step (`timing.horizon = 1`); its policy is `argmin_u` of the
+/// fit, flown at every period like any policy's `mu_0`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IterationConfig {
+    /// `H`: periods per path, the action's own included.
+    pub horizon: usize,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

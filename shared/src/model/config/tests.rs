@@ -313,3 +313,29 @@ fn tiny_is_quick_with_a_small_regression_problem() {
         quick.diff(&tiny)
     );
 }
+
+/// `[iteration]` (SPEC 7.2): absent from every preset's TOML (their
+/// digests stand), round-trips when present, and its rules name their
+/// fields: a path length in range, one stationary step, a base named.
+#[test]
+fn iteration_section_rules() {
+    let q = Config::preset("quick").unwrap();
+    assert!(q.iteration.is_none() && !q.to_toml().contains("[iteration]"));
+    let mut pi = q.clone();
+    pi.timing.horizon = 1;
+    pi.regression.decoupled_values = Some("u15".into());
+    pi.iteration = Some(IterationConfig { horizon: 10 });
+    pi.validate().unwrap();
+    assert_eq!(Config::from_toml_str(&pi.to_toml(), "pi.toml").unwrap(), pi);
+    let mut bad = pi.clone();
+    bad.iteration = Some(IterationConfig { horizon: 0 });
+    expect_field(&bad, "iteration.horizon");
+    bad.iteration = Some(IterationConfig { horizon: 1001 });
+    expect_field(&bad, "iteration.horizon");
+    let mut bad = pi.clone();
+    bad.timing.horizon = 10;
+    expect_field(&bad, "timing.horizon");
+    let mut bad = pi.clone();
+    bad.regression.decoupled_values = None;
+    expect_field(&bad, "regression.decoupled_values");
+}

@@ -224,6 +224,30 @@ impl Config {
             }
         }
 
+        if let Some(it) = &self.iteration {
+            if it.horizon == 0 || it.horizon > MAX_ITERATION_HORIZON {
+                return Err(invalid(
+                    "iteration.horizon",
+                    format!("must be 1 to {MAX_ITERATION_HORIZON} periods, got {}", it.horizon),
+                ));
+            }
+            if t.horizon != 1 {
+                return Err(invalid(
+                    "timing.horizon",
+                    format!(
+                        "a policy-iteration job fits one stationary step: set it to 1, got {} (the paths' length is iteration.horizon)",
+                        t.horizon
+                    ),
+                ));
+            }
+            if reg.decoupled_values.is_none() {
+                return Err(invalid(
+                    "regression.decoupled_values",
+                    "a policy-iteration job follows the decoupled policy of an uncoordinated job: name it here",
+                ));
+            }
+        }
+
         let e = &self.evaluation;
         if e.runs == 0 {
             return Err(invalid("evaluation.runs", "must be at least 1"));
@@ -265,6 +289,10 @@ impl Config {
         Ok(())
     }
 }
+
+/// Periods per policy-iteration path: far beyond any useful look-ahead
+/// (rollout's 10), low enough that a typo cannot ask for years of work.
+pub const MAX_ITERATION_HORIZON: usize = 1000;
 
 fn finite(field: &str, x: f64) -> Result<(), ConfigError> {
     if x.is_finite() {
