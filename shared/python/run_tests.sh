@@ -21,7 +21,7 @@ else
   pip=("$py" -m pip)
 fi
 if ! "$py" -c 'import maturin, numpy, pytest' >/dev/null 2>&1; then
-  "${pip[@]}" install -q --disable-pip-version-check --no-input \
+  "${pip[@]}" install -q --no-compile --disable-pip-version-check --no-input \
     'maturin==1.13.1' 'numpy>=1.21,<3' 'pytest==9.2.0'
 fi
 

@@ -1,10 +1,10 @@
 //! Transitions per second per core of the batched kernel (2 UAVs + target
 //! + fused cost), at the paper preset's models.
 //!
-//! Run: `cargo bench -p tandem --bench kernel`. Criterion reports
+//! Run: `cargo bench -p tandem --bench tandem -- kernel/`. Criterion reports
 //! elements/s: one element = one full transition of one state.
 
-use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
+use criterion::{criterion_group, BatchSize, Criterion, Throughput};
 use tandem::{
     Config, CostKind, JointAction, Purpose, RollLibrary, State, StateBatch, Stream, StreamKey,
     TransitionKernel, UavRel,
@@ -60,4 +60,3 @@ fn kernel(c: &mut Criterion) {
 }
 
 criterion_group!(benches, kernel);
-criterion_main!(benches);

@@ -2,12 +2,12 @@
 //! action, sample) lookups per second per core for one task at the paper
 //! grid (SPEC 7).
 //!
-//! Run: `cargo bench -p tandem --bench uncoordinated`. Criterion
+//! Run: `cargo bench -p tandem --bench tandem -- uncoordinated/`. Criterion
 //! reports elements/s: one element = one sampled successor of one grid
 //! state under one action, mapped to the grid and looked up in `V_{k+1}`.
 //! Paper-size time on `c` cores ~ `2 * K * lookups_per_step / (c * rate)`.
 
-use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use criterion::{criterion_group, Criterion, Throughput};
 use tandem::uncoordinated::{run_chunk, UncoordinatedContext, UncoordinatedTask};
 use tandem::{Config, RollLibrary};
 
@@ -66,4 +66,3 @@ fn thread_cpu_ns() -> Option<u64> {
 }
 
 criterion_group!(benches, uncoordinated);
-criterion_main!(benches);

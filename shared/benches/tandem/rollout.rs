@@ -3,12 +3,10 @@
 //! quick preset with a coordinated base policy of random coefficients
 //! (timing does not depend on their values; a decoupled base is cheaper per
 //! base decision). One decision simulates about `|U(r)| N H` transitions.
-//! Run: `cargo bench -p tandem --bench rollout`.
+//! Run: `cargo bench -p tandem --bench tandem -- rollout_decision`.
 
-mod common;
-
-use common::{random_q, random_states};
-use criterion::{criterion_group, criterion_main, Criterion};
+use crate::common::{random_q, random_states};
+use criterion::{criterion_group, Criterion};
 use tandem::rmc::policy::Controller;
 use tandem::rmc::training::TrainingContext;
 use tandem::strategy::rollout::{Rollout, RolloutParams};
@@ -47,4 +45,3 @@ fn bench(c: &mut Criterion) {
 }
 
 criterion_group!(benches, bench);
-criterion_main!(benches);

@@ -7,12 +7,10 @@
 //!   of the backward pass's inner loop.
 //!
 //! Coefficients are random: timing does not depend on their values.
-//! Run: `cargo bench -p tandem --bench policy`.
+//! Run: `cargo bench -p tandem --bench tandem -- policy/`.
 
-mod common;
-
-use common::{random_q, random_states};
-use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use crate::common::{random_q, random_states};
+use criterion::{criterion_group, Criterion, Throughput};
 use tandem::rmc::policy::StepQ;
 use tandem::rmc::training::{TaskKey, TrainingContext};
 use tandem::{Config, Purpose, RollLibrary, Stream};
@@ -66,4 +64,3 @@ fn bench(c: &mut Criterion) {
 }
 
 criterion_group!(benches, bench);
-criterion_main!(benches);

@@ -1,7 +1,7 @@
 //! Cost of one per-cell regression (docs/model.md section 6 "Fit") at the paper
 //! preset's cell size, m = 10,000 points x 36 basis functions.
 //!
-//! Run: `cargo bench -p tandem --bench lasso`. Groups:
+//! Run: `cargo bench -p tandem --bench tandem -- '^(fit|prepare|solve|eval_quadratic)'`. Groups:
 //! - `fit`: whole fit (`fit_cell_with`, reused workspace), lambda = 3 and 0,
 //!   and `fit_cell` (fresh workspace each call);
 //! - `prepare`: the O(n) part alone (basis, centring, Gram, LS refinement);
@@ -12,7 +12,7 @@
 //!   whole-mesh design and for a narrow cell (strongly correlated columns);
 //! - `eval_quadratic`: 1000 evaluations of a fitted quadratic.
 
-use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use criterion::{criterion_group, Criterion, Throughput};
 use std::f64::consts::PI;
 use std::hint::black_box;
 use tandem::regress::basis::{eval_quadratic, N_BASIS, N_CHI};
@@ -150,4 +150,3 @@ fn bench(c: &mut Criterion) {
 }
 
 criterion_group!(benches, bench);
-criterion_main!(benches);
