@@ -80,11 +80,21 @@ impl Worker {
             }
             None => None,
         };
+        // Policy iteration's base tables (SPEC 7.2), likewise by content.
+        let base = match cfg.iteration.as_ref().and_then(|it| it.base_blob()) {
+            Some(hex) => {
+                let bytes = self.input_blob(store, inputs, hex, "base policy tables").await?;
+                let d = DecoupledValues::from_bytes(&bytes)
+                    .with_context(|| format!("base policy tables blob {hex}"))?;
+                Some(Arc::new(d))
+            }
+            None => None,
+        };
         let pool = Arc::clone(&self.pool);
         let t0 = Instant::now();
         let model = tokio::task::spawn_blocking(move || {
             pool.install(|| match kind {
-                JobKind::Coordinated => TrainingContext::with_decoupled(&cfg, &lib, decoupled)
+                JobKind::Coordinated => TrainingContext::with_inputs(&cfg, &lib, decoupled, base)
                     .map(|c| JobModel::Cells(Arc::new(c)))
                     .map_err(anyhow::Error::from),
                 JobKind::Uncoordinated => UncoordinatedContext::new(&cfg, &lib)

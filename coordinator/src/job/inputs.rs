@@ -55,6 +55,9 @@ pub struct Dependencies {
     /// [`Dependency::DecoupledValues`]: the feature tables built from an
     /// uncoordinated job.
     pub decoupled: Option<Arc<DecoupledValues>>,
+    /// [`Dependency::IterationBase`]: the base policy's tables (`pi_0` of
+    /// an uncoordinated job).
+    pub base: Option<Arc<DecoupledValues>>,
 }
 
 /// A kind of input one job takes from another: a config field names the
@@ -67,15 +70,19 @@ pub enum Dependency {
     /// `regression.decoupled_values` (SPEC 6.1): the uncoordinated job a
     /// coordinated job takes its feature tables from.
     DecoupledValues,
+    /// `iteration.base` (SPEC 7.2): the uncoordinated job whose decoupled
+    /// policy a policy-iteration job's paths follow.
+    IterationBase,
 }
 
 impl Dependency {
-    pub const ALL: [Dependency; 1] = [Dependency::DecoupledValues];
+    pub const ALL: [Dependency; 2] = [Dependency::DecoupledValues, Dependency::IterationBase];
 
     /// The config field that names it (every error about it names it).
     pub fn field(self) -> &'static str {
         match self {
             Dependency::DecoupledValues => "regression.decoupled_values",
+            Dependency::IterationBase => "iteration.base",
         }
     }
 
@@ -83,6 +90,7 @@ impl Dependency {
     pub fn named_in(self, cfg: &Config) -> Option<&str> {
         match self {
             Dependency::DecoupledValues => cfg.regression.decoupled_values.as_deref(),
+            Dependency::IterationBase => cfg.iteration.as_ref().map(|it| it.base.as_str()),
         }
     }
 
@@ -92,6 +100,10 @@ impl Dependency {
             (Dependency::DecoupledValues, JobKind::Coordinated) => None,
             (Dependency::DecoupledValues, JobKind::Uncoordinated) => Some(
                 "only a coordinated job takes decoupled-value features (remove it for --baseline uncoordinated)",
+            ),
+            (Dependency::IterationBase, JobKind::Coordinated) => None,
+            (Dependency::IterationBase, JobKind::Uncoordinated) => Some(
+                "only a coordinated job iterates on a base policy (remove [iteration] for --baseline uncoordinated)",
             ),
         }
     }
@@ -107,9 +119,16 @@ impl Dependency {
     ) -> Result<()> {
         match self {
             Dependency::DecoupledValues => {
-                let (content, d) = decoupled_values(store, cfg, name).await?;
+                let (content, d) = decoupled_values(store, cfg, name, self).await?;
                 cfg.regression.decoupled_values = Some(content);
                 deps.decoupled = Some(d);
+            }
+            Dependency::IterationBase => {
+                let (content, d) = decoupled_values(store, cfg, name, self).await?;
+                if let Some(it) = cfg.iteration.as_mut() {
+                    it.base = content;
+                }
+                deps.base = Some(d);
             }
         }
         Ok(())
@@ -144,17 +163,19 @@ pub async fn resolve_inputs(
     })
 }
 
-/// [`Dependency::DecoupledValues`] named `name` in `cfg`: content read
-/// back, or the uncoordinated job it names checked (complete, same model,
-/// long enough horizon) and turned into tables, stored as a blob. Returns
-/// the field's value by content and the tables.
+/// The tables of `dep` (features or a base, both `Q_unc` of an
+/// uncoordinated job) named `name` in `cfg`: content read back, or the
+/// uncoordinated job it names checked (complete, same model, long enough
+/// horizon) and turned into tables, stored as a blob. Returns the field's
+/// value by content and the tables.
 async fn decoupled_values(
     store: &PolicyStore,
     cfg: &Config,
     name: &str,
+    dep: Dependency,
 ) -> Result<(String, Arc<DecoupledValues>)> {
-    let field = Dependency::DecoupledValues.field();
-    if let Some(hex) = cfg.regression.decoupled_blob() {
+    let field = dep.field();
+    if let Some(hex) = name.strip_prefix(LIBRARY_CONTENT_PREFIX) {
         let bytes = store
             .get_blob(hex)
             .await

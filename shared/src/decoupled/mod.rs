@@ -390,7 +390,10 @@ mod tests {
     fn decide_is_pi_0_of_the_first_table() {
         let (mut cfg, ctx) = small();
         cfg.timing.horizon = 1;
-        cfg.iteration = Some(crate::model::config::IterationConfig { horizon: 10 });
+        cfg.iteration = Some(crate::model::config::IterationConfig {
+            horizon: 10,
+            base: "u".into(),
+        });
         let v = values(&ctx);
         let d = DecoupledValues::build_for(&cfg, &ctx, "src", |t, a| Ok(v[t][a].clone())).unwrap();
         assert_eq!((d.first_k, d.offset, d.tables.len()), (0, 0, 1));

@@ -63,6 +63,8 @@ pub enum TrainingError {
     MissingSteps(usize),
     #[error("regression.decoupled_values: {0}")]
     Decoupled(String),
+    #[error("iteration.base: {0}")]
+    Base(String),
     #[error(transparent)]
     Record(#[from] FitRecordError),
     #[error(transparent)]
@@ -91,6 +93,9 @@ pub struct TrainingContext {
     point_cost: Vec<f64>,
     /// SPEC 6.1 feature tables of every step, when the config names them.
     pub decoupled: Option<Arc<DecoupledValues>>,
+    /// SPEC 7.2: the base policy's tables (`iteration.base`), which the
+    /// paths follow after the task's action.
+    pub base: Option<Arc<DecoupledValues>>,
 }
 
 impl TrainingContext {
@@ -106,6 +111,41 @@ impl TrainingContext {
         lib: &RollLibrary,
         decoupled: Option<Arc<DecoupledValues>>,
     ) -> Result<Self, TrainingError> {
+        Self::with_inputs(config, lib, decoupled, None)
+    }
+
+    /// The context with every table the config names: the features of
+    /// `regression.decoupled_values` and the base of `iteration.base`
+    /// (each required then, refused otherwise).
+    pub fn with_inputs(
+        config: &Config,
+        lib: &RollLibrary,
+        decoupled: Option<Arc<DecoupledValues>>,
+        base: Option<Arc<DecoupledValues>>,
+    ) -> Result<Self, TrainingError> {
+        match (&config.iteration, &base) {
+            (None, None) => {}
+            (Some(it), None) => {
+                return Err(TrainingError::Base(format!(
+                    "`{}` names the base policy's tables, but none were given",
+                    it.base
+                )))
+            }
+            (None, Some(_)) => {
+                return Err(TrainingError::Base(
+                    "base tables given to a job without [iteration]".into(),
+                ))
+            }
+            (Some(_), Some(b)) => {
+                if b.first_k != 0 || b.offset != 0 {
+                    return Err(TrainingError::Base(
+                        "the tables are not the baseline's first step (pi_0)".into(),
+                    ));
+                }
+                b.check_grid(&config.uav.roll_set_deg, 1)
+                    .map_err(|e| TrainingError::Base(e.to_string()))?;
+            }
+        }
         match (&config.regression.decoupled_values, &decoupled) {
             (None, None) => {}
             (Some(name), None) => {
@@ -156,6 +196,7 @@ impl TrainingContext {
             designs,
             point_cost,
             decoupled,
+            base,
         })
     }
 
@@ -291,11 +332,10 @@ impl TrainingContext {
         if let Some(it) = &self.config.iteration {
             // SPEC 7.2: after the task's action, the base policy for the
             // rest of the path (validated: a decoupled base is present).
-            let base = self.decoupled.as_deref().ok_or_else(|| {
-                TrainingError::Decoupled(
-                    "policy iteration follows the decoupled policy: no tables given".into(),
-                )
-            })?;
+            let base = self
+                .base
+                .as_deref()
+                .ok_or_else(|| TrainingError::Base("no tables given".into()))?;
             for _ in 1..it.horizon {
                 for (i, a) in actions.iter_mut().enumerate() {
                     *a = base.decide(&batch.get(i));

@@ -57,12 +57,20 @@ fn reference(baseline: &Config, coordinated: &Config) -> String {
     let policy = tandem::uncoordinated::solve(&uctx, &|_| {}).unwrap();
     let d =
         DecoupledValues::build_for(coordinated, &uctx, &policy.digest(), |t, a| Ok(v[t][a].clone())).unwrap();
+    // The features and a policy-iteration base, each where the config
+    // names it, are the same job's tables, named by content.
+    let content = format!("{LIBRARY_CONTENT_PREFIX}{}", sha256_hex(&d.to_bytes().unwrap()));
+    let d = std::sync::Arc::new(d);
     let mut stored = coordinated.clone();
-    stored.regression.decoupled_values = Some(format!(
-        "{LIBRARY_CONTENT_PREFIX}{}",
-        sha256_hex(&d.to_bytes().unwrap())
-    ));
-    let ctx = TrainingContext::with_decoupled(&stored, &lib, Some(std::sync::Arc::new(d))).unwrap();
+    let features = stored.regression.decoupled_values.is_some().then(|| {
+        stored.regression.decoupled_values = Some(content.clone());
+        d.clone()
+    });
+    let base = stored.iteration.as_mut().map(|it| {
+        it.base = content.clone();
+        d.clone()
+    });
+    let ctx = TrainingContext::with_inputs(&stored, &lib, features, base).unwrap();
     ctx.backward_pass(&|_| {}, &mut |_, _| {}).unwrap().digest()
 }
 
@@ -113,7 +121,10 @@ fn decoupled_features_train_deterministically_and_are_refused_by_name() {
     // it reads are pi_0's (offset 0), so K_u may exceed the paths' length.
     let mut pi = config(5, 4);
     pi.timing.horizon = 1;
-    pi.iteration = Some(IterationConfig { horizon: 3 });
+    pi.iteration = Some(IterationConfig {
+        horizon: 3,
+        base: "u".into(),
+    });
     pi.regression.decoupled_values = Some("u".into());
     let pi_path = write(dir.path(), "pi.toml", &pi);
     let pi_one = digest(&ok(&train(&pi_path, "pi1", "1", &[])));
@@ -121,7 +132,10 @@ fn decoupled_features_train_deterministically_and_are_refused_by_name() {
     assert_eq!(pi_one, pi_two, "policy iteration on 1 and 2 workers");
     assert_eq!(pi_one, reference(&base, &pi), "policy iteration in process");
     let mut pi_longer = pi.clone();
-    pi_longer.iteration = Some(IterationConfig { horizon: 4 });
+    pi_longer.iteration = Some(IterationConfig {
+        horizon: 4,
+        base: "u".into(),
+    });
     let longer_paths = digest(&ok(&train(
         &write(dir.path(), "pi4.toml", &pi_longer),
         "pi4",
@@ -129,6 +143,16 @@ fn decoupled_features_train_deterministically_and_are_refused_by_name() {
         &[],
     )));
     assert_ne!(pi_one, longer_paths, "the paths' length is part of the job");
+    let mut pi_plain = pi.clone();
+    pi_plain.regression.decoupled_values = None;
+    let plain_path = write(dir.path(), "pi-plain.toml", &pi_plain);
+    let pi_plain_two = digest(&ok(&train(&plain_path, "pi-plain", "2", &[])));
+    assert_eq!(
+        pi_plain_two,
+        reference(&base, &pi_plain),
+        "policy iteration without features"
+    );
+    assert_ne!(pi_plain_two, pi_one, "the features change the fit");
 
     // The exported policy carries Q_0's tables and decides on its own.
     let tdp = dir.path().join("c.tdp").to_string_lossy().into_owned();

@@ -69,7 +69,12 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let context = match kind {
         JobKind::Coordinated => {
             eprintln!("building the stochastic mesh and partition ...");
-            let ctx = TrainingContext::with_decoupled(cfg, lib, inputs.dependencies.decoupled.clone())?;
+            let ctx = TrainingContext::with_inputs(
+                cfg,
+                lib,
+                inputs.dependencies.decoupled.clone(),
+                inputs.dependencies.base.clone(),
+            )?;
             eprintln!(
                 "mesh: {} points, {} cells, {} roll pairs, {} (roll pair, action) combinations; {:.1} s",
                 ctx.mesh.len(),

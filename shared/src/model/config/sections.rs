@@ -39,15 +39,27 @@ pub struct Config {
 /// One step of approximate policy iteration (SPEC 7.2): the target of
 /// mesh point `z` and joint action `u` is the fused cost of `z`, of the
 /// state `u` reaches, and of `horizon - 1` more periods under the base
-/// policy: the decoupled policy (each UAV the `argmin` of its own
-/// `Q_unc_0`, the tables `regression.decoupled_values` names). The job
-/// has one step (`timing.horizon = 1`); its policy is `argmin_u` of the
-/// fit, flown at every period like any policy's `mu_0`.
+/// policy: the decoupled policy of the uncoordinated job `base` (each UAV
+/// the `argmin` of its own `Q_unc_0`). The job has one step
+/// (`timing.horizon = 1`); its policy is `argmin_u` of the fit, flown at
+/// every period like any policy's `mu_0`. Decoupled-value features
+/// (`regression.decoupled_values`) are a separate choice; with them, they
+/// are the first step's values too.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct IterationConfig {
     /// `H`: periods per path, the action's own included.
     pub horizon: usize,
+    /// The base: an uncoordinated job's name in the same store; a job
+    /// stores it as `sha256:<hex>`, the content hash of the base's tables.
+    pub base: String,
+}
+
+impl IterationConfig {
+    /// The content hash of the base's tables once resolved; `None` for a name.
+    pub fn base_blob(&self) -> Option<&str> {
+        self.base.strip_prefix(LIBRARY_CONTENT_PREFIX)
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -316,26 +316,36 @@ fn tiny_is_quick_with_a_small_regression_problem() {
 
 /// `[iteration]` (SPEC 7.2): absent from every preset's TOML (their
 /// digests stand), round-trips when present, and its rules name their
-/// fields: a path length in range, one stationary step, a base named.
+/// fields: a path length in range, one stationary step, a base named by
+/// job or content.
 #[test]
 fn iteration_section_rules() {
     let q = Config::preset("quick").unwrap();
     assert!(q.iteration.is_none() && !q.to_toml().contains("[iteration]"));
     let mut pi = q.clone();
     pi.timing.horizon = 1;
-    pi.regression.decoupled_values = Some("u15".into());
-    pi.iteration = Some(IterationConfig { horizon: 10 });
+    pi.iteration = Some(IterationConfig {
+        horizon: 10,
+        base: "u15".into(),
+    });
     pi.validate().unwrap();
     assert_eq!(Config::from_toml_str(&pi.to_toml(), "pi.toml").unwrap(), pi);
     let mut bad = pi.clone();
-    bad.iteration = Some(IterationConfig { horizon: 0 });
+    let with = |horizon: usize, base: &str| {
+        Some(IterationConfig {
+            horizon,
+            base: base.into(),
+        })
+    };
+    bad.iteration = with(0, "u15");
     expect_field(&bad, "iteration.horizon");
-    bad.iteration = Some(IterationConfig { horizon: 1001 });
+    bad.iteration = with(1001, "u15");
     expect_field(&bad, "iteration.horizon");
+    bad.iteration = with(10, "u 15");
+    expect_field(&bad, "iteration.base");
+    bad.iteration = with(10, "sha256:00");
+    expect_field(&bad, "iteration.base");
     let mut bad = pi.clone();
     bad.timing.horizon = 10;
     expect_field(&bad, "timing.horizon");
-    let mut bad = pi.clone();
-    bad.regression.decoupled_values = None;
-    expect_field(&bad, "regression.decoupled_values");
 }

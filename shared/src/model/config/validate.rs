@@ -212,16 +212,7 @@ impl Config {
         }
 
         if let Some(d) = &reg.decoupled_values {
-            let ok = match d.strip_prefix(LIBRARY_CONTENT_PREFIX) {
-                Some(h) => h.len() == 64 && h.bytes().all(|b| b.is_ascii_hexdigit()),
-                None => !d.is_empty() && !d.contains(char::is_whitespace),
-            };
-            if !ok {
-                return Err(invalid(
-                    "regression.decoupled_values",
-                    format!("`{d}` is neither an uncoordinated job name nor `sha256:` and 64 hex digits"),
-                ));
-            }
+            job_reference("regression.decoupled_values", d)?;
         }
 
         if let Some(it) = &self.iteration {
@@ -240,12 +231,7 @@ impl Config {
                     ),
                 ));
             }
-            if reg.decoupled_values.is_none() {
-                return Err(invalid(
-                    "regression.decoupled_values",
-                    "a policy-iteration job follows the decoupled policy of an uncoordinated job: name it here",
-                ));
-            }
+            job_reference("iteration.base", &it.base)?;
         }
 
         let e = &self.evaluation;
@@ -293,6 +279,23 @@ impl Config {
 /// Periods per policy-iteration path: far beyond any useful look-ahead
 /// (rollout's 10), low enough that a typo cannot ask for years of work.
 pub const MAX_ITERATION_HORIZON: usize = 1000;
+
+/// An uncoordinated job named in a config: a job name, or the content
+/// hash a job stores in its place.
+fn job_reference(field: &str, d: &str) -> Result<(), ConfigError> {
+    let ok = match d.strip_prefix(LIBRARY_CONTENT_PREFIX) {
+        Some(h) => h.len() == 64 && h.bytes().all(|b| b.is_ascii_hexdigit()),
+        None => !d.is_empty() && !d.contains(char::is_whitespace),
+    };
+    if ok {
+        Ok(())
+    } else {
+        Err(invalid(
+            field,
+            format!("`{d}` is neither an uncoordinated job name nor `sha256:` and 64 hex digits"),
+        ))
+    }
+}
 
 fn finite(field: &str, x: f64) -> Result<(), ConfigError> {
     if x.is_finite() {
