@@ -132,10 +132,9 @@ fn decoupled_features_train_deterministically_and_are_refused_by_name() {
     assert_eq!(pi_one, pi_two, "policy iteration on 1 and 2 workers");
     assert_eq!(pi_one, reference(&base, &pi), "policy iteration in process");
     let mut pi_longer = pi.clone();
-    pi_longer.iteration = Some(IterationConfig {
-        horizon: 4,
-        base: "u".into(),
-    });
+    if let Some(it) = pi_longer.iteration.as_mut() {
+        it.horizon = 4;
+    }
     let longer_paths = digest(&ok(&train(
         &write(dir.path(), "pi4.toml", &pi_longer),
         "pi4",
