@@ -38,6 +38,20 @@ pub(crate) struct JobCache {
 }
 
 impl Worker {
+    /// Decoupled-value tables (features or a policy-iteration base) from
+    /// their input blob, errors naming the blob.
+    async fn decoupled_tables(
+        &self,
+        store: &PolicyStore,
+        inputs: &pb::JobInputs,
+        hex: &str,
+        what: &str,
+    ) -> Result<Arc<DecoupledValues>> {
+        let bytes = self.input_blob(store, inputs, hex, what).await?;
+        let d = DecoupledValues::from_bytes(&bytes).with_context(|| format!("{what} blob {hex}"))?;
+        Ok(Arc::new(d))
+    }
+
     /// The job context for these inputs, built once.
     pub(crate) async fn context(&mut self, store: &PolicyStore, inputs: &pb::JobInputs) -> Result<JobModel> {
         let kind = inputs.job_kind()?;
@@ -67,28 +81,25 @@ impl Worker {
                 inputs.roll_library_hash
             );
         }
-        // Decoupled-value feature tables (SPEC 6.1), a job input named by
-        // content in the config.
-        let decoupled = match cfg.regression.decoupled_blob() {
-            Some(hex) => {
-                let bytes = self
-                    .input_blob(store, inputs, hex, "decoupled-value tables")
-                    .await?;
-                let d = DecoupledValues::from_bytes(&bytes)
-                    .with_context(|| format!("decoupled-value tables blob {hex}"))?;
-                Some(Arc::new(d))
-            }
+        // Decoupled-value feature tables (SPEC 6.1) and policy
+        // iteration's base tables (SPEC 7.2), job inputs named by content
+        // in the config; one blob read once when both name it.
+        let features_hex = cfg.regression.decoupled_blob();
+        let base_hex = cfg.iteration.as_ref().and_then(|it| it.base_blob());
+        let decoupled = match features_hex {
+            Some(hex) => Some(
+                self.decoupled_tables(store, inputs, hex, "decoupled-value tables")
+                    .await?,
+            ),
             None => None,
         };
-        // Policy iteration's base tables (SPEC 7.2), likewise by content.
-        let base = match cfg.iteration.as_ref().and_then(|it| it.base_blob()) {
-            Some(hex) => {
-                let bytes = self.input_blob(store, inputs, hex, "base policy tables").await?;
-                let d = DecoupledValues::from_bytes(&bytes)
-                    .with_context(|| format!("base policy tables blob {hex}"))?;
-                Some(Arc::new(d))
-            }
-            None => None,
+        let base = match (base_hex, &decoupled) {
+            (Some(hex), Some(d)) if Some(hex) == features_hex => Some(Arc::clone(d)),
+            (Some(hex), _) => Some(
+                self.decoupled_tables(store, inputs, hex, "base policy tables")
+                    .await?,
+            ),
+            (None, _) => None,
         };
         let pool = Arc::clone(&self.pool);
         let t0 = Instant::now();

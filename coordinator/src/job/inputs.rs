@@ -109,22 +109,31 @@ impl Dependency {
     }
 
     /// Resolves `name`, what `cfg` names for it, into `deps`; `cfg` then
-    /// names it by content.
+    /// names it by content. Tables already resolved for another field
+    /// under the same name (features and a base from one job) are reused:
+    /// the same job and config give the same tables.
     async fn resolve(
         self,
         store: &PolicyStore,
         name: &str,
         cfg: &mut Config,
         deps: &mut Dependencies,
+        resolved: &mut Vec<(String, (String, Arc<DecoupledValues>))>,
     ) -> Result<()> {
+        let (content, d) = match resolved.iter().find(|(n, _)| n == name) {
+            Some((_, tables)) => tables.clone(),
+            None => {
+                let tables = decoupled_values(store, cfg, name, self).await?;
+                resolved.push((name.to_string(), tables.clone()));
+                tables
+            }
+        };
         match self {
             Dependency::DecoupledValues => {
-                let (content, d) = decoupled_values(store, cfg, name, self).await?;
                 cfg.regression.decoupled_values = Some(content);
                 deps.decoupled = Some(d);
             }
             Dependency::IterationBase => {
-                let (content, d) = decoupled_values(store, cfg, name, self).await?;
                 if let Some(it) = cfg.iteration.as_mut() {
                     it.base = content;
                 }
@@ -147,6 +156,7 @@ pub async fn resolve_inputs(
 ) -> Result<ResolvedInputs> {
     let mut config = cfg.clone();
     let mut dependencies = Dependencies::default();
+    let mut resolved = Vec::new();
     for d in Dependency::ALL {
         let Some(name) = d.named_in(&config).map(str::to_owned) else {
             continue;
@@ -154,7 +164,8 @@ pub async fn resolve_inputs(
         if let Some(why) = d.refused_for(kind) {
             bail!("{}: {why}", d.field());
         }
-        d.resolve(store, &name, &mut config, &mut dependencies).await?;
+        d.resolve(store, &name, &mut config, &mut dependencies, &mut resolved)
+            .await?;
     }
     Ok(ResolvedInputs {
         config,
@@ -191,11 +202,7 @@ async fn decoupled_values(
     let lib_bytes = store.get_blob(&m.roll_library_blob).await?;
     let origin = format!("roll library blob {} of job `{name}`", m.roll_library_blob);
     let lib = RollLibrary::from_csv_bytes(lib_bytes, &origin, &p.config)?;
-    let steps = if cfg.iteration.is_some() {
-        1
-    } else {
-        cfg.timing.horizon
-    };
+    let steps = DecoupledValues::steps_for(cfg);
     let job_cfg = cfg.clone();
     // The build is CPU work, off the runtime; it reads the job's tables
     // one step at a time as it goes (two held at once), through the

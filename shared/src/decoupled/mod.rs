@@ -143,10 +143,21 @@ impl DecoupledValues {
         source_digest: &str,
         v_next: impl FnMut(usize, usize) -> Result<ValueTable, DecoupledError>,
     ) -> Result<Self, DecoupledError> {
+        let steps = Self::steps_for(cfg);
         if cfg.iteration.is_some() {
-            Self::build_span(ctx, source_digest, 0, 1, v_next)
+            Self::build_span(ctx, source_digest, 0, steps, v_next)
         } else {
-            Self::build(ctx, source_digest, cfg.timing.horizon, v_next)
+            Self::build(ctx, source_digest, steps, v_next)
+        }
+    }
+
+    /// How many steps of tables [`Self::build_for`] makes for `cfg`: one
+    /// (`pi_0`) for policy iteration, else the job's `K`.
+    pub fn steps_for(cfg: &Config) -> usize {
+        if cfg.iteration.is_some() {
+            1
+        } else {
+            cfg.timing.horizon
         }
     }
 
