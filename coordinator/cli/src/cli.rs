@@ -46,6 +46,10 @@ pub enum Command {
     /// Evaluate a trained policy against the baselines (SPEC 8): summary,
     /// report and figures in --out.
     Eval(EvalArgs),
+    /// Screen a trained policy in seconds: on states of its own closed
+    /// loop, how often its action is rollout's (threshold 0) on a base
+    /// policy, and the regret where it is not.
+    Diagnose(DiagnoseArgs),
     /// One closed-loop run of a strategy: every vehicle's state per step as CSV.
     Simulate(SimulateArgs),
     /// Fly an exported policy over MAVLink: telemetry of both aircraft and
@@ -321,6 +325,46 @@ pub struct EvalArgs {
     /// Output directory (created if absent).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
+}
+
+#[derive(Debug, Args)]
+pub struct DiagnoseArgs {
+    /// Trained job whose policy is screened (JOB or JOB@VERSION).
+    #[arg(long, value_name = "JOB[@VERSION]")]
+    pub job: String,
+    #[command(flatten)]
+    pub store: StoreArg,
+    /// Rollout's base: an uncoordinated (decoupled) job, or `coordinated`
+    /// for the screened job's own policy.
+    #[arg(long, value_name = "JOB")]
+    pub base: String,
+    /// Closed-loop runs of the screened policy.
+    #[arg(long, value_name = "N", default_value_t = 200, value_parser = clap::value_parser!(u64).range(2..))]
+    pub runs: u64,
+    /// States recorded per run.
+    #[arg(long, value_name = "N", default_value_t = 10, value_parser = parse_at_least_one)]
+    pub per_run: u64,
+    /// Decisions between two recorded states of a run.
+    #[arg(long, value_name = "N", default_value_t = 10, value_parser = parse_at_least_one)]
+    pub every: u64,
+    /// Decisions before the first recorded state [default: evaluation.warmup].
+    #[arg(long, value_name = "N")]
+    pub warmup: Option<u64>,
+    /// Seed of the runs and the futures [default: the job's seed].
+    #[arg(long, value_name = "S")]
+    pub seed: Option<u64>,
+    /// Rollout: futures per action (N, at least 2).
+    #[arg(long, value_name = "N", default_value_t = 32, value_parser = clap::value_parser!(u64).range(2..))]
+    pub futures: u64,
+    /// Rollout: periods per future (H).
+    #[arg(long, value_name = "H", default_value_t = 10, value_parser = parse_at_least_one)]
+    pub horizon: u64,
+    /// Worker threads [default: all cores].
+    #[arg(long, value_name = "N", value_parser = parse_at_least_one)]
+    pub threads: Option<u64>,
+    /// Also write the report and every state's verdicts as JSON.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
 }
 
 /// Rollout parameters (SPEC 7.1).

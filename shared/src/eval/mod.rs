@@ -19,9 +19,13 @@
 //! `runs x steps` matrix (SPEC: a couple of minutes, 24 MB at N = 50,000).
 //! Raw per-step records are kept only on request ([`EvalPlan::keep_steps`]).
 //!
+//! [`agreement`] is the policy-iteration diagnostic: a candidate's actions
+//! against rollout's on the candidate's own closed-loop states.
+//!
 //! [`Summary`] and [`FigureData`] are both derived from [`EvalResults`]
 //! and nothing else; the figures are drawn from `FigureData` alone.
 
+mod agreement;
 mod evaluate;
 mod figures;
 mod histogram;
@@ -32,6 +36,7 @@ mod summary;
 #[cfg(test)]
 mod tests;
 
+pub use agreement::*;
 pub use evaluate::*;
 pub use figures::*;
 pub use histogram::*;

@@ -269,3 +269,154 @@ fn order_statistic_interval_covers_95_percent() {
     assert!(cover > 0.93, "coverage {cover}");
     assert_eq!(quantile_ci_ranks(1, 0.98), (1, 1));
 }
+
+fn small_agreement() -> AgreementPlan {
+    AgreementPlan {
+        seed: 31,
+        runs: 16,
+        warmup: 3,
+        every: 2,
+        per_run: 3,
+        futures: 4,
+        horizon: 3,
+    }
+}
+
+#[test]
+fn the_base_as_candidate_keeps_nothing_and_agreement_means_no_regret() {
+    let (cfg, k) = setup();
+    let base = StandoffStrategy::new(&cfg);
+    let plan = small_agreement();
+    let r = agreement(&cfg, &k, &base, &base, &plan, &|_| {}).unwrap();
+    assert_eq!(r.states, plan.runs * plan.per_run);
+    // The candidate is the base: the same verdicts, and none of rollout's gain.
+    assert_eq!(r.candidate.agreement, r.base.agreement);
+    assert_eq!(r.candidate.regret, r.base.regret);
+    assert_eq!(r.gain_kept, 0.0);
+    // Standoff is far from rollout on it (145 against 76 m^2 on quick for
+    // a one-step lookahead): it must disagree somewhere.
+    assert!(r.base.agreement.mean < 1.0 && r.base.regret.mean > 0.0);
+    for v in &r.verdicts {
+        assert!(v.regret_candidate >= 0.0 && v.regret_base >= 0.0 && v.regret_replica >= 0.0);
+        assert_eq!(v.regret_candidate == 0.0, v.candidate == v.best, "{v:?}");
+        assert!(plan.decision_steps().any(|d| d == v.step));
+    }
+}
+
+#[test]
+fn agreement_is_reproducible_on_any_thread_count() {
+    let (cfg, k) = setup();
+    let base = StandoffStrategy::new(&cfg);
+    let greedy = GreedyStrategy {
+        kernel: &k,
+        samples: 4,
+        seed: 2,
+    };
+    let plan = small_agreement();
+    let on = |n| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build()
+            .unwrap()
+            .install(|| agreement(&cfg, &k, &greedy, &base, &plan, &|_| {}).unwrap())
+    };
+    // Debug text, not ==: a policy that never disagrees has a NaN regret
+    // when wrong.
+    let a = on(1);
+    assert_eq!(format!("{a:?}"), format!("{:?}", on(2)));
+    let mut other = plan.clone();
+    other.seed += 1;
+    let b = agreement(&cfg, &k, &greedy, &base, &other, &|_| {}).unwrap();
+    assert_ne!(a.verdicts, b.verdicts, "the seed keys the states and the futures");
+}
+
+#[test]
+fn an_independent_rollout_scores_like_the_replica() {
+    // The candidate is rollout on the same base with c = 0 and its own
+    // futures (run ids without the diagnostic's offsets): it is another
+    // draw of the replica, so its mean regret must match the replica's.
+    // Both are measured on the same states, so their errors are positively
+    // correlated and sqrt(se_c^2 + se_r^2) over-states the SE of the
+    // difference: 4 of them is a conservative bound (a false failure
+    // under 1e-4 for normal means).
+    let (cfg, k) = setup();
+    let base = StandoffStrategy::new(&cfg);
+    let plan = AgreementPlan {
+        runs: 40,
+        ..small_agreement()
+    };
+    let cand = crate::strategy::rollout::Rollout::new(
+        &k,
+        &base,
+        crate::strategy::rollout::RolloutParams {
+            futures: plan.futures,
+            horizon: plan.horizon,
+            threshold: 0.0,
+            seed: plan.seed,
+        },
+    )
+    .unwrap();
+    let r = agreement(&cfg, &k, &cand, &base, &plan, &|_| {}).unwrap();
+    let (c, p) = (r.candidate.regret, r.replica.regret);
+    let se = (c.se.powi(2) + p.se.powi(2)).sqrt();
+    assert!(
+        (c.mean - p.mean).abs() < 4.0 * se,
+        "candidate {c:?} replica {p:?}"
+    );
+    // And it beats its base by rollout's scores, by more than 4 of the
+    // same conservative SEs (standoff is far from rollout on it).
+    let b = r.base.regret;
+    assert!(
+        b.mean - c.mean > 4.0 * (b.se.powi(2) + c.se.powi(2)).sqrt(),
+        "{b:?} {c:?}"
+    );
+}
+
+#[test]
+fn bad_agreement_plans_name_their_field() {
+    let (cfg, k) = setup();
+    let base = StandoffStrategy::new(&cfg);
+    let ok = small_agreement();
+    for (plan, field) in [
+        (
+            AgreementPlan {
+                runs: 1,
+                ..ok.clone()
+            },
+            "runs",
+        ),
+        (
+            AgreementPlan {
+                every: 0,
+                ..ok.clone()
+            },
+            "every",
+        ),
+        (
+            AgreementPlan {
+                per_run: 0,
+                ..ok.clone()
+            },
+            "per_run",
+        ),
+        (
+            AgreementPlan {
+                futures: 1,
+                ..ok.clone()
+            },
+            "futures",
+        ),
+        (
+            AgreementPlan {
+                horizon: 0,
+                ..ok.clone()
+            },
+            "horizon",
+        ),
+    ] {
+        match agreement(&cfg, &k, &base, &base, &plan, &|_| {}) {
+            Err(EvalError::Invalid { field: f, .. }) => assert_eq!(f, field),
+            other => panic!("{field}: {other:?}"),
+        }
+    }
+}

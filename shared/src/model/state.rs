@@ -25,8 +25,9 @@ pub struct State {
     pub v: f64,
 }
 
-/// A joint action `(u1, u2) ∈ U(r1) x U(r2)`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+/// A joint action `(u1, u2) ∈ U(r1) x U(r2)` (serialised as the two roll
+/// indices).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
 pub struct JointAction(pub [RollIndex; 2]);
 
 /// A roll pair `(r1, r2)`.

@@ -24,21 +24,17 @@ use tandem::{Config, TransitionKernel};
 /// The single place the uncoordinated baseline (SPEC 7) is constructed:
 /// job `job` of `store_url` (trained with `tandem train --baseline
 /// uncoordinated`), verified as every store read is, and refused if its
-/// model differs from `cfg`'s (the coordinated job's).
+/// model differs from `cfg`'s (the coordinated job's). Errors name `flag`.
 pub(crate) fn uncoordinated_strategy(
     store_url: &str,
+    flag: &str,
     job: &str,
     cfg: &Config,
     name: String,
 ) -> Result<Box<dyn Strategy>> {
-    let (m, p) = super::policy::load_uncoordinated(store_url, job)
-        .with_context(|| format!("--uncoordinated {job}"))?;
-    super::policy::same_model(
-        &format!("--uncoordinated {job}"),
-        &p.config,
-        cfg,
-        "the evaluated job's",
-    )?;
+    let (m, p) =
+        super::policy::load_uncoordinated(store_url, job).with_context(|| format!("{flag} {job}"))?;
+    super::policy::same_model(&format!("{flag} {job}"), &p.config, cfg, "the evaluated job's")?;
     tracing::info!(job = m.job, manifest = m.version, digest = ?m.policy_digest, "uncoordinated baseline loaded");
     Ok(Box::new(UncoordinatedStrategy::new(&p).named(name)))
 }
@@ -88,7 +84,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             };
             Ok((
                 job.clone(),
-                uncoordinated_strategy(&args.store.store, job, cfg, name)?,
+                uncoordinated_strategy(&args.store.store, "--uncoordinated", job, cfg, name)?,
             ))
         })
         .collect::<Result<_>>()?;

@@ -4,6 +4,7 @@
 pub mod bench;
 pub mod config;
 pub mod cost;
+pub mod diagnose;
 pub mod eval;
 pub mod fly;
 pub mod policy;
@@ -42,6 +43,7 @@ pub fn run(cmd: Command) -> Result<()> {
         Command::Bench(BenchCommand::Workers(args)) => bench::workers(&args),
         Command::Bench(BenchCommand::Store(args)) => bench::store(&args),
         Command::Eval(args) => eval::run(&args),
+        Command::Diagnose(args) => diagnose::run(&args),
         Command::Simulate(args) => simulate::run(&args),
         Command::Fly(args) => fly::run(&args),
     }

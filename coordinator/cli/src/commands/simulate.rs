@@ -22,6 +22,7 @@ pub fn run(args: &SimulateArgs) -> Result<()> {
     let uncoordinated = match &args.uncoordinated {
         Some(job) => Some(super::eval::uncoordinated_strategy(
             &args.store.store,
+            "--uncoordinated",
             job,
             cfg,
             "uncoordinated".into(),

@@ -615,3 +615,85 @@ fn eval_with_an_uncoordinated_job_from_the_store() {
     let e = eval_r(&["--uncoordinated", "u"]);
     assert!(e.contains("--uncoordinated u") && e.contains("twice"), "{e}");
 }
+
+#[test]
+fn diagnose_screens_a_policy_against_rollout_on_its_base() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = trained(dir.path());
+    let ucfg = tiny_uncoordinated_config(dir.path(), "unc.toml", &[]);
+    ok(&[
+        "train",
+        "--baseline",
+        "uncoordinated",
+        "--config",
+        &ucfg,
+        "--job",
+        "u",
+        "--store",
+        &store,
+        "--workers",
+        "1",
+        "--quiet",
+    ]);
+    let json = dir.path().join("d.json");
+    let small = [
+        "--runs",
+        "4",
+        "--per-run",
+        "2",
+        "--every",
+        "2",
+        "--warmup",
+        "1",
+        "--futures",
+        "2",
+        "--horizon",
+        "2",
+    ];
+    let mut args = vec!["diagnose", "--job", "t", "--store", &store, "--base", "u"];
+    args.extend(small);
+    args.extend(["--json", p(&json)]);
+    let stdout = ok(&args);
+    assert!(stdout.contains("8 states"), "{stdout}");
+    assert!(
+        stdout.contains("(screened)") && stdout.contains("u (base)"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("rollout replica"), "{stdout}");
+    let r: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let verdicts = r["verdicts"].as_array().unwrap();
+    assert_eq!(verdicts.len(), 8);
+    let steps: Vec<u64> = verdicts.iter().map(|v| v["step"].as_u64().unwrap()).collect();
+    assert_eq!(steps, [1, 3, 1, 3, 1, 3, 1, 3]);
+    for v in verdicts {
+        assert!(v["regret_candidate"].as_f64().unwrap() >= 0.0, "{v}");
+    }
+    // The same command gives the same report.
+    let again = dir.path().join("d2.json");
+    let mut args2 = vec!["diagnose", "--job", "t", "--store", &store, "--base", "u"];
+    args2.extend(small);
+    args2.extend(["--json", p(&again)]);
+    ok(&args2);
+    assert_eq!(std::fs::read(&json).unwrap(), std::fs::read(&again).unwrap());
+    // Rollout on the job's own policy.
+    let mut own = vec![
+        "diagnose",
+        "--job",
+        "t",
+        "--store",
+        &store,
+        "--base",
+        "coordinated",
+    ];
+    own.extend(small);
+    assert!(ok(&own).contains("(base)"));
+    // Bad bases and flags name themselves.
+    let mut bad = vec!["diagnose", "--job", "t", "--store", &store, "--base", "nope"];
+    bad.extend(small);
+    let e = err(&bad);
+    assert!(e.contains("--base") && e.contains("nope"), "{e}");
+    let e = err(&[
+        "diagnose", "--job", "t", "--store", &store, "--base", "u", "--runs", "1",
+    ]);
+    assert!(e.contains("--runs"), "{e}");
+}
