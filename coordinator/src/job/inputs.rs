@@ -215,8 +215,9 @@ async fn decoupled_values(
             let name = job;
             let ctx = UncoordinatedContext::new(&p.config, &lib)?;
             let t0 = Instant::now();
+            // One build serves the features, the iteration base, or both.
             eprintln!(
-                "decoupled-value features: Q_unc of job `{name}` (K = {}) for {steps} steps ...",
+                "decoupled tables ({field}): Q_unc of job `{name}` (K = {}) for {steps} step(s) ...",
                 ctx.horizon
             );
             let read = |t: usize, a: usize| -> Result<ValueTable> {
