@@ -193,12 +193,18 @@ pub fn agreement(
         .map(|run| {
             let mut rng = run_stream(plan.seed, AGREEMENT, run);
             let s0 = initial_condition(cfg, &kernel.uav.rolls, &mut rng);
-            // The state at decision time d is the one after step d - 1.
+            // The state at decision time d is the one after step d - 1; the
+            // action the closed loop applied there (after its own check of
+            // U(r)) is step d's.
             let mut states: Vec<(usize, State)> = Vec::with_capacity(wanted.len());
+            let mut actions: Vec<JointAction> = Vec::with_capacity(wanted.len());
             if wanted.first() == Some(&0) {
                 states.push((0, s0));
             }
-            run_closed_loop(kernel, candidate, &mut rng, run, s0, last, None, &mut |v| {
+            run_closed_loop(kernel, candidate, &mut rng, run, s0, last + 1, None, &mut |v| {
+                if wanted.binary_search(&v.step).is_ok() {
+                    actions.push(v.action);
+                }
                 if wanted.binary_search(&(v.step + 1)).is_ok() {
                     states.push((v.step + 1, *v.state));
                 }
@@ -206,11 +212,12 @@ pub fn agreement(
             let mut transitions = 0;
             let verdicts = states
                 .iter()
-                .map(|&(step, s)| {
+                .zip(&actions)
+                .map(|(&(step, s), &a)| {
                     let d = rollout.decide_full(&s, AGREEMENT_RUN_OFFSET + run, step);
                     let r = rollout.decide_full(&s, REPLICA_RUN_OFFSET + run, step);
                     transitions += 2 * (d.scores.len() * plan.futures * plan.horizon) as u64;
-                    verdict(kernel, candidate, &s, run, step, &d, &r, plan.horizon)
+                    verdict(a, run, step, &d, &r, plan.horizon)
                 })
                 .collect();
             progress(1);
@@ -252,24 +259,16 @@ pub fn agreement(
     })
 }
 
-/// The verdicts at one state: `d` is rollout's decision, `r` the replica's.
-#[allow(clippy::too_many_arguments)]
+/// The verdicts at one state where the candidate applied `a`: `d` is
+/// rollout's decision, `r` the replica's.
 fn verdict(
-    kernel: &TransitionKernel,
-    candidate: &dyn Strategy,
-    s: &State,
+    a: JointAction,
     run: u64,
     step: usize,
     d: &RolloutDecision,
     r: &RolloutDecision,
     horizon: usize,
 ) -> StateVerdict {
-    let rolls = &kernel.uav.rolls;
-    let mut a = candidate.decide(s, run, step);
-    // As the closed loop does: an action outside U(r) is flown as "hold".
-    if !rolls.is_allowed(s.uav[0].roll, a.0[0]) || !rolls.is_allowed(s.uav[1].roll, a.0[1]) {
-        a = JointAction([s.uav[0].roll, s.uav[1].roll]);
-    }
     let min = d.scores.iter().map(|x| x.1).fold(f64::INFINITY, f64::min);
     let regret = |a: JointAction| {
         d.scores
@@ -277,14 +276,7 @@ fn verdict(
             .find(|x| x.0 == a)
             .map_or(f64::NAN, |x| (x.1 - min) / horizon as f64)
     };
-    let argmin = |d: &RolloutDecision| {
-        d.scores
-            .iter()
-            .filter(|x| x.1.is_finite())
-            .min_by(|x, y| x.1.total_cmp(&y.1))
-            .map_or(d.base, |x| x.0)
-    };
-    let (best, replica) = (argmin(d), argmin(r));
+    let (best, replica) = (d.best_action(), r.best_action());
     StateVerdict {
         run,
         step,

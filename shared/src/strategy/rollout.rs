@@ -84,6 +84,21 @@ pub struct RolloutDecision {
     pub gain_se: f64,
 }
 
+impl RolloutDecision {
+    /// The action of least finite score (rollout's choice at threshold 0);
+    /// the base action if no score is finite.
+    pub fn best_action(&self) -> JointAction {
+        best_index(&self.scores).map_or(self.base, |i| self.scores[i].0)
+    }
+}
+
+/// The index of the least finite score.
+fn best_index(scores: &[(JointAction, f64)]) -> Option<usize> {
+    (0..scores.len())
+        .filter(|&i| scores[i].1.is_finite())
+        .min_by(|&a, &b| scores[a].1.total_cmp(&scores[b].1))
+}
+
 /// Rollout on top of `base`.
 pub struct Rollout<'a> {
     kernel: &'a TransitionKernel,
@@ -164,9 +179,7 @@ impl<'a> Rollout<'a> {
         }
         let score = |ai: usize| total[ai * nf..(ai + 1) * nf].iter().sum::<f64>() / nf as f64;
         let scores: Vec<(JointAction, f64)> = (0..na).map(|ai| (actions[ai], score(ai))).collect();
-        let best = (0..na)
-            .filter(|&ai| scores[ai].1.is_finite())
-            .min_by(|&a, &b| scores[a].1.total_cmp(&scores[b].1));
+        let best = best_index(&scores);
         let base_idx = actions.iter().position(|&a| a == base_action);
         let (action, gain, gain_se) = match (best, base_idx) {
             (Some(bi), Some(si)) if bi != si => {
