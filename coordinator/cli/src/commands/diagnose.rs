@@ -46,13 +46,7 @@ pub fn run(args: &DiagnoseArgs) -> Result<()> {
     }
     plan.futures = args.futures as usize;
     plan.horizon = args.horizon as usize;
-    let pool = {
-        let mut b = rayon::ThreadPoolBuilder::new();
-        if let Some(n) = args.threads {
-            b = b.num_threads(n as usize);
-        }
-        b.build().context("cannot start the worker threads")?
-    };
+    let pool = super::thread_pool(args.threads)?;
     let started = std::time::Instant::now();
     let cpu0 = super::cpu_seconds();
     let report = pool.install(|| agreement(cfg, &kernel, &controller, base, &plan, &|_| {}))?;

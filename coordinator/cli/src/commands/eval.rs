@@ -127,13 +127,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     strategies.push(standoff.as_ref());
     strategies.push(greedy.as_ref());
 
-    let pool = {
-        let mut b = rayon::ThreadPoolBuilder::new();
-        if let Some(n) = args.threads {
-            b = b.num_threads(n as usize);
-        }
-        b.build().context("cannot start the worker threads")?
-    };
+    let pool = super::thread_pool(args.threads)?;
     let total = (strategies.len() * (plan.runs + plan.transient_runs)) as u64;
     let bar = ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::stderr());
     if args.quiet {

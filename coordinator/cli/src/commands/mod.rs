@@ -19,7 +19,7 @@ use crate::cli::{
     BenchCommand, Command, ConfigCommand, ConfigSource, PolicyCommand, SampleCommand, StoreCommand,
     DEFAULT_PRESET,
 };
-use anyhow::Result;
+use anyhow::{Context, Result};
 use tandem::Config;
 
 /// Runs one parsed command.
@@ -85,6 +85,15 @@ pub fn resolve_config(src: &ConfigSource) -> Result<Config> {
         (None, None) => Config::preset(DEFAULT_PRESET)?,
     };
     Ok(cfg)
+}
+
+/// The rayon pool of a `--threads` flag: `n` threads, or one per core.
+pub fn thread_pool(threads: Option<u64>) -> Result<rayon::ThreadPool> {
+    let mut b = rayon::ThreadPoolBuilder::new();
+    if let Some(n) = threads {
+        b = b.num_threads(n as usize);
+    }
+    b.build().context("cannot start the worker threads")
 }
 
 /// This process's CPU time so far (user + system), in seconds.
