@@ -80,6 +80,9 @@ pub struct BenchStoreArgs {
 
 #[derive(Debug, Args)]
 pub struct BenchWorkersArgs {
+    // The problem benchmarked: `quick` when neither `--preset` nor
+    // `--config` is given (not the default preset: bench figures compare
+    // across versions; `commands::bench::BENCH_PRESET`).
     #[command(flatten)]
     pub source: ConfigSource,
     /// Horizons K to run, comma-separated (same kernel and cells; K = 4
@@ -603,7 +606,7 @@ pub fn parse_state9(s: &str) -> Result<[f64; 9], String> {
 /// Where the configuration comes from: an embedded preset or a TOML file.
 #[derive(Debug, Clone, Args)]
 pub struct ConfigSource {
-    /// Embedded preset (paper, quick, tiny) [default: quick].
+    /// Embedded preset (paper, quick, standard, tiny) [default: standard].
     #[arg(long, value_name = "NAME", conflicts_with = "config")]
     pub preset: Option<String>,
     /// TOML configuration file (see `tandem config show` for the format).
@@ -612,7 +615,7 @@ pub struct ConfigSource {
 }
 
 /// The preset used when neither `--preset` nor `--config` is given.
-pub const DEFAULT_PRESET: &str = "quick";
+pub use tandem::model::config::DEFAULT_PRESET;
 
 #[derive(Debug, Subcommand)]
 pub enum ConfigCommand {

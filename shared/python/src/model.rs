@@ -23,14 +23,14 @@ pub struct Model {
     pub store: Option<String>,
 }
 
-/// The config of `config=` (a TOML file) or `preset=`; quick when neither,
-/// as on the command line.
+/// The config of `config=` (a TOML file) or `preset=`; the default preset
+/// when neither, as on the command line.
 pub fn resolve_config(config: Option<&Path>, preset: Option<&str>) -> Result<Config> {
     match (config, preset) {
         (Some(_), Some(_)) => Err(Error::value("config, preset: give one of them, not both")),
         (Some(path), None) => Ok(Config::from_file(path)?),
         (None, Some(name)) => Ok(Config::preset(name).map_err(|e| Error::value(format!("preset: {e}")))?),
-        (None, None) => Ok(Config::preset("quick")?),
+        (None, None) => Ok(Config::preset(tandem::model::config::DEFAULT_PRESET)?),
     }
 }
 

@@ -1,6 +1,14 @@
 //! Policy sanity on the `quick` preset: the trained receding-horizon policy
 //! must beat a random and a greedy (one-step lookahead) policy on common
-//! random numbers. This trains the preset (a few minutes on two cores).
+//! random numbers, and train to its pinned digest.
+//!
+//! CI trains quick at K = 4: the same code at quick's sizes (its mesh, 256
+//! cells of 1,100 points, roll library, fits; K only sets how many steps
+//! there are and how far each simulates), at 10 of quick's 55 simulated
+//! periods per point (SPEC 5: step k simulates K - k). The full K = 10 preset (about 205 CPU-seconds in this build)
+//! is `#[ignore]`d here and run with
+//! `cargo test -p tandem-e2e --test e2e -- --ignored` before a change that
+//! may move digests (docs/development.md).
 
 use tandem::rmc::policy::Controller;
 use tandem::rmc::training::TrainingContext;
@@ -26,6 +34,9 @@ fn mean(r: &[RunResult]) -> f64 {
 
 /// `tandem train`'s digest of the quick preset since 2026-12-16.
 const QUICK_DIGEST: &str = "5eb238ce";
+/// quick at K = 4 since 2026-12-16: `tandem bench workers --horizon 4`'s
+/// single pass (CHANGELOG.md, "Reference digests").
+const QUICK_K4_DIGEST: &str = "7e874277";
 
 /// A rayon pool whose threads run at the lowest CPU priority (nice 19):
 /// this test shares its binary with the process tests, which hold
@@ -48,12 +59,23 @@ fn background_pool() -> rayon::ThreadPool {
 }
 
 #[test]
-fn quick_policy_beats_random_and_greedy() {
-    background_pool().install(quick_policy_body);
+fn quick_k4_policy_beats_random_and_greedy() {
+    background_pool().install(|| quick_policy_body(Some(4), QUICK_K4_DIGEST));
 }
 
-fn quick_policy_body() {
-    let cfg = Config::preset("quick").unwrap();
+#[test]
+#[ignore = "trains quick in full (about 205 CPU-seconds): run with --ignored before a change that may move digests"]
+fn quick_policy_beats_random_and_greedy() {
+    background_pool().install(|| quick_policy_body(None, QUICK_DIGEST));
+}
+
+/// Trains quick (at horizon `k` if given), checks its digest against
+/// `expected`, then flies it against greedy and random.
+fn quick_policy_body(k: Option<usize>, expected: &str) {
+    let mut cfg = Config::preset("quick").unwrap();
+    if let Some(k) = k {
+        cfg.timing.horizon = k;
+    }
     let lib = RollLibrary::synthesize(&cfg).unwrap();
     let ctx = TrainingContext::new(&cfg, &lib).unwrap();
     let policy = ctx.backward_pass(&|_| {}, &mut |_, _| {}).unwrap();
@@ -61,7 +83,11 @@ fn quick_policy_body() {
     // in-process pass gives `tandem train`'s digest. A change of it is a
     // change of every quick result and must be recorded there.
     let digest = policy.digest();
-    assert!(digest.starts_with(QUICK_DIGEST), "quick's digest moved: {digest}");
+    assert!(
+        digest.starts_with(expected),
+        "quick's digest moved (K = {}): {digest}",
+        cfg.timing.horizon
+    );
     let controller = Controller::from_policy(&policy).unwrap();
 
     // 400 runs of 6 minutes, the first minute dropped (steady state, SPEC 8

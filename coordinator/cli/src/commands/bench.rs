@@ -10,7 +10,7 @@
 //! 2-core machine busy), speedup and parallel efficiency, and checks every
 //! run gives the single-process digest.
 
-use crate::cli::{BenchStoreArgs, BenchWorkersArgs};
+use crate::cli::{BenchStoreArgs, BenchWorkersArgs, ConfigSource};
 use crate::local::{self, ServeOptions};
 use anyhow::{anyhow, bail, Context, Result};
 use std::sync::Arc;
@@ -96,7 +96,7 @@ pub fn workers(args: &BenchWorkersArgs) -> Result<()> {
     if args.workers.is_empty() || args.workers.contains(&0) {
         bail!("--workers: give worker counts of at least 1, e.g. --workers 1,2");
     }
-    let base = super::resolve_config(&args.source)?;
+    let base = super::resolve_config(&bench_source(&args.source))?;
     if let Some(mode) = &args.only {
         let [h] = args.horizon[..] else {
             bail!("--only runs one horizon; give a single --horizon");
@@ -209,15 +209,29 @@ fn run_mode(cfg: &tandem::Config, mode: &str) -> Result<ModeResult> {
     })
 }
 
+/// The benchmark's problem when none is named: `quick`, not the default
+/// preset, so that figures and the K = 4 reference digest (`7e874277…`)
+/// compare across versions whatever the default becomes.
+const BENCH_PRESET: &str = "quick";
+
+fn bench_source(source: &ConfigSource) -> ConfigSource {
+    let mut s = source.clone();
+    if s.preset.is_none() && s.config.is_none() {
+        s.preset = Some(BENCH_PRESET.into());
+    }
+    s
+}
+
 /// Runs one mode in a fresh child process (this binary with `--only`).
 fn child(args: &BenchWorkersArgs, h: u64, mode: &str) -> Result<ModeResult> {
     let exe = std::env::current_exe().context("cannot find this program to run a bench mode")?;
     let mut cmd = std::process::Command::new(exe);
     cmd.args(["bench", "workers", "--horizon", &h.to_string(), "--only", mode]);
-    if let Some(p) = &args.source.preset {
+    let source = bench_source(&args.source);
+    if let Some(p) = &source.preset {
         cmd.args(["--preset", p]);
     }
-    if let Some(c) = &args.source.config {
+    if let Some(c) = &source.config {
         cmd.arg("--config").arg(c);
     }
     let out = cmd

@@ -120,11 +120,11 @@ fn config_show_round_trips_the_paper_preset() {
     let out = ok(&["config", "show", "--preset", "paper"]);
     let parsed = Config::from_toml_str(&out, "stdout").expect("output parses");
     assert_eq!(parsed, Config::preset("paper").unwrap());
-    // Default is quick.
+    // Default is `standard`.
     let out = ok(&["config", "show"]);
     assert_eq!(
         Config::from_toml_str(&out, "stdout").unwrap(),
-        Config::preset("quick").unwrap()
+        Config::preset("standard").unwrap()
     );
 }
 

@@ -22,7 +22,7 @@ pub enum ConfigError {
         #[source]
         source: std::io::Error,
     },
-    #[error("unknown preset `{0}` (known: paper, quick, tiny)")]
+    #[error("unknown preset `{0}` (known: paper, quick, standard, tiny)")]
     UnknownPreset(String),
 }
 

@@ -14,7 +14,7 @@ mod validate;
 
 pub use error::{ConfigError, MAX_CONFIG_BYTES};
 pub use plausible::{Plausible, PLAUSIBLE};
-pub use presets::PRESETS;
+pub use presets::{DEFAULT_PRESET, PRESETS};
 pub use sections::{
     Config, EvaluationConfig, IterationConfig, MeshConfig, PartitionConfig, RegressionConfig,
     RollLibraryConfig, SensorConfig, StandoffConfig, Symmetry, TargetConfig, Timing, UavConfig,

@@ -314,6 +314,29 @@ fn tiny_is_quick_with_a_small_regression_problem() {
     );
 }
 
+/// `standard`, the default, is quick at a finer heading resolution and
+/// nothing else: its models, cost, horizon and fit are quick's.
+#[test]
+fn standard_is_quick_with_finer_heading_cells() {
+    let (quick, standard) = (
+        Config::preset("quick").unwrap(),
+        Config::preset("standard").unwrap(),
+    );
+    let fields: Vec<String> = quick
+        .diff(&standard)
+        .iter()
+        .map(|d| d.split(':').next().unwrap_or_default().to_string())
+        .collect();
+    assert_eq!(
+        fields,
+        ["partition.cells", "partition.points_per_cell"],
+        "{:?}",
+        quick.diff(&standard)
+    );
+    assert_eq!(standard.partition.cells, [2, 2, 8, 2, 2, 8, 1]);
+    assert_eq!(Config::preset(DEFAULT_PRESET).unwrap(), standard);
+}
+
 /// `[iteration]` (SPEC 7.2): absent from every preset's TOML (their
 /// digests stand), round-trips when present, and its rules name their
 /// fields: a path length in range, one stationary step, a base named by
