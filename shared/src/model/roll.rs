@@ -287,10 +287,57 @@ impl RollLibrary {
             }),
             Some(path) => {
                 let text = read_bounded(path, MAX_CSV_BYTES)?;
-                Self::from_csv(&text, path, cfg)
+                let lib = Self::from_csv(&text, path, cfg)?;
+                lib.check_trajectory_counts(path, cfg)?;
+                Ok(lib)
             }
             None => Self::synthesize(cfg),
         }
+    }
+
+    /// A user's file against its config: every `(r, u)` pair with the same
+    /// number of trajectories, and that number `roll_library.trajectories`,
+    /// so the config describes the library it trains on (with `file` set,
+    /// the synthesis fields are not used, and a silently ignored
+    /// `trajectories` misled). Checked where a user's config names a file,
+    /// not in [`from_csv`](Self::from_csv): stored libraries of existing
+    /// jobs decode as they always did.
+    fn check_trajectory_counts(&self, origin: &str, cfg: &Config) -> Result<(), RollLibraryError> {
+        let err = |msg: String| RollLibraryError::Library {
+            origin: origin.to_string(),
+            msg,
+        };
+        let pair =
+            |(r, u): (RollIndex, RollIndex)| format!("({} -> {} deg)", self.rolls.deg(r), self.rolls.deg(u));
+        let counts: Vec<((RollIndex, RollIndex), usize)> = self
+            .rolls
+            .pairs()
+            .into_iter()
+            .map(|p| (p, self.trajectories(p.0, p.1).len()))
+            .collect();
+        let (Some(lo), Some(hi)) = (
+            counts.iter().min_by_key(|c| c.1),
+            counts.iter().max_by_key(|c| c.1),
+        ) else {
+            return Ok(());
+        };
+        if lo.1 != hi.1 {
+            return Err(err(format!(
+                "trajectory counts differ between (r, u) pairs: {} has {}, {} has {}; every pair needs the same number (roll_library.trajectories)",
+                pair(lo.0),
+                lo.1,
+                pair(hi.0),
+                hi.1
+            )));
+        }
+        let want = cfg.roll_library.trajectories;
+        if hi.1 != want {
+            return Err(err(format!(
+                "has {} trajectories per (r, u) pair, but roll_library.trajectories = {want}: with `file` set the library comes from the file, so set trajectories = {}",
+                hi.1, hi.1
+            )));
+        }
+        Ok(())
     }
 
     /// CSV `r_deg,u_deg,traj,t_s,phi_deg`, one row per sample.
@@ -816,6 +863,41 @@ mod tests {
         let e = RollLibrary::for_config(&cfg).unwrap_err().to_string();
         assert!(
             e.contains(&name) && e.contains(&(MAX_CSV_BYTES + 1).to_string()) && e.contains("64 MiB"),
+            "{e}"
+        );
+    }
+
+    /// A user's file must match its config's `trajectories`, the same
+    /// number for every pair; each mistake is named.
+    #[test]
+    fn a_library_file_must_match_the_configured_trajectory_count() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = quick();
+        cfg.roll_library.trajectories = 3;
+        let csv = RollLibrary::synthesize(&cfg).unwrap().to_csv();
+        let write = |name: &str, text: &str| {
+            let p = dir.path().join(name);
+            std::fs::write(&p, text).unwrap();
+            p.to_str().unwrap().to_string()
+        };
+        let even = write("even.csv", &csv);
+        cfg.roll_library.file = Some(even.clone());
+        assert!(RollLibrary::for_config(&cfg).is_ok());
+        cfg.roll_library.trajectories = 5;
+        let e = RollLibrary::for_config(&cfg).unwrap_err().to_string();
+        assert!(
+            e.contains(&even)
+                && e.contains("has 3 trajectories")
+                && e.contains("roll_library.trajectories = 5"),
+            "{e}"
+        );
+        // One pair (0 -> 15 deg) loses its trajectory 2.
+        let uneven: Vec<&str> = csv.lines().filter(|l| !l.starts_with("0,15,2,")).collect();
+        cfg.roll_library.file = Some(write("uneven.csv", &uneven.join("\n")));
+        cfg.roll_library.trajectories = 3;
+        let e = RollLibrary::for_config(&cfg).unwrap_err().to_string();
+        assert!(
+            e.contains("counts differ") && e.contains("(0 -> 15 deg) has 2") && e.contains("has 3"),
             "{e}"
         );
     }
