@@ -291,18 +291,21 @@ fn relative_roll_library_file_resolves_from_the_config_directory() {
     assert_eq!(paper().with_library_content("ab"), paper());
 }
 
+/// The names of the fields in which two configs differ.
+fn diff_fields(a: &Config, b: &Config) -> Vec<String> {
+    a.diff(b)
+        .iter()
+        .map(|d| d.split(':').next().unwrap_or_default().to_string())
+        .collect()
+}
+
 /// `tiny` is quick on a small regression problem and nothing else, so the
 /// tests that run it exercise quick's models, cost and protocol.
 #[test]
 fn tiny_is_quick_with_a_small_regression_problem() {
     let (quick, tiny) = (Config::preset("quick").unwrap(), Config::preset("tiny").unwrap());
-    let fields: Vec<String> = quick
-        .diff(&tiny)
-        .iter()
-        .map(|d| d.split(':').next().unwrap_or_default().to_string())
-        .collect();
     assert_eq!(
-        fields,
+        diff_fields(&quick, &tiny),
         [
             "partition.cells",
             "partition.points_per_cell",
@@ -322,13 +325,8 @@ fn standard_is_quick_with_finer_heading_cells() {
         Config::preset("quick").unwrap(),
         Config::preset("standard").unwrap(),
     );
-    let fields: Vec<String> = quick
-        .diff(&standard)
-        .iter()
-        .map(|d| d.split(':').next().unwrap_or_default().to_string())
-        .collect();
     assert_eq!(
-        fields,
+        diff_fields(&quick, &standard),
         ["partition.cells", "partition.points_per_cell"],
         "{:?}",
         quick.diff(&standard)
