@@ -103,7 +103,8 @@ impl AgreementPlan {
         (0..self.per_run).map(|j| self.warmup + j * self.every)
     }
 
-    fn rollout(&self) -> RolloutParams {
+    /// Rollout's parameters: the plan's N, H and seed, threshold 0.
+    pub(crate) fn rollout(&self) -> RolloutParams {
         RolloutParams {
             futures: self.futures,
             horizon: self.horizon,

@@ -345,17 +345,7 @@ fn an_independent_rollout_scores_like_the_replica() {
         runs: 40,
         ..small_agreement()
     };
-    let cand = crate::strategy::rollout::Rollout::new(
-        &k,
-        &base,
-        crate::strategy::rollout::RolloutParams {
-            futures: plan.futures,
-            horizon: plan.horizon,
-            threshold: 0.0,
-            seed: plan.seed,
-        },
-    )
-    .unwrap();
+    let cand = crate::strategy::rollout::Rollout::new(&k, &base, plan.rollout()).unwrap();
     let r = agreement(&cfg, &k, &cand, &base, &plan, &|_| {}).unwrap();
     let (c, p) = (r.candidate.regret, r.replica.regret);
     let se = (c.se.powi(2) + p.se.powi(2)).sqrt();

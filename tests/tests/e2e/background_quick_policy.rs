@@ -5,10 +5,10 @@
 //! CI trains quick at K = 4: the same code at quick's sizes (its mesh, 256
 //! cells of 1,100 points, roll library, fits; K only sets how many steps
 //! there are and how far each simulates), at 10 of quick's 55 simulated
-//! periods per point (SPEC 5: step k simulates K - k). The full K = 10 preset (about 205 CPU-seconds in this build)
-//! is `#[ignore]`d here and run with
-//! `cargo test -p tandem-e2e --test e2e -- --ignored` before a change that
-//! may move digests (docs/development.md).
+//! periods per point (SPEC 5: step k simulates K - k). The full K = 10
+//! preset (about 205 CPU-seconds in this build) is `#[ignore]`d here and
+//! run with `cargo test -p tandem-e2e --test e2e -- --ignored` before a
+//! change that may move digests (docs/development.md).
 
 use tandem::rmc::policy::Controller;
 use tandem::rmc::training::TrainingContext;

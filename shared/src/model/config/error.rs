@@ -22,8 +22,10 @@ pub enum ConfigError {
         #[source]
         source: std::io::Error,
     },
-    #[error("unknown preset `{0}` (known: paper, quick, standard, tiny)")]
-    UnknownPreset(String),
+    /// `known` lists [`PRESETS`](super::PRESETS), filled in where the name
+    /// is looked up (so the message cannot drift from the list).
+    #[error("unknown preset `{name}` (known: {known})")]
+    UnknownPreset { name: String, known: String },
 }
 
 pub(super) fn invalid(field: &str, rule: impl Into<String>) -> ConfigError {

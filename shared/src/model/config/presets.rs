@@ -27,7 +27,12 @@ impl Config {
             "quick" => QUICK_TOML,
             "standard" => STANDARD_TOML,
             "tiny" => TINY_TOML,
-            other => return Err(ConfigError::UnknownPreset(other.to_string())),
+            other => {
+                return Err(ConfigError::UnknownPreset {
+                    name: other.to_string(),
+                    known: PRESETS.join(", "),
+                })
+            }
         };
         Self::from_toml_str(text, &format!("<preset {name}>"))
     }

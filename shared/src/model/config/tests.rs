@@ -25,6 +25,12 @@ fn presets_are_valid_and_roundtrip() {
 }
 
 #[test]
+fn an_unknown_preset_lists_the_known_ones() {
+    let e = Config::preset("nope").unwrap_err().to_string();
+    assert_eq!(e, "unknown preset `nope` (known: paper, quick, standard, tiny)");
+}
+
+#[test]
 fn paper_preset_matches_spec() {
     let c = paper();
     assert_eq!(c.timing.ts, 2.0);
