@@ -85,10 +85,17 @@ pub struct BenchWorkersArgs {
     // across versions; `commands::bench::BENCH_PRESET`).
     #[command(flatten)]
     pub source: ConfigSource,
+    /// Where the jobs that the config takes inputs from live
+    /// (`iteration.base`, `regression.decoupled_values`): a
+    /// policy-iteration config benches its own tasks. The benched job
+    /// itself runs in a memory store.
+    #[command(flatten)]
+    pub store: StoreArg,
     /// Horizons K to run, comma-separated (same kernel and cells; K = 4
     /// gives tasks of realistic length in a few minutes, the preset's own K
-    /// the real job).
-    #[arg(long, value_name = "K,K,...", value_delimiter = ',', default_values_t = [4u64], value_parser = parse_at_least_one)]
+    /// the real job) [default: 4; 1 for a policy-iteration config, whose
+    /// one stationary step is the whole job].
+    #[arg(long, value_name = "K,K,...", value_delimiter = ',', value_parser = parse_at_least_one)]
     pub horizon: Vec<u64>,
     /// Worker counts to run, comma-separated.
     #[arg(long, value_name = "N,N,...", value_delimiter = ',', default_values_t = [1u32, 2])]

@@ -131,6 +131,23 @@ fn decoupled_features_train_deterministically_and_are_refused_by_name() {
     let pi_two = digest(&ok(&train(&pi_path, "pi2", "2", &[])));
     assert_eq!(pi_one, pi_two, "policy iteration on 1 and 2 workers");
     assert_eq!(pi_one, reference(&base, &pi), "policy iteration in process");
+    // `bench workers` benches the same tasks: its base read from the
+    // store, its horizon the job's one step, every mode's digest `tandem
+    // train`'s.
+    let bench = ok(&tandem(&[
+        "bench",
+        "workers",
+        "--config",
+        &pi_path,
+        "--store",
+        &store,
+        "--workers",
+        "1,2",
+    ]));
+    assert!(
+        bench.contains(&format!("all digests equal the single-process digest {pi_one}")),
+        "{bench}"
+    );
     let mut pi_longer = pi.clone();
     if let Some(it) = pi_longer.iteration.as_mut() {
         it.horizon = 4;

@@ -15,10 +15,11 @@ use crate::local::{self, ServeOptions};
 use anyhow::{anyhow, bail, Context, Result};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
+use tandem::model::config::LIBRARY_CONTENT_PREFIX;
 use tandem::rmc::training::TrainingContext;
 use tandem::store::{JobKind, Manifest, PolicyStore, MANIFEST_SCHEMA};
 use tandem::RollLibrary;
-use tandem_coordinator::job::{open_job, Job, JobContext, JobOptions, StartMode};
+use tandem_coordinator::job::{open_job, resolve_inputs, Dependency, Job, JobContext, JobOptions, StartMode};
 
 /// Iterations of [`reference_seconds`]' loops.
 const REFERENCE_ITERS: f64 = 5e7;
@@ -97,14 +98,19 @@ pub fn workers(args: &BenchWorkersArgs) -> Result<()> {
         bail!("--workers: give worker counts of at least 1, e.g. --workers 1,2");
     }
     let base = super::resolve_config(&bench_source(&args.source))?;
+    let horizons = match (&args.horizon[..], &base.iteration) {
+        ([], None) => vec![4],
+        ([], Some(_)) => vec![1],
+        (h, _) => h.to_vec(),
+    };
     if let Some(mode) = &args.only {
-        let [h] = args.horizon[..] else {
+        let [h] = horizons[..] else {
             bail!("--only runs one horizon; give a single --horizon");
         };
         let mut cfg = base.clone();
         cfg.timing.horizon = h as usize;
         cfg.validate()?;
-        let r = run_mode(&cfg, mode)?;
+        let r = run_mode(&cfg, &args.store.store, mode)?;
         println!(
             "{RESULT} wall={} cpu={} digest={} tasks={} transitions={} cells={} points={}",
             r.wall, r.cpu, r.digest, r.tasks, r.transitions, r.cells, r.points
@@ -112,7 +118,7 @@ pub fn workers(args: &BenchWorkersArgs) -> Result<()> {
         return Ok(());
     }
     let before = (reference_seconds(), memory_reference_ns());
-    for &h in &args.horizon {
+    for &h in &horizons {
         let mut cfg = base.clone();
         cfg.timing.horizon = h as usize;
         cfg.validate()?;
@@ -143,10 +149,28 @@ struct ModeResult {
 
 /// Runs `mode` (`single`: the in-process pass on one thread, `singleN` on
 /// N threads; `N`: N local workers of one thread over loopback gRPC) in
-/// this process.
-fn run_mode(cfg: &tandem::Config, mode: &str) -> Result<ModeResult> {
+/// this process. The jobs the config takes inputs from (a
+/// policy-iteration base, feature tables) are read from `inputs_store`,
+/// so every mode benches the same tasks that `tandem train` runs.
+fn run_mode(cfg: &tandem::Config, inputs_store: &str, mode: &str) -> Result<ModeResult> {
     let lib = RollLibrary::for_config(cfg)?;
-    let ctx = Arc::new(TrainingContext::new(cfg, &lib)?);
+    let rt = super::server_runtime()?;
+    let names_inputs = Dependency::ALL.iter().any(|d| d.named_in(cfg).is_some());
+    // Without inputs from other jobs the user's store is never opened.
+    let (cfg, deps) = if names_inputs {
+        let inputs = PolicyStore::open(inputs_store)?;
+        let r = rt.block_on(resolve_inputs(&inputs, cfg, &lib, JobKind::Coordinated))?;
+        // The distributed modes open the job in a memory store: it gets
+        // the input blobs the resolved config names by content.
+        (r.config, Some((inputs, r.dependencies)))
+    } else {
+        (cfg.clone(), None)
+    };
+    let cfg = &cfg;
+    let ctx = Arc::new(match &deps {
+        Some((_, d)) => TrainingContext::with_inputs(cfg, &lib, d.decoupled.clone(), d.base.clone())?,
+        None => TrainingContext::new(cfg, &lib)?,
+    });
     let horizon = cfg.timing.horizon;
     let tasks: usize = (0..horizon).map(|k| ctx.tasks(k).len()).sum();
     let transitions: u64 = (0..horizon).map(|k| ctx.transitions(k)).sum();
@@ -173,8 +197,10 @@ fn run_mode(cfg: &tandem::Config, mode: &str) -> Result<ModeResult> {
             Ok(n) if n > 0 => n,
             _ => bail!("--only {mode}: expected `single`, `singleN` or a worker count of at least 1"),
         };
-        let rt = super::server_runtime()?;
         let store = PolicyStore::open("memory://")?;
+        if let Some((inputs, _)) = &deps {
+            rt.block_on(copy_inputs(inputs, &store, cfg))?;
+        }
         let opened = rt.block_on(open_job(
             &store,
             &format!("bench-{n}"),
@@ -209,6 +235,25 @@ fn run_mode(cfg: &tandem::Config, mode: &str) -> Result<ModeResult> {
     })
 }
 
+/// Copies the blobs that `cfg` (resolved: inputs named by content) takes
+/// from other jobs from `from` into `to`.
+async fn copy_inputs(from: &PolicyStore, to: &PolicyStore, cfg: &tandem::Config) -> Result<()> {
+    for d in Dependency::ALL {
+        let Some(hex) = d
+            .named_in(cfg)
+            .and_then(|n| n.strip_prefix(LIBRARY_CONTENT_PREFIX))
+        else {
+            continue;
+        };
+        let bytes = from
+            .get_blob(hex)
+            .await
+            .with_context(|| format!("{} = {hex}", d.field()))?;
+        to.put_blob(&bytes).await?;
+    }
+    Ok(())
+}
+
 /// The benchmark's problem when none is named: `quick`, not the default
 /// preset, so that figures and the K = 4 reference digest (`7e874277…`)
 /// compare across versions whatever the default becomes.
@@ -234,6 +279,7 @@ fn child(args: &BenchWorkersArgs, h: u64, mode: &str) -> Result<ModeResult> {
     if let Some(c) = &source.config {
         cmd.arg("--config").arg(c);
     }
+    cmd.args(["--store", &args.store.store]);
     let out = cmd
         .stderr(std::process::Stdio::inherit())
         .output()
