@@ -40,6 +40,8 @@ pub struct StrategyResults {
     /// Separation angle of every steady step, [`GAMMA_BINS`] bins over [0, pi].
     pub gamma: Vec<u64>,
     pub ranges: Histogram2d,
+    /// Steady states outside the strategy's domain.
+    pub outside: DomainExits,
     /// World-frame record of the plan's sample run.
     pub sample: SampleRun,
     pub transient: TransientStats,
@@ -64,6 +66,7 @@ pub(super) struct Acc {
     step_cost: LogHistogram,
     gamma: Vec<u64>,
     ranges: Histogram2d,
+    outside: DomainExits,
     sample: Option<SampleRun>,
 }
 
@@ -75,6 +78,7 @@ impl Acc {
             step_cost: LogHistogram::new(COST_HIST_LO, COST_HIST_HI, COST_BIN_WIDTH),
             gamma: vec![0; GAMMA_BINS],
             ranges: Histogram2d::new(plan.range_max, RANGE_BINS),
+            outside: DomainExits::default(),
             sample: None,
         }
     }
@@ -87,6 +91,7 @@ impl Acc {
             *a += b;
         }
         self.ranges.merge(&o.ranges);
+        self.outside.merge(&o.outside);
         self.sample = self.sample.or(o.sample);
         self
     }
@@ -127,6 +132,8 @@ pub(super) fn steady_run(
         &mut |v| {
             if let Some(t) = v.target.as_ref().filter(|_| v.step < plan.sample_steps) {
                 sample.push((v.step + 1) as f64 * plan.ts, t, v.state, v.cost, rolls);
+                // As `sample_run` counts them, so the record is the same.
+                sample.outside.add(strategy.outside_domain(v.state));
             }
             // Steps warmup+1 ..= steps (cost after the transition).
             if v.step < plan.warmup {
@@ -145,6 +152,7 @@ pub(super) fn steady_run(
             acc.step_cost.add(r.cost);
             acc.gamma[gamma_bin(r.gamma)] += 1;
             acc.ranges.add(r.rho[0], r.rho[1]);
+            acc.outside.add(strategy.outside_domain(v.state));
             if plan.keep_steps {
                 kept.push(r);
             }
@@ -317,6 +325,7 @@ pub fn evaluate(
             step_cost,
             gamma,
             ranges,
+            outside,
             sample,
         } = acc;
         runs.sort_by_key(|r| r.run);
@@ -328,6 +337,7 @@ pub fn evaluate(
             step_cost,
             gamma,
             ranges,
+            outside,
             // validate() puts the sample run among the runs.
             sample: sample.unwrap_or_else(|| SampleRun::new(strategy.name(), plan.sample_run)),
             transient,

@@ -8,7 +8,7 @@ use crate::model::roll::RollSet;
 use crate::model::state::State;
 use crate::model::target::TargetState;
 use crate::strategy::closed_loop::{initial_condition, run_closed_loop, run_stream};
-use crate::strategy::Strategy;
+use crate::strategy::{Strategy, DOMAIN_FIELDS};
 use serde::{Deserialize, Serialize};
 
 /// Time averages of one steady-state run (over the steps after warm-up).
@@ -46,6 +46,51 @@ impl StepRecord {
     }
 }
 
+/// How often states left a strategy's domain
+/// ([`Strategy::outside_domain`]): where a fitted policy clamps, its
+/// decisions are extrapolations of the fit.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct DomainExits {
+    /// States seen (an evaluation's: after the warm-up).
+    pub states: u64,
+    /// Those outside the domain in any coordinate.
+    pub any: u64,
+    /// Those outside it along each of [`DOMAIN_FIELDS`].
+    pub by_field: [u64; DOMAIN_FIELDS.len()],
+}
+
+impl DomainExits {
+    pub fn add(&mut self, bits: u8) {
+        self.states += 1;
+        self.any += u64::from(bits != 0);
+        for (i, n) in self.by_field.iter_mut().enumerate() {
+            *n += u64::from(bits >> i & 1);
+        }
+    }
+
+    pub(super) fn merge(&mut self, o: &DomainExits) {
+        self.states += o.states;
+        self.any += o.any;
+        for (a, b) in self.by_field.iter_mut().zip(&o.by_field) {
+            *a += b;
+        }
+    }
+
+    /// The share of states outside the domain.
+    pub fn share(&self) -> f64 {
+        self.any as f64 / self.states.max(1) as f64
+    }
+
+    /// Each coordinate's share, in [`DOMAIN_FIELDS`] order.
+    pub fn field_shares(&self) -> Vec<(&'static str, f64)> {
+        DOMAIN_FIELDS
+            .iter()
+            .zip(&self.by_field)
+            .map(|(f, n)| (*f, *n as f64 / self.states.max(1) as f64))
+            .collect()
+    }
+}
+
 /// A run in the world frame: x east, y north (m), headings counter-
 /// clockwise from east (rad). Index 0 is the start, index t the state
 /// after step t.
@@ -64,6 +109,10 @@ pub struct SampleRun {
     pub gamma: Vec<f64>,
     /// m^2.
     pub cost: Vec<f64>,
+    /// Its states after each step outside the strategy's domain (not in
+    /// figure data: a count, not a record).
+    #[serde(skip)]
+    pub outside: DomainExits,
 }
 
 impl SampleRun {
@@ -77,6 +126,7 @@ impl SampleRun {
             rho: Vec::new(),
             gamma: Vec::new(),
             cost: Vec::new(),
+            outside: DomainExits::default(),
         }
     }
 
@@ -146,6 +196,7 @@ pub fn sample_run(
         if let Some(t) = &v.target {
             rec.push((v.step + 1) as f64 * ts, t, v.state, v.cost, rolls);
         }
+        rec.outside.add(strategy.outside_domain(v.state));
     });
     rec
 }

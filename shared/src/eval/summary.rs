@@ -26,7 +26,18 @@ pub struct StrategySummary {
     pub mean_gamma_deg: f64,
     pub mean_rho1: f64,
     pub mean_rho2: f64,
+    /// Share of steady states outside the strategy's domain (where a
+    /// fitted policy clamps), and per coordinate; 0 for strategies that
+    /// have none. Absent in summaries written before 2026-12-24.
+    #[serde(default)]
+    pub outside_domain: f64,
+    #[serde(default)]
+    pub outside_domain_by_field: BTreeMap<String, f64>,
 }
+
+/// Above this share of steady states outside its domain a strategy's
+/// evaluation warns: its decisions there are extrapolations.
+pub const OUTSIDE_DOMAIN_WARN: f64 = 0.01;
 
 /// `reference - baseline` of the time-averaged cost, paired on run index.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -77,6 +88,36 @@ pub(super) fn mean_std(x: impl Iterator<Item = f64> + Clone) -> (f64, f64, usize
     (m, v.sqrt(), n)
 }
 
+impl StrategySummary {
+    /// The warning an evaluation prints for this strategy, if its states
+    /// left its domain more often than [`OUTSIDE_DOMAIN_WARN`].
+    pub fn domain_warning(&self) -> Option<String> {
+        let fields = self.outside_domain_by_field.iter().map(|(k, f)| (k.as_str(), *f));
+        domain_warning(&self.name, self.outside_domain, fields)
+    }
+}
+
+/// The warning for a strategy `name` whose states left its domain in a
+/// `share` of states (per coordinate: `fields`), if above
+/// [`OUTSIDE_DOMAIN_WARN`] (`tandem eval` and `tandem simulate` print it).
+pub fn domain_warning<'a>(
+    name: &str,
+    share: f64,
+    fields: impl Iterator<Item = (&'a str, f64)>,
+) -> Option<String> {
+    (share > OUTSIDE_DOMAIN_WARN).then(|| {
+        let fields: Vec<String> = fields
+            .filter(|(_, f)| *f > 0.0)
+            .map(|(k, f)| format!("{k} {:.1}%", 100.0 * f))
+            .collect();
+        format!(
+            "{name}: {:.1}% of states are outside its domain ({}), where it clamps: its decisions there extrapolate the fit; a wider domain (mesh.rho_mean, mesh.rho_std; docs/aircraft.md) may fly better",
+            100.0 * share,
+            fields.join(", ")
+        )
+    })
+}
+
 impl Summary {
     pub fn new(r: &EvalResults) -> Self {
         let steady = r.plan.steady_steps();
@@ -100,6 +141,14 @@ impl Summary {
                     mean_gamma_deg: avg(&|x| x.mean_gamma).to_degrees(),
                     mean_rho1: avg(&|x| x.mean_rho[0]),
                     mean_rho2: avg(&|x| x.mean_rho[1]),
+                    outside_domain: s.outside.share(),
+                    outside_domain_by_field: s
+                        .outside
+                        .field_shares()
+                        .into_iter()
+                        .filter(|(_, f)| *f > 0.0)
+                        .map(|(k, f)| (k.to_string(), f))
+                        .collect(),
                 }
             })
             .collect();

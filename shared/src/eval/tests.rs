@@ -1,6 +1,7 @@
 //! Tests of the evaluation protocol.
 use super::*;
 use crate::model::config::Config;
+use crate::model::state::{JointAction, State};
 use crate::num::rng::{Purpose, Stream};
 use crate::strategy::closed_loop::initial_condition;
 use crate::strategy::closed_loop::{simulate_runs, GreedyStrategy, RandomStrategy};
@@ -409,4 +410,69 @@ fn bad_agreement_plans_name_their_field() {
             other => panic!("{field}: {other:?}"),
         }
     }
+}
+
+/// A strategy whose domain is a disc of 80 m around the target for UAV 1:
+/// the evaluation counts the steady states outside it, per coordinate.
+struct Disc<'a>(&'a dyn Strategy);
+
+impl Strategy for Disc<'_> {
+    fn name(&self) -> &str {
+        "disc"
+    }
+    fn decide(&self, s: &State, run: u64, step: usize) -> JointAction {
+        self.0.decide(s, run, step)
+    }
+    fn outside_domain(&self, s: &State) -> u8 {
+        u8::from(s.uav[0].x.hypot(s.uav[0].y) > 80.0)
+    }
+}
+
+#[test]
+fn states_outside_a_strategys_domain_are_counted_and_warned_about() {
+    let (cfg, k) = setup();
+    let standoff = StandoffStrategy::new(&cfg);
+    let disc = Disc(&standoff);
+    let mut plan = small_plan(&cfg);
+    plan.keep_steps = true;
+    let strategies: [&dyn Strategy; 2] = [&standoff, &disc];
+    let r = evaluate(&cfg, &k, &strategies, &plan, &|_| {}).unwrap();
+    let (plain, disc) = (&r.strategies[0], &r.strategies[1]);
+    let steady = (plan.runs * plan.steady_steps()) as u64;
+    assert_eq!(
+        plain.outside,
+        DomainExits {
+            states: steady,
+            ..Default::default()
+        }
+    );
+    // Recounted from the kept steps' ranges: the same states.
+    let far: u64 = disc
+        .steps
+        .iter()
+        .flatten()
+        .flatten()
+        .map(|r| u64::from(r.rho[0] > 80.0))
+        .sum();
+    assert!(
+        far > 0 && far < steady,
+        "the test needs states on both sides: {far} of {steady}"
+    );
+    assert_eq!(disc.outside.states, steady);
+    assert_eq!(
+        (disc.outside.any, disc.outside.by_field),
+        (far, [far, 0, 0, 0, 0])
+    );
+    let summary = Summary::new(&r);
+    let share = far as f64 / steady as f64;
+    assert_eq!(summary.strategies[1].outside_domain, share);
+    assert!(summary.strategies[0].domain_warning().is_none());
+    let w = summary.strategies[1].domain_warning().unwrap();
+    assert!(
+        w.starts_with(&format!(
+            "disc: {:.1}% of states are outside its domain (x1 ",
+            100.0 * share
+        )),
+        "{w}"
+    );
 }

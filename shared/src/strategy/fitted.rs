@@ -12,4 +12,9 @@ impl Strategy for Controller {
     fn decide(&self, s: &State, _run: u64, _step: usize) -> JointAction {
         Controller::decide(self, s)
     }
+    fn outside_domain(&self, s: &State) -> u8 {
+        self.out_of_domain(s)
+            .iter()
+            .fold(0, |bits, o| bits | crate::strategy::domain_bit(o.field))
+    }
 }

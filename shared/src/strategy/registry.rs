@@ -178,6 +178,9 @@ impl Strategy for Input<'_> {
     ) -> crate::model::state::JointAction {
         self.0.decide(s, run, step)
     }
+    fn outside_domain(&self, s: &crate::model::state::State) -> u8 {
+        self.0.outside_domain(s)
+    }
 }
 
 #[cfg(test)]

@@ -216,6 +216,11 @@ impl Strategy for Rollout<'_> {
     fn decide(&self, s: &State, run: u64, step: usize) -> JointAction {
         self.decide_full(s, run, step).action
     }
+    /// The base's: rollout simulates from any state, but its futures
+    /// follow the base, which clamps there.
+    fn outside_domain(&self, s: &State) -> u8 {
+        self.base.outside_domain(s)
+    }
 }
 
 #[cfg(test)]

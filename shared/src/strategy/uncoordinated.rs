@@ -49,4 +49,19 @@ impl Strategy for UncoordinatedStrategy {
             self.decide_uav(1, &s.uav[1], s.v),
         ])
     }
+    /// Positions beyond the grid's half-width (there the nearest grid
+    /// point is on its edge); speeds beyond the grid's span.
+    fn outside_domain(&self, s: &State) -> u8 {
+        let half = self.grid.half() as f64 * self.grid.position_step;
+        let (v_lo, v_hi) = (
+            self.grid.v_min,
+            self.grid.v_min + (self.grid.speeds - 1) as f64 * self.grid.speed_step,
+        );
+        let mut bits = 0;
+        for (j, u) in s.uav.iter().enumerate() {
+            bits |= u8::from(u.x.abs() > half) << (2 * j);
+            bits |= u8::from(u.y.abs() > half) << (2 * j + 1);
+        }
+        bits | (u8::from(s.v < v_lo || s.v > v_hi) << 4)
+    }
 }

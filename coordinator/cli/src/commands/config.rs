@@ -6,5 +6,5 @@ use anyhow::Result;
 
 pub fn show(src: &ConfigSource) -> Result<()> {
     let cfg = super::resolve_config(src)?;
-    output::emit(None, &cfg.to_toml())
+    output::emit(None, &cfg.to_toml_for_editing())
 }

@@ -167,6 +167,9 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     let fd = FigureData::new(&results);
     write_outputs(&args.out, &results, &summary, &fd)?;
     print!("{}", table_text(&summary));
+    for w in summary.strategies.iter().filter_map(|s| s.domain_warning()) {
+        eprintln!("warning: {w}");
+    }
     eprintln!(
         "evaluated {} strategies x ({} + {} transient) runs in {secs:.1} s; wrote {}",
         strategies.len(),

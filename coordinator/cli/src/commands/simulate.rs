@@ -4,7 +4,7 @@ use crate::cli::{RolloutBase, SimulateArgs};
 use crate::output;
 use anyhow::{anyhow, Result};
 use std::fmt::Write as _;
-use tandem::eval::{sample_run, SampleRun};
+use tandem::eval::{domain_warning, sample_run, SampleRun};
 use tandem::rmc::policy::Controller;
 use tandem::strategy::registry;
 use tandem::TransitionKernel;
@@ -63,13 +63,18 @@ pub fn run(args: &SimulateArgs) -> Result<()> {
         crate::figures::draw_simulation(p, &rec, cfg.timing.ts)?;
     }
     let n = rec.cost.len().saturating_sub(1).max(1) as f64;
+    let out = &rec.outside;
     eprintln!(
-        "{} steps of {}: mean cost {:.2} m^2 (steps 1..={}); {per_step_ms:.3} ms per step on one thread",
+        "{} steps of {}: mean cost {:.2} m^2 (steps 1..={}); {per_step_ms:.3} ms per step on one thread; {:.1}% of states outside the strategy's domain",
         args.steps,
         rec.strategy,
         rec.cost.iter().skip(1).sum::<f64>() / n,
-        args.steps
+        args.steps,
+        100.0 * out.share()
     );
+    if let Some(w) = domain_warning(&rec.strategy, out.share(), out.field_shares().into_iter()) {
+        eprintln!("warning: {w}");
+    }
     Ok(())
 }
 

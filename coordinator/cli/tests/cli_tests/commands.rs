@@ -120,6 +120,12 @@ fn config_show_round_trips_the_paper_preset() {
     let out = ok(&["config", "show", "--preset", "paper"]);
     let parsed = Config::from_toml_str(&out, "stdout").expect("output parses");
     assert_eq!(parsed, Config::preset("paper").unwrap());
+    // The fields derived from the aircraft are printed commented out, so a
+    // config edited from this output follows its aircraft.
+    assert!(out.contains("\n# rho_mean = 70.0  # derived"), "{out}");
+    let faster = out.replace("airspeed_mean = 18.0", "airspeed_mean = 22.0");
+    let f = Config::from_toml_str(&faster, "edited").unwrap();
+    assert_eq!((f.mesh.rho_mean, f.uncoordinated.position_max), (92.7, 300.0));
     // Default is `standard`.
     let out = ok(&["config", "show"]);
     assert_eq!(

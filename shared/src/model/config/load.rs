@@ -2,9 +2,36 @@
 //! files (bounded, a relative roll library resolved against the file's
 //! directory), and the stored form that names a library by content.
 
+use super::domain::DERIVED_FIELDS;
 use super::error::{invalid, ConfigError, MAX_CONFIG_BYTES};
 use super::sections::{Config, LIBRARY_CONTENT_PREFIX};
+use serde::Deserialize;
 use std::path::Path;
+
+/// Puts a placeholder where `table` leaves out a field of
+/// [`DERIVED_FIELDS`] (so the sections deserialise as they are) and returns
+/// those fields' indices, for [`Config::derive_absent`] to replace. A
+/// section that is absent as a whole counts for `uncoordinated` (it has a
+/// default) and is left to serde's error for `mesh` (it has none).
+fn fill_placeholders(table: &mut toml::Table) -> Vec<usize> {
+    let mut absent = Vec::new();
+    for (i, (section, key)) in DERIVED_FIELDS.iter().enumerate() {
+        let sec = match table.get_mut(*section) {
+            Some(toml::Value::Table(t)) => t,
+            None if *section == "uncoordinated" => {
+                // Derived over the section's default grid.
+                absent.push(i);
+                continue;
+            }
+            _ => continue,
+        };
+        if !sec.contains_key(*key) {
+            sec.insert((*key).to_string(), toml::Value::Float(1.0));
+            absent.push(i);
+        }
+    }
+    absent
+}
 
 impl Config {
     /// A config as stored bytes (a file, a job's config blob): strict
@@ -19,11 +46,22 @@ impl Config {
     }
 
     /// Parses and validates TOML text; `origin` names the source in errors.
+    /// Fields of [`DERIVED_FIELDS`] that the text leaves out are derived
+    /// from the aircraft ([`Config::derived_domain`]).
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
-        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+        let parse = |e| ConfigError::Parse {
             path: origin.to_string(),
             source: Box::new(e),
-        })?;
+        };
+        let mut table: toml::Table = toml::from_str(text).map_err(parse)?;
+        let absent = fill_placeholders(&mut table);
+        let mut cfg: Config = if absent.is_empty() {
+            // Parsed from the text itself, so errors point at its lines.
+            toml::from_str(text).map_err(parse)?
+        } else {
+            Config::deserialize(toml::Value::Table(table)).map_err(parse)?
+        };
+        cfg.derive_absent(&absent);
         cfg.validate()?;
         Ok(cfg)
     }

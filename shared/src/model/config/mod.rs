@@ -4,6 +4,7 @@
 //! Units at this edge are the ones a user writes (degrees, metres, seconds);
 //! the `*_rad` helpers convert for the models, which work in radians.
 
+mod domain;
 mod error;
 mod load;
 mod plausible;
@@ -12,6 +13,7 @@ mod sections;
 mod toml_text;
 mod validate;
 
+pub use domain::{DerivedDomain, DERIVED_FIELDS, REFERENCE_AIRCRAFT, REFERENCE_DOMAIN};
 pub use error::{ConfigError, MAX_CONFIG_BYTES};
 pub use plausible::{Plausible, PLAUSIBLE};
 pub use presets::{DEFAULT_PRESET, PRESETS};

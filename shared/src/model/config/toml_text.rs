@@ -31,6 +31,33 @@ impl Config {
         toml::to_string_pretty(self).unwrap_or_else(|e| format!("# cannot serialise config: {e}\n"))
     }
 
+    /// The config as a user edits it (`tandem config show`): [`to_toml`]
+    /// with each field that is at its value derived from the aircraft
+    /// commented out, so that editing the aircraft moves it. Reads back as
+    /// the same config.
+    ///
+    /// [`to_toml`]: Self::to_toml
+    pub fn to_toml_for_editing(&self) -> String {
+        let derived = self.fields_at_derived_values();
+        let mut section = String::new();
+        let mut out = String::new();
+        for line in self.to_toml().lines() {
+            if let Some(name) = line.strip_prefix('[').and_then(|l| l.strip_suffix(']')) {
+                section = name.to_string();
+            }
+            let key = line.split_once(" = ").map(|(k, _)| k.trim());
+            if derived.iter().any(|(s, k)| *s == section && Some(*k) == key) {
+                out.push_str(&format!(
+                    "# {line}  # derived from the aircraft (uav, target); set it to fix it\n"
+                ));
+            } else {
+                out.push_str(line);
+                out.push('\n');
+            }
+        }
+        out
+    }
+
     /// The model fields (vehicles, roll library, `Ts`, target, sensor) in
     /// which `self` and `other` differ, as [`Config::diff`] words them: a
     /// baseline or feature source must share these with the job it serves.

@@ -303,6 +303,8 @@ fn out_of_domain_names_the_callers_fields_in_every_symmetry_mode() {
             let o = ctl.out_of_domain(&s);
             let fields: Vec<_> = o.iter().map(|o| o.field).collect();
             assert_eq!(fields, ["x1", "y2", "v"], "{mode:?} {s:?} {o:?}");
+            // As a strategy: the same fields as bits (x1 = 1, y2 = 8, v = 16).
+            assert_eq!(crate::strategy::Strategy::outside_domain(&ctl, &s), 1 | 8 | 16);
             assert_eq!((o[0].value, o[1].value, o[2].value), (1e300, s.uav[1].y, 100.0));
             for d in &o {
                 assert!(d.lo <= d.hi && d.clamped >= d.lo && d.clamped <= d.hi, "{d:?}");
