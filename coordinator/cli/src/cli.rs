@@ -61,9 +61,43 @@ pub enum Command {
 pub enum BenchCommand {
     /// 1, 2, ... local workers (one thread each) vs the single-process pass.
     Workers(BenchWorkersArgs),
+    /// Decision time as a distribution: the fitted policy, the decoupled
+    /// policy and rollout on it (unlimited and budgeted), one decision at a
+    /// time on one pinned CPU, idle and with another CPU saturated.
+    Decide(BenchDecideArgs),
     /// Time to find a job's newest manifest (what every resume and `policy`
     /// command does first) with a long manifest history.
     Store(BenchStoreArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchDecideArgs {
+    /// The coordinated job whose fitted policy is timed (its config is the
+    /// model rollout simulates).
+    #[arg(long, value_name = "JOB")]
+    pub job: String,
+    /// The uncoordinated job: the decoupled policy, and rollout's base.
+    #[arg(long, value_name = "JOB")]
+    pub uncoordinated: String,
+    #[command(flatten)]
+    pub store: StoreArg,
+    /// Decisions per strategy and condition (the states of one closed-loop
+    /// run of the decoupled policy).
+    #[arg(long, value_name = "N", default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(1..=10_000_000))]
+    pub decisions: u64,
+    /// Rollout's budgets, as fractions of its unlimited median decision
+    /// time in the same condition, comma-separated.
+    #[arg(long = "budget-fractions", value_name = "F,F,...", value_delimiter = ',', default_values_t = [0.1, 0.25, 0.5])]
+    pub fractions: Vec<f64>,
+    /// The CPU to pin the deciding thread to [default: the last one this
+    /// process may use]; the loaded condition spins another.
+    #[arg(long, value_name = "CPU")]
+    pub core: Option<usize>,
+    /// Seed of the states' run and of rollout's futures.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub rollout_params: RolloutArgs,
 }
 
 #[derive(Debug, Args)]

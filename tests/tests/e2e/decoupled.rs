@@ -148,6 +148,56 @@ fn decoupled_features_train_deterministically_and_are_refused_by_name() {
         bench.contains(&format!("all digests equal the single-process digest {pi_one}")),
         "{bench}"
     );
+    // `bench decide` times the fitted policy, the decoupled one and rollout
+    // on it, idle and loaded; budgeted rows report the futures reached.
+    let decide = ok(&tandem(&[
+        "bench",
+        "decide",
+        "--job",
+        "p",
+        "--uncoordinated",
+        "u",
+        "--store",
+        &store,
+        "--decisions",
+        "40",
+        "--budget-fractions",
+        "0.5",
+        "--rollout-futures",
+        "8",
+        "--rollout-horizon",
+        "2",
+    ]));
+    for row in [
+        "fitted (coordinated)",
+        "decoupled",
+        "rollout(decoupled) N 8 H 2",
+        "budget 50% of p50",
+    ] {
+        let rows = decide.lines().filter(|l| l.trim_start().starts_with(row)).count();
+        assert_eq!(rows, 2, "{row} idle and loaded: {decide}");
+    }
+    assert!(
+        decide.contains("8/8/8"),
+        "unlimited rollout scores all 8 futures: {decide}"
+    );
+    let refused = tandem(&[
+        "bench",
+        "decide",
+        "--job",
+        "p",
+        "--uncoordinated",
+        "u",
+        "--store",
+        &store,
+        "--budget-fractions",
+        "1.5",
+    ]);
+    let e = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success() && e.contains("--budget-fractions"),
+        "{e}"
+    );
     let mut pi_longer = pi.clone();
     if let Some(it) = pi_longer.iteration.as_mut() {
         it.horizon = 4;

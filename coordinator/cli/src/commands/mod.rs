@@ -2,6 +2,7 @@
 //! error for `main` to report.
 
 pub mod bench;
+pub mod bench_decide;
 pub mod config;
 pub mod cost;
 pub mod diagnose;
@@ -42,6 +43,7 @@ pub fn run(cmd: Command) -> Result<()> {
         Command::Store(StoreCommand::Verify { jobs, store }) => store::verify(&jobs, &store.store),
         Command::Bench(BenchCommand::Workers(args)) => bench::workers(&args),
         Command::Bench(BenchCommand::Store(args)) => bench::store(&args),
+        Command::Bench(BenchCommand::Decide(args)) => bench_decide::decide(&args),
         Command::Eval(args) => eval::run(&args),
         Command::Diagnose(args) => diagnose::run(&args),
         Command::Simulate(args) => simulate::run(&args),
