@@ -170,28 +170,17 @@ pub const MAX_CSV_BYTES: u64 = 64 << 20;
 /// checked before reading, anything else (a pipe, a device) is read only to
 /// `limit + 1` bytes.
 fn read_bounded(path: &str, limit: u64) -> Result<String, RollLibraryError> {
-    use std::io::Read as _;
-    let io = |e| RollLibraryError::Io {
-        origin: path.to_string(),
-        source: e,
-    };
-    let too_big = |size: String| RollLibraryError::Library {
-        origin: path.to_string(),
-        msg: format!(
-            "file is {size}, over the limit of {limit} bytes ({} MiB) for a roll library",
-            limit as f64 / (1u64 << 20) as f64
-        ),
-    };
-    let file = std::fs::File::open(path).map_err(io)?;
-    let meta = file.metadata().map_err(io)?;
-    if meta.is_file() && meta.len() > limit {
-        return Err(too_big(format!("{} bytes", meta.len())));
-    }
-    let mut bytes = Vec::new();
-    file.take(limit + 1).read_to_end(&mut bytes).map_err(io)?;
-    if bytes.len() as u64 > limit {
-        return Err(too_big(format!("more than {limit} bytes (not a regular file)")));
-    }
+    use crate::num::bounded::{self, BoundedError};
+    let bytes = bounded::read(std::path::Path::new(path), limit).map_err(|e| match e {
+        BoundedError::Io(source) => RollLibraryError::Io {
+            origin: path.to_string(),
+            source,
+        },
+        too_big @ BoundedError::TooLarge { .. } => RollLibraryError::Library {
+            origin: path.to_string(),
+            msg: format!("{too_big} for a roll library"),
+        },
+    })?;
     utf8(bytes, path)
 }
 

@@ -37,17 +37,12 @@ impl Config {
             source: e,
         };
         // Bounded, so a wrong path (`/dev/zero`, a disk image) fails at once.
-        let mut bytes = Vec::new();
-        std::io::Read::read_to_end(
-            &mut std::io::Read::take(std::fs::File::open(path).map_err(io)?, MAX_CONFIG_BYTES + 1),
-            &mut bytes,
-        )
-        .map_err(io)?;
-        if bytes.len() as u64 > MAX_CONFIG_BYTES {
-            return Err(io(std::io::Error::other(format!(
-                "larger than {MAX_CONFIG_BYTES} bytes: not a Tandem config (they are a few KB)"
-            ))));
-        }
+        let bytes = crate::num::bounded::read(path, MAX_CONFIG_BYTES).map_err(|e| match e {
+            crate::num::bounded::BoundedError::Io(e) => io(e),
+            too_big => io(std::io::Error::other(format!(
+                "larger than {MAX_CONFIG_BYTES} bytes: not a Tandem config (they are a few KB): {too_big}"
+            ))),
+        })?;
         let mut cfg = Self::from_toml_bytes(bytes, &path.display().to_string())?;
         if let Some(file) = &cfg.roll_library.file {
             if Path::new(file).is_relative() && !file.starts_with(LIBRARY_CONTENT_PREFIX) {
