@@ -46,20 +46,24 @@ impl Default for RolloutParams {
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum RolloutError {
-    #[error("rollout futures must be at least 2 (a standard error needs two), got {0}")]
+    #[error("rollout futures must be 2 (a standard error needs two) to {MAX_ROLLOUT_FUTURES}, got {0}")]
     Futures(usize),
-    #[error("rollout horizon must be at least 1 period, got {0}")]
+    #[error("rollout horizon must be 1 to {max} periods, got {0}", max = crate::model::config::MAX_HORIZON)]
     Horizon(usize),
     #[error("rollout threshold must be finite and >= 0 standard errors, got {0}")]
     Threshold(f64),
 }
 
+/// Futures per action of one rollout decision: 300x the default 32, and
+/// each decision simulates futures x actions x horizon periods.
+pub const MAX_ROLLOUT_FUTURES: u64 = 10_000;
+
 impl RolloutParams {
     pub fn validate(&self) -> Result<(), RolloutError> {
-        if self.futures < 2 {
+        if self.futures < 2 || self.futures as u64 > MAX_ROLLOUT_FUTURES {
             return Err(RolloutError::Futures(self.futures));
         }
-        if self.horizon == 0 {
+        if self.horizon == 0 || self.horizon as u64 > crate::model::config::MAX_HORIZON {
             return Err(RolloutError::Horizon(self.horizon));
         }
         if !self.threshold.is_finite() || self.threshold < 0.0 {

@@ -4,6 +4,7 @@
 //! Units at this edge are the ones a user writes (degrees, metres, seconds);
 //! the `*_rad` helpers convert for the models, which work in radians.
 
+mod bounds;
 mod error;
 mod load;
 mod plausible;
@@ -12,13 +13,19 @@ mod sections;
 mod toml_text;
 mod validate;
 
+pub use bounds::{
+    SizeBound, MAX_CELLS, MAX_CELLS_PER_AXIS, MAX_CHUNK_STATES, MAX_GREEDY_SAMPLES, MAX_HORIZON,
+    MAX_MESH_POINTS, MAX_POINTS_PER_CELL, MAX_RUNS, MAX_STEPS, MAX_TRAJECTORIES, MAX_UNCOORDINATED_SAMPLES,
+    SIZES,
+};
 pub use error::{ConfigError, MAX_CONFIG_BYTES};
 pub use plausible::{Plausible, PLAUSIBLE};
 pub use presets::{DEFAULT_PRESET, PRESETS};
 pub use sections::{
     Config, EvaluationConfig, IterationConfig, MeshConfig, PartitionConfig, RegressionConfig,
     RollLibraryConfig, SensorConfig, StandoffConfig, Symmetry, TargetConfig, Timing, UavConfig,
-    UncoordinatedConfig, LIBRARY_CONTENT_PREFIX, UNCOORDINATED_MAX_SIDE, UNCOORDINATED_MAX_STATES,
+    UncoordinatedConfig, LIBRARY_CONTENT_PREFIX, UNCOORDINATED_MAX_SIDE,
+    UNCOORDINATED_MAX_STATES,
 };
 pub use toml_text::as_toml;
 

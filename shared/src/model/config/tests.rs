@@ -376,3 +376,153 @@ fn iteration_section_rules() {
     bad.timing.horizon = 10;
     expect_field(&bad, "timing.horizon");
 }
+
+/// The TOML paths of every integer in a TOML value (arrays element-wise).
+fn integers(prefix: &str, v: &toml::Value, out: &mut Vec<String>) {
+    match v {
+        toml::Value::Table(t) => {
+            for (k, v) in t {
+                let key = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
+                integers(&key, v, out);
+            }
+        }
+        toml::Value::Array(a) => {
+            for (i, v) in a.iter().enumerate() {
+                integers(&format!("{prefix}[{i}]"), v, out);
+            }
+        }
+        toml::Value::Integer(_) => out.push(prefix.to_string()),
+        _ => {}
+    }
+}
+
+/// `path` (`a.b` or `a.b[i]`) of a TOML value set to the integer `n`.
+fn set_integer(v: &mut toml::Value, path: &str, n: i64) {
+    let (keys, index) = match path.split_once('[') {
+        Some((k, i)) => (k, Some(i.trim_end_matches(']').parse::<usize>().unwrap())),
+        None => (path, None),
+    };
+    let mut at = v;
+    for k in keys.split('.') {
+        at = at
+            .as_table_mut()
+            .unwrap()
+            .entry(k)
+            .or_insert(toml::Value::Integer(0));
+    }
+    match index {
+        Some(i) => at.as_array_mut().unwrap()[i] = toml::Value::Integer(n),
+        None => *at = toml::Value::Integer(n),
+    }
+}
+
+/// Tiny with every optional integer field present (iteration's rules
+/// need a one-step horizon), as TOML.
+fn tiny_with_optional_sizes() -> toml::Value {
+    let mut c = Config::preset("tiny").unwrap();
+    c.uncoordinated.horizon = Some(3);
+    c.timing.horizon = 1;
+    c.iteration = Some(IterationConfig {
+        horizon: 10,
+        base: "u".into(),
+    });
+    c.validate().unwrap();
+    toml::Value::try_from(&c).unwrap()
+}
+
+/// Every integer field but `seed` has a static bound, and every bound
+/// names a field the check visits.
+#[test]
+fn every_integer_field_has_a_size_bound() {
+    let v = tiny_with_optional_sizes();
+    let mut fields = Vec::new();
+    integers("", &v, &mut fields);
+    fields.retain(|f| f != "seed");
+    let c: Config = v.try_into().unwrap();
+    let visited: Vec<String> = c.size_fields().into_iter().map(|(f, _)| f).collect();
+    for f in &fields {
+        assert!(SizeBound::of(f).is_some(), "no size bound for {f}");
+        assert!(visited.contains(f), "{f} is never checked");
+    }
+    for b in SIZES {
+        assert!(fields.iter().any(|f| f == b.field), "{} is not a field", b.field);
+    }
+}
+
+/// Each integer field at its bound passes the size check and one above
+/// fails at load, naming the field, the value and the bound (these used
+/// to allocate until the process aborted: `timing.horizon = 1000000000`
+/// asked for 16 GB, `uncoordinated.samples = 1000000000` for 3.2 GB).
+#[test]
+fn every_integer_field_is_refused_past_its_bound() {
+    for b in SIZES {
+        let mut v = tiny_with_optional_sizes();
+        set_integer(&mut v, b.field, b.max as i64);
+        let c: Config = v.clone().try_into().unwrap();
+        c.check_sizes()
+            .unwrap_or_else(|e| panic!("{} at its bound: {e}", b.field));
+        set_integer(&mut v, b.field, b.max as i64 + 1);
+        let text = toml::to_string(&v).unwrap();
+        match Config::from_toml_str(&text, "x.toml") {
+            Err(ConfigError::Invalid { field, rule }) => {
+                assert_eq!(field, b.field, "{rule}");
+                assert!(
+                    rule.contains(&(b.max + 1).to_string()) && rule.contains(&b.max.to_string()),
+                    "{field}: {rule}"
+                );
+            }
+            other => panic!("{} = {}: {other:?}", b.field, b.max + 1),
+        }
+    }
+    // The cases the issue found, as a user writes them.
+    for (from, to, field) in [
+        ("\nhorizon = 3\n", "\nhorizon = 1000000000\n", "timing.horizon"),
+        (
+            "\nsamples = 200\n",
+            "\nsamples = 1000000000\n",
+            "uncoordinated.samples",
+        ),
+    ] {
+        let text = Config::preset("tiny").unwrap().to_toml();
+        assert!(text.contains(from), "{text}");
+        let e = Config::from_toml_str(&text.replacen(from, to, 1), "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(field) && e.contains("1000000000"), "{e}");
+    }
+}
+
+/// The products that size the mesh are bounded too, and every preset
+/// passes every bound with room for ten times its sizes.
+#[test]
+fn mesh_products_are_bounded_and_presets_pass_with_room() {
+    let mut c = Config::preset("tiny").unwrap();
+    c.regression.symmetry = Symmetry::None;
+    c.partition.cells = [2, 2, 128, 2, 2, 128, 1];
+    expect_field(&c, "partition.cells");
+    let mut c = paper();
+    c.partition.points_per_cell = 1_000_000;
+    expect_field(&c, "partition.points_per_cell");
+    for name in PRESETS {
+        let c = Config::preset(name).unwrap();
+        for (field, x) in c.size_fields() {
+            let b = SizeBound::of(&field).unwrap();
+            assert!(
+                x * 10 <= b.max || b.max == 2,
+                "{name}: {field} = {x}, bound {}",
+                b.max
+            );
+        }
+        let cells: u64 = c.partition.cells.iter().map(|&n| n as u64).product();
+        assert!(cells * 10 <= MAX_CELLS, "{name}");
+        assert!(
+            cells * c.partition.points_per_cell as u64 * 10 <= MAX_MESH_POINTS,
+            "{name}"
+        );
+    }
+}
+

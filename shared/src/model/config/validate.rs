@@ -3,6 +3,7 @@
 //! (per section, roll set, grids dividing their spans). Separate from the
 //! section structs so the data stays plain and the rules read in one place.
 
+use super::bounds::{SizeBound, MAX_CELLS, MAX_HORIZON, MAX_MESH_POINTS};
 use super::error::{invalid, ConfigError};
 use super::plausible::{show, Plausible};
 use super::sections::{
@@ -68,6 +69,74 @@ impl Config {
         v
     }
 
+    /// Every integer field but `seed`, with its TOML path (arrays
+    /// element-wise; optional fields when present).
+    pub(super) fn size_fields(&self) -> Vec<(String, u64)> {
+        let mut v: Vec<(String, u64)> = Vec::new();
+        let mut one = |name: &str, x: usize| v.push((name.to_string(), x as u64));
+        one("timing.horizon", self.timing.horizon);
+        one("roll_library.trajectories", self.roll_library.trajectories);
+        for (i, &n) in self.partition.cells.iter().enumerate() {
+            one(&format!("partition.cells[{i}]"), n);
+        }
+        one("partition.points_per_cell", self.partition.points_per_cell);
+        let e = &self.evaluation;
+        one("evaluation.runs", e.runs);
+        one("evaluation.steps", e.steps);
+        one("evaluation.warmup", e.warmup);
+        one("evaluation.transient_runs", e.transient_runs);
+        one("evaluation.greedy_samples", e.greedy_samples);
+        let n = &self.uncoordinated;
+        one("uncoordinated.samples", n.samples);
+        if let Some(h) = n.horizon {
+            one("uncoordinated.horizon", h);
+        }
+        one("uncoordinated.chunk_states", n.chunk_states);
+        if let Some(it) = &self.iteration {
+            one("iteration.horizon", it.horizon);
+        }
+        v
+    }
+
+    /// Every integer field within its static bound ([`SIZES`]), and the
+    /// products that size the mesh: checked before any rule computes
+    /// with them, so nothing downstream allocates an absurd size.
+    ///
+    /// [`SIZES`]: super::SIZES
+    pub(super) fn check_sizes(&self) -> Result<(), ConfigError> {
+        for (field, x) in self.size_fields() {
+            let Some(b) = SizeBound::of(&field) else {
+                // Unreachable: a test ties the table to every integer field.
+                continue;
+            };
+            if x > b.max {
+                return Err(invalid(
+                    &field,
+                    format!("{x} is over the bound {} ({})", b.max, b.why),
+                ));
+            }
+        }
+        // Each factor is bounded above, so the products fit a u64.
+        let cells: u64 = self.partition.cells.iter().map(|&n| n as u64).product();
+        if cells > MAX_CELLS {
+            return Err(invalid(
+                "partition.cells",
+                format!("{cells} cells in all, over the bound {MAX_CELLS}"),
+            ));
+        }
+        let points = cells * self.partition.points_per_cell as u64;
+        if points > MAX_MESH_POINTS {
+            return Err(invalid(
+                "partition.points_per_cell",
+                format!(
+                    "{cells} cells x {} points = {points} mesh points, over the bound {MAX_MESH_POINTS}",
+                    self.partition.points_per_cell
+                ),
+            ));
+        }
+        Ok(())
+    }
+
     /// Every floating-point field inside its [`PLAUSIBLE`] range.
     ///
     /// [`PLAUSIBLE`]: super::PLAUSIBLE
@@ -90,6 +159,7 @@ impl Config {
 
     /// Checks every rule SPEC implies; the first violation is returned.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        self.check_sizes()?;
         self.check_plausible()?;
         let t = &self.timing;
         positive("timing.ts", t.ts)?;
@@ -278,7 +348,7 @@ impl Config {
 
 /// Periods per policy-iteration path: far beyond any useful look-ahead
 /// (rollout's 10), low enough that a typo cannot ask for years of work.
-pub const MAX_ITERATION_HORIZON: usize = 1000;
+pub const MAX_ITERATION_HORIZON: usize = MAX_HORIZON as usize;
 
 /// An uncoordinated job named in a config: a job name, or the content
 /// hash a job stores in its place.
