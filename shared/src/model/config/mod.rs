@@ -24,7 +24,7 @@ pub use presets::{DEFAULT_PRESET, PRESETS};
 pub use sections::{
     Config, EvaluationConfig, IterationConfig, MeshConfig, PartitionConfig, RegressionConfig,
     RollLibraryConfig, SensorConfig, StandoffConfig, Symmetry, TargetConfig, Timing, UavConfig,
-    UncoordinatedConfig, LIBRARY_CONTENT_PREFIX, UNCOORDINATED_MAX_SIDE,
+    UncoordinatedConfig, FIXED_ARRAYS, LIBRARY_CONTENT_PREFIX, UNCOORDINATED_MAX_SIDE,
     UNCOORDINATED_MAX_STATES,
 };
 pub use toml_text::as_toml;

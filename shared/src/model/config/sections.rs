@@ -5,6 +5,86 @@
 
 use serde::{Deserialize, Serialize};
 
+/// Every fixed-length array of the config with its length, as errors and
+/// docs name it.
+pub const FIXED_ARRAYS: &[(&str, usize)] = &[
+    ("uav.altitudes", 2),
+    ("roll_library.wn", 2),
+    ("roll_library.zeta", 2),
+    ("partition.cells", 7),
+    ("evaluation.transient_z0", 9),
+];
+
+/// Fixed-length arrays read exactly, in both directions: serde's own
+/// array impl stops after `N` elements and TOML let the rest go unread,
+/// so `cells` with 8 entries loaded as its first 7 (and trained with that
+/// config's digest). Read as a tuple, as serde's impl does, so binary
+/// formats (postcard, no length prefix) keep their layout.
+mod exact {
+    use serde::de::{Deserialize, Deserializer, Error, IgnoredAny, SeqAccess, Visitor};
+    use std::marker::PhantomData;
+
+    struct Exact<T, const N: usize> {
+        field: &'static str,
+        item: PhantomData<T>,
+    }
+
+    impl<'de, T: Deserialize<'de> + Copy + Default, const N: usize> Visitor<'de> for Exact<T, N> {
+        type Value = [T; N];
+
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            write!(f, "`{}`: an array of exactly {N} values", self.field)
+        }
+
+        fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<[T; N], A::Error> {
+            let wrong = |got: usize| {
+                A::Error::custom(format!(
+                    "`{}` must have exactly {N} values, got {got}",
+                    self.field
+                ))
+            };
+            let mut out = [T::default(); N];
+            for (i, slot) in out.iter_mut().enumerate() {
+                *slot = seq.next_element()?.ok_or_else(|| wrong(i))?;
+            }
+            let mut extra = 0;
+            while seq.next_element::<IgnoredAny>()?.is_some() {
+                extra += 1;
+            }
+            if extra > 0 {
+                return Err(wrong(N + extra));
+            }
+            Ok(out)
+        }
+    }
+
+    fn read<'de, D: Deserializer<'de>, T: Deserialize<'de> + Copy + Default, const N: usize>(
+        d: D,
+        field: &'static str,
+    ) -> Result<[T; N], D::Error> {
+        d.deserialize_tuple(
+            N,
+            Exact {
+                field,
+                item: PhantomData,
+            },
+        )
+    }
+
+    macro_rules! exact {
+        ($name:ident, $t:ty, $n:literal, $field:literal) => {
+            pub(super) fn $name<'de, D: Deserializer<'de>>(d: D) -> Result<[$t; $n], D::Error> {
+                read(d, $field)
+            }
+        };
+    }
+    exact!(altitudes, f64, 2, "uav.altitudes");
+    exact!(wn, f64, 2, "roll_library.wn");
+    exact!(zeta, f64, 2, "roll_library.zeta");
+    exact!(cells, usize, 7, "partition.cells");
+    exact!(transient_z0, f64, 9, "evaluation.transient_z0");
+}
+
 /// The complete, resolved configuration of a job.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -85,6 +165,7 @@ pub struct UavConfig {
     /// Setpoint increment `Delta` in degrees; every element of C is a multiple.
     pub roll_step_deg: f64,
     /// Altitudes above the target `(h1, h2)`, m.
+    #[serde(deserialize_with = "exact::altitudes")]
     pub altitudes: [f64; 2],
 }
 
@@ -102,8 +183,10 @@ pub struct RollLibraryConfig {
     /// Trajectories per (r, u) pair, `N_phi`.
     pub trajectories: usize,
     /// Natural frequency range `wn ~ U[lo, hi]`, rad/s.
+    #[serde(deserialize_with = "exact::wn")]
     pub wn: [f64; 2],
     /// Damping range `zeta ~ U[lo, hi]`.
+    #[serde(deserialize_with = "exact::zeta")]
     pub zeta: [f64; 2],
     /// Ornstein-Uhlenbeck gust time constant, s.
     pub gust_tau: f64,
@@ -155,6 +238,7 @@ pub struct MeshConfig {
 #[serde(deny_unknown_fields)]
 pub struct PartitionConfig {
     /// Cells along each coordinate of `chi = (x1, y1, psir1, x2, y2, psir2, v)`.
+    #[serde(deserialize_with = "exact::cells")]
     pub cells: [usize; 7],
     /// Mesh points per kept cell, `m`.
     pub points_per_cell: usize,
@@ -214,6 +298,7 @@ pub struct EvaluationConfig {
     /// Per-step cost threshold whose exceedance frequency is reported, m^2.
     pub cost_threshold: f64,
     /// Transient initial state `(x1, y1, psir1_deg, r1_deg, x2, y2, psir2_deg, r2_deg, v)`.
+    #[serde(deserialize_with = "exact::transient_z0")]
     pub transient_z0: [f64; 9],
     /// Transient runs.
     pub transient_runs: usize,

@@ -526,3 +526,40 @@ fn mesh_products_are_bounded_and_presets_pass_with_room() {
     }
 }
 
+/// Every fixed-length array is read exactly: one value more or less is
+/// refused, naming the field and the length it needs (an 8-entry `cells`
+/// used to load as its first 7, with the 7-entry config's digest). The
+/// table covers every array of the config but the roll set, whose length
+/// is the user's.
+#[test]
+fn every_fixed_array_refuses_a_wrong_length() {
+    let v = toml::Value::try_from(Config::preset("tiny").unwrap()).unwrap();
+    let mut arrays = Vec::new();
+    for (section, t) in v.as_table().unwrap() {
+        for (key, x) in t.as_table().into_iter().flatten() {
+            if let toml::Value::Array(a) = x {
+                arrays.push((format!("{section}.{key}"), a.len()));
+            }
+        }
+    }
+    arrays.retain(|(f, _)| f != "uav.roll_set_deg");
+    let mut want: Vec<(String, usize)> = FIXED_ARRAYS.iter().map(|&(f, n)| (f.to_string(), n)).collect();
+    arrays.sort();
+    want.sort();
+    assert_eq!(arrays, want);
+    for &(field, n) in FIXED_ARRAYS {
+        let (section, key) = field.split_once('.').unwrap();
+        for len in [n - 1, n + 1, 0, 2 * n] {
+            let mut w = v.clone();
+            let a = w[section][key].as_array_mut().unwrap();
+            let last = a[n - 1].clone();
+            a.resize(len, last);
+            let text = toml::to_string(&w).unwrap();
+            let e = Config::from_toml_str(&text, "x.toml").unwrap_err().to_string();
+            assert!(
+                e.contains(&format!("`{field}` must have exactly {n} values, got {len}")),
+                "{field} with {len}: {e}"
+            );
+        }
+    }
+}
