@@ -269,6 +269,10 @@ pub struct QueryArgs {
     /// A deployment policy file from `tandem policy export`.
     #[arg(long, value_name = "FILE")]
     pub policy: Option<PathBuf>,
+    /// Load a schema-2 policy file (written before files carried a
+    /// checksum), which nothing can check for damage; refused without it.
+    #[arg(long, requires = "policy")]
+    pub accept_unchecked_policy: bool,
     #[command(flatten)]
     pub store: StoreArg,
     /// State x1,y1,psi1,r1,x2,y2,psi2,r2,v: positions (m) relative to the
@@ -462,6 +466,10 @@ pub struct FlyArgs {
     /// The deployment policy file (`tandem policy export`).
     #[arg(long, value_name = "FILE")]
     pub policy: PathBuf,
+    /// Load a schema-2 policy file (written before files carried a
+    /// checksum), which nothing can check for damage; refused without it.
+    #[arg(long)]
+    pub accept_unchecked_policy: bool,
     /// The config the policy was trained with (its hash must match the
     /// policy's provenance): Ts, altitudes, airspeed and the standoff
     /// fallback come from it.

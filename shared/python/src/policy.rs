@@ -10,7 +10,8 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::path::PathBuf;
 use std::sync::Arc;
-use tandem::rmc::policy::{Controller, DeployedPolicy, Provenance};
+use tandem::num::bounded::BoundedError;
+use tandem::rmc::policy::{Controller, DeployedPolicy, PolicyError, Provenance};
 use tandem::{RollSet, State};
 
 const STATE_COLUMNS: &str = "x1,y1,psi1,r1,x2,y2,psi2,r2,v";
@@ -115,17 +116,23 @@ impl Policy {
     /// the file's provenance: then `horizon`, `config_toml` and
     /// `tandem.simulate` work without naming it again.
     #[staticmethod]
-    #[pyo3(signature = (path, *, config=None, preset=None))]
+    #[pyo3(signature = (path, *, config=None, preset=None, accept_unchecked=false))]
     fn load(
         py: Python<'_>,
         path: PathBuf,
         config: Option<PathBuf>,
         preset: Option<String>,
+        accept_unchecked: bool,
     ) -> PyResult<Self> {
         py.detach(|| -> Result<Policy, Error> {
             let what = format!("policy file {}", path.display());
-            let bytes = std::fs::read(&path).map_err(|e| Error::io(&what, &e))?;
-            let d = DeployedPolicy::from_bytes(&bytes).map_err(|e| Error::value(format!("{what}: {e}")))?;
+            let d = DeployedPolicy::read_file(&path, accept_unchecked).map_err(|e| match e {
+                PolicyError::Read {
+                    source: BoundedError::Io(io),
+                    ..
+                } => Error::io(&what, &io),
+                e => Error::value(format!("{what}: {e}")),
+            })?;
             let ctrl = Controller::from_deployed(&d).map_err(|e| Error::value(format!("{what}: {e}")))?;
             let model = if config.is_some() || preset.is_some() {
                 let cfg = model::resolve_config(config.as_deref(), preset.as_deref())?;

@@ -172,9 +172,8 @@ pub fn export(job_ref: &str, store_url: &str, out: &Path) -> Result<()> {
 pub fn query(args: &QueryArgs) -> Result<()> {
     let controller = match (&args.policy, &args.job) {
         (Some(path), _) => {
-            let bytes = std::fs::read(path).with_context(|| format!("--policy {}", path.display()))?;
-            let d =
-                DeployedPolicy::from_bytes(&bytes).with_context(|| format!("--policy {}", path.display()))?;
+            let d = DeployedPolicy::read_file(path, args.accept_unchecked_policy)
+                .with_context(|| format!("--policy {}", path.display()))?;
             Controller::from_deployed(&d)?
         }
         (None, Some(job_ref)) => {

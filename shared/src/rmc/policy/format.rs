@@ -7,7 +7,7 @@
 
 use super::controller::Controller;
 use super::evaluator::QEvaluator;
-use super::schema::{decode, decode_policy, encode, encode_policy, PolicyError};
+use super::schema::{decode, decode_policy, encode, encode_policy, PolicyError, LEGACY_SCHEMA};
 use super::step_q::{check_decoupled, StepQ};
 use crate::decoupled::{DecoupledValues, N_FEATURES};
 use crate::model::config::Config;
@@ -20,6 +20,12 @@ use std::sync::Arc;
 
 pub(super) const MAGIC_FULL: &[u8; 8] = b"TANDEMQ\x01";
 pub(super) const MAGIC_DEPLOY: &[u8; 8] = b"TANDEMD\x01";
+
+/// Largest policy file read (1 GiB): the paper's `Q_0` (512 cells, 25
+/// roll pairs, 9 actions, 36 terms) is about 33 MB, so this holds 30
+/// times that, while a wrong path (`/dev/zero`, a disk image) fails at
+/// once instead of filling memory.
+pub const MAX_POLICY_FILE_BYTES: u64 = 1 << 30;
 
 /// One committed backward step: `Q_k` and its fit summary.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -193,6 +199,30 @@ impl PolicyData {
 impl DeployedPolicy {
     pub fn to_bytes(&self) -> Result<Vec<u8>, PolicyError> {
         encode_policy(MAGIC_DEPLOY, self, self.decoupled.as_deref())
+    }
+
+    /// Reads and validates a policy file (`tandem policy export`'s output)
+    /// with a size limit: its header is read and checked first, so a file
+    /// that is not a policy (`/dev/zero`, a disk image) fails after 12
+    /// bytes, and a schema-2 file (no checksum) is refused unless
+    /// `accept_unchecked`. The one way the CLI and Python read a file.
+    pub fn read_file(path: &std::path::Path, accept_unchecked: bool) -> Result<Self, PolicyError> {
+        let shown = || path.display().to_string();
+        let read = |source| PolicyError::Read {
+            path: shown(),
+            source,
+        };
+        let mut f = crate::num::bounded::open(path, MAX_POLICY_FILE_BYTES).map_err(read)?;
+        let head = f.read_prefix(12).map_err(read)?;
+        if head.len() < 12 || head[..8] != MAGIC_DEPLOY[..] {
+            return Err(PolicyError::Magic);
+        }
+        let schema = u32::from_le_bytes([head[8], head[9], head[10], head[11]]);
+        if schema == LEGACY_SCHEMA && !accept_unchecked {
+            return Err(PolicyError::Unchecked { path: shown() });
+        }
+        let bytes = f.read_rest(head).map_err(read)?;
+        Self::from_bytes(&bytes)
     }
 
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, PolicyError> {

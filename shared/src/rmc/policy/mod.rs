@@ -21,9 +21,9 @@ mod step_q;
 pub use crate::model::provenance::{config_hash, Provenance};
 pub use controller::Controller;
 pub use evaluator::{OutOfDomain, QEvaluator};
-pub use format::{file_sha256, DeployedPolicy, PolicyData, StepBlob, StepFitSummary};
+pub use format::{file_sha256, DeployedPolicy, PolicyData, StepBlob, StepFitSummary, MAX_POLICY_FILE_BYTES};
 pub(crate) use schema::{decode, encode};
-pub use schema::{PolicyError, POLICY_SCHEMA};
+pub use schema::{PolicyError, LEGACY_SCHEMA, POLICY_SCHEMA};
 pub use slots::{action_slot, slot_action, ACTION_SLOTS};
 pub use step_q::StepQ;
 

@@ -15,7 +15,7 @@ use std::sync::Arc;
 pub const POLICY_SCHEMA: u32 = 3;
 /// The last schema without the checksum trailer: still read (files and
 /// stores written before it), unchecked beyond decoding and validation.
-pub(super) const LEGACY_SCHEMA: u32 = 2;
+pub const LEGACY_SCHEMA: u32 = 2;
 /// Schema 3 followed by the decoupled-value tables of `Q_0` (SPEC 6.1):
 /// written only by policies that use them, so every other policy file
 /// keeps its schema-3 bytes.
@@ -37,6 +37,17 @@ pub enum PolicyError {
     Checksum,
     #[error("policy content is invalid: {0}")]
     Invalid(String),
+    /// A policy file that could not be read whole within its limit.
+    #[error("policy file {path}: {source}")]
+    Read {
+        path: String,
+        #[source]
+        source: crate::num::bounded::BoundedError,
+    },
+    /// A schema-2 file read without `accept_unchecked`: nothing would
+    /// notice a flipped bit in it, so loading one is a deliberate choice.
+    #[error("policy file {path} is schema {LEGACY_SCHEMA}, which has no checksum: a damaged copy would load and fly unnoticed. Export it again with this build (`tandem policy export`), or accept it as it is with --accept-unchecked-policy (Python: accept_unchecked=True)")]
+    Unchecked { path: String },
 }
 
 /// The schemas a policy file is read in: 3 (checksummed) and legacy 2.

@@ -400,3 +400,38 @@ fn legacy_schema_2_files_still_load() {
     let back = DeployedPolicy::from_bytes(&old).unwrap();
     assert_eq!(back.q0, d.q0);
 }
+
+/// A policy file is read with a limit, header first: `/dev/zero` fails
+/// on its magic after 12 bytes, a 3 GB sparse file on its length before
+/// a byte is read (both used to be read whole, or forever); a schema-2
+/// file (no checksum) needs `accept_unchecked`, since nothing would
+/// notice a flipped bit in it.
+#[test]
+fn policy_files_are_read_bounded_header_first_and_schema_2_only_when_accepted() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = deployed();
+    let good = dir.path().join("good.tdp");
+    std::fs::write(&good, d.to_bytes().unwrap()).unwrap();
+    assert_eq!(DeployedPolicy::read_file(&good, false).unwrap().q0, d.q0);
+    assert!(matches!(
+        DeployedPolicy::read_file(std::path::Path::new("/dev/zero"), false),
+        Err(PolicyError::Magic)
+    ));
+    let huge = dir.path().join("huge.tdp");
+    std::fs::write(&huge, &d.to_bytes().unwrap()[..12]).unwrap();
+    let f = std::fs::OpenOptions::new().write(true).open(&huge).unwrap();
+    f.set_len(3 << 30).unwrap();
+    let e = DeployedPolicy::read_file(&huge, false).unwrap_err().to_string();
+    assert!(e.contains("huge.tdp") && e.contains(&(3u64 << 30).to_string()), "{e}");
+    let mut old = MAGIC_DEPLOY.to_vec();
+    old.extend_from_slice(&LEGACY_SCHEMA.to_le_bytes());
+    old.extend_from_slice(&postcard::to_allocvec(&d).unwrap());
+    let legacy = dir.path().join("legacy.tdp");
+    std::fs::write(&legacy, &old).unwrap();
+    let e = DeployedPolicy::read_file(&legacy, false).unwrap_err();
+    assert!(matches!(e, PolicyError::Unchecked { .. }), "{e}");
+    assert!(e.to_string().contains("--accept-unchecked-policy"), "{e}");
+    assert_eq!(DeployedPolicy::read_file(&legacy, true).unwrap().q0, d.q0);
+    let missing = DeployedPolicy::read_file(&dir.path().join("none.tdp"), false).unwrap_err();
+    assert!(missing.to_string().contains("none.tdp"), "{missing}");
+}

@@ -78,9 +78,8 @@ pub fn run(args: &FlyArgs) -> Result<()> {
         .map(|d| check("--duration-s", d, 0.0, 1e9, "s"))
         .transpose()?;
 
-    let bytes = std::fs::read(&args.policy).with_context(|| format!("--policy {}", args.policy.display()))?;
-    let deployed =
-        DeployedPolicy::from_bytes(&bytes).with_context(|| format!("--policy {}", args.policy.display()))?;
+    let deployed = DeployedPolicy::read_file(&args.policy, args.accept_unchecked_policy)
+        .with_context(|| format!("--policy {}", args.policy.display()))?;
     let cfg = super::resolve_config(&args.source)?;
     // The deployment file carries Q_0, not the models: the config gives Ts,
     // the altitudes and the standoff fallback, so it must be the one the
