@@ -3,6 +3,8 @@
 
 use clap::{Args, Parser, Subcommand};
 use std::path::PathBuf;
+use tandem::model::config::{MAX_HORIZON, MAX_RUNS, MAX_STEPS};
+use tandem::strategy::rollout::MAX_ROLLOUT_FUTURES;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -88,10 +90,10 @@ pub struct BenchWorkersArgs {
     /// Horizons K to run, comma-separated (same kernel and cells; K = 4
     /// gives tasks of realistic length in a few minutes, the preset's own K
     /// the real job).
-    #[arg(long, value_name = "K,K,...", value_delimiter = ',', default_values_t = [4u64], value_parser = parse_at_least_one)]
+    #[arg(long, value_name = "K,K,...", value_delimiter = ',', default_values_t = [4u64], value_parser = count::<1, { MAX_HORIZON }>)]
     pub horizon: Vec<u64>,
     /// Worker counts to run, comma-separated.
-    #[arg(long, value_name = "N,N,...", value_delimiter = ',', default_values_t = [1u32, 2])]
+    #[arg(long, value_name = "N,N,...", value_delimiter = ',', default_values_t = [1u32, 2], value_parser = clap::value_parser!(u32).range(0..=256))]
     pub workers: Vec<u32>,
     /// Rounds: every mode runs once per round, rounds one after another,
     /// and each row reports the median (and range) over the rounds, its
@@ -142,7 +144,7 @@ pub struct TrainArgs {
     #[arg(long, value_name = "N", default_value_t = 2, value_parser = clap::value_parser!(u32).range(0..=256))]
     pub workers: u32,
     /// Threads per local worker [default: the cores divided among the workers].
-    #[arg(long, value_name = "N", value_parser = parse_at_least_one)]
+    #[arg(long, value_name = "N", value_parser = count::<1, MAX_THREADS>)]
     pub threads: Option<u64>,
     /// Address the coordinator listens on [default: 127.0.0.1:0 (any free
     /// port) with local workers, 0.0.0.0:7070 with --workers 0].
@@ -311,16 +313,16 @@ pub struct EvalArgs {
     #[command(flatten)]
     pub rollout_params: RolloutArgs,
     /// Steady-state runs [default: evaluation.runs of the job's config].
-    #[arg(long, value_name = "N", value_parser = parse_at_least_one)]
+    #[arg(long, value_name = "N", value_parser = count::<1, { MAX_RUNS }>)]
     pub runs: Option<u64>,
     /// Seed of the evaluation streams [default: the job's seed].
     #[arg(long, value_name = "S")]
     pub seed: Option<u64>,
     /// Transient runs [default: evaluation.transient_runs].
-    #[arg(long, value_name = "N", value_parser = parse_at_least_one)]
+    #[arg(long, value_name = "N", value_parser = count::<1, { MAX_RUNS }>)]
     pub transient_runs: Option<u64>,
     /// Worker threads [default: all cores].
-    #[arg(long, value_name = "N", value_parser = parse_at_least_one)]
+    #[arg(long, value_name = "N", value_parser = count::<1, MAX_THREADS>)]
     pub threads: Option<u64>,
     /// Also write every step (steps.csv) and every transient cost
     /// (transient.csv): runs x steps rows, large at the paper's N.
@@ -346,28 +348,28 @@ pub struct DiagnoseArgs {
     #[arg(long, value_name = "JOB")]
     pub base: String,
     /// Closed-loop runs of the screened policy.
-    #[arg(long, value_name = "N", default_value_t = 200, value_parser = clap::value_parser!(u64).range(2..))]
+    #[arg(long, value_name = "N", default_value_t = 200, value_parser = count::<2, { MAX_RUNS }>)]
     pub runs: u64,
     /// States recorded per run.
-    #[arg(long, value_name = "N", default_value_t = 10, value_parser = parse_at_least_one)]
+    #[arg(long, value_name = "N", default_value_t = 10, value_parser = count::<1, { MAX_STEPS }>)]
     pub per_run: u64,
     /// Decisions between two recorded states of a run.
-    #[arg(long, value_name = "N", default_value_t = 10, value_parser = parse_at_least_one)]
+    #[arg(long, value_name = "N", default_value_t = 10, value_parser = count::<1, { MAX_STEPS }>)]
     pub every: u64,
     /// Decisions before the first recorded state [default: evaluation.warmup].
-    #[arg(long, value_name = "N")]
+    #[arg(long, value_name = "N", value_parser = count::<0, { MAX_STEPS }>)]
     pub warmup: Option<u64>,
     /// Seed of the runs and the futures [default: the job's seed].
     #[arg(long, value_name = "S")]
     pub seed: Option<u64>,
     /// Rollout: futures per action (N, at least 2).
-    #[arg(long, value_name = "N", default_value_t = 32, value_parser = clap::value_parser!(u64).range(2..))]
+    #[arg(long, value_name = "N", default_value_t = 32, value_parser = count::<2, { MAX_ROLLOUT_FUTURES }>)]
     pub futures: u64,
     /// Rollout: periods per future (H).
-    #[arg(long, value_name = "H", default_value_t = 10, value_parser = parse_at_least_one)]
+    #[arg(long, value_name = "H", default_value_t = 10, value_parser = count::<1, { MAX_HORIZON }>)]
     pub horizon: u64,
     /// Worker threads [default: all cores].
-    #[arg(long, value_name = "N", value_parser = parse_at_least_one)]
+    #[arg(long, value_name = "N", value_parser = count::<1, MAX_THREADS>)]
     pub threads: Option<u64>,
     /// Also write the report and every state's verdicts as JSON.
     #[arg(long, value_name = "FILE")]
@@ -378,10 +380,10 @@ pub struct DiagnoseArgs {
 #[derive(Debug, Args, Clone)]
 pub struct RolloutArgs {
     /// Rollout: futures per action (N, at least 2).
-    #[arg(long, value_name = "N", default_value_t = 32)]
+    #[arg(long, value_name = "N", default_value_t = 32, value_parser = count_usize::<2, { MAX_ROLLOUT_FUTURES }>)]
     pub rollout_futures: usize,
     /// Rollout: periods per future (H, at least 1).
-    #[arg(long, value_name = "H", default_value_t = 10)]
+    #[arg(long, value_name = "H", default_value_t = 10, value_parser = count_usize::<1, { MAX_HORIZON }>)]
     pub rollout_horizon: usize,
     /// Rollout: standard errors the gain over the base action must exceed.
     #[arg(long, value_name = "C", default_value_t = 2.0, allow_negative_numbers = true)]
@@ -428,7 +430,7 @@ pub struct SimulateArgs {
     #[command(flatten)]
     pub store: StoreArg,
     /// Steps of Ts seconds.
-    #[arg(long, value_name = "T", value_parser = parse_at_least_one)]
+    #[arg(long, value_name = "T", value_parser = count::<1, { MAX_STEPS }>)]
     pub steps: u64,
     /// Seed: the run is steady-state run 0 of `tandem eval --seed S`.
     #[arg(long, value_name = "S")]
@@ -677,10 +679,10 @@ pub enum SampleCommand {
 #[derive(Debug, Args)]
 pub struct SampleCommon {
     /// Steps of Ts seconds to simulate.
-    #[arg(long, value_name = "T", default_value_t = 1, value_parser = parse_at_least_one)]
+    #[arg(long, value_name = "T", default_value_t = 1, value_parser = count::<1, { MAX_STEPS }>)]
     pub steps: u64,
     /// Number of independent samples.
-    #[arg(long, value_name = "N", value_parser = parse_at_least_one)]
+    #[arg(long, value_name = "N", value_parser = count::<1, { MAX_RUNS }>)]
     pub n: u64,
     /// Seed of the sampling streams (sample i uses stream i).
     #[arg(long, value_name = "S")]
@@ -716,13 +718,27 @@ pub struct SampleTargetArgs {
     pub common: SampleCommon,
 }
 
-/// Parses a count that must be at least 1.
-pub fn parse_at_least_one(s: &str) -> Result<u64, String> {
+/// Threads a command may ask for: far more cores than any machine here.
+pub const MAX_THREADS: u64 = 4096;
+
+/// Parses a count in `MIN..=MAX`. The upper bounds are the config's size
+/// bounds (`tandem::model::config::SIZES`, docs/model.md) or their peers,
+/// so a typo (`--steps 1000000000000`) is refused at once instead of
+/// running for years or allocating until the process dies.
+pub fn count<const MIN: u64, const MAX: u64>(s: &str) -> Result<u64, String> {
     match s.trim().parse::<u64>() {
-        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) if n < MIN => Err(format!("must be at least {MIN}, got {n}")),
+        Ok(n) if n > MAX => Err(format!(
+            "{n} is over the bound {MAX} (docs/model.md, \"Size bounds\")"
+        )),
         Ok(n) => Ok(n),
         Err(_) => Err(format!("`{s}` is not a whole number")),
     }
+}
+
+/// [`count`] for a `usize` argument.
+pub fn count_usize<const MIN: u64, const MAX: u64>(s: &str) -> Result<usize, String> {
+    count::<MIN, MAX>(s).map(|n| n as usize)
 }
 
 /// Parses `X,Y,H`: three finite numbers, `H > 0`. clap prefixes the flag name.
@@ -763,10 +779,91 @@ mod tests {
 
     #[test]
     fn counts_must_be_positive_integers() {
-        assert_eq!(parse_at_least_one("3"), Ok(3));
-        assert!(parse_at_least_one("0").unwrap_err().contains("at least 1"));
-        assert!(parse_at_least_one("-1").is_err());
-        assert!(parse_at_least_one("2.5").is_err());
+        let parse = count::<1, 10>;
+        assert_eq!(parse("3"), Ok(3));
+        assert!(parse("0").unwrap_err().contains("at least 1"));
+        assert!(parse("-1").is_err());
+        assert!(parse("2.5").is_err());
+        assert_eq!(parse("10"), Ok(10));
+        assert!(parse("11").unwrap_err().contains("over the bound 10"));
+    }
+
+    /// Every integer argument of every command but seeds refuses a huge
+    /// count (`simulate --steps 1000000000000` and `eval --runs` of as
+    /// many used to run on without a word): found by walking the command
+    /// tree, so a new count flag without a bound fails here.
+    #[test]
+    fn every_count_argument_has_an_upper_bound() {
+        use std::any::TypeId;
+        fn walk(cmd: &clap::Command, path: &str, checked: &mut Vec<String>) {
+            for arg in cmd.get_arguments() {
+                let parser = arg.get_value_parser();
+                let ty = parser.type_id();
+                let integer = [TypeId::of::<u64>(), TypeId::of::<u32>(), TypeId::of::<usize>()]
+                    .iter()
+                    .any(|t| ty == *t);
+                if !integer || arg.get_id() == "seed" {
+                    continue;
+                }
+                let name = format!("{path} --{}", arg.get_id());
+                let long = arg.get_long().expect("count arguments are flags");
+                // The argument alone, so the parse tests its value parser only.
+                let alone = clap::Command::new("t").arg(arg.clone().required(false));
+                for huge in ["1000000000000", "18446744073709551615"] {
+                    let r = alone
+                        .clone()
+                        .try_get_matches_from(["t", &format!("--{long}"), huge]);
+                    assert!(r.is_err(), "{name} accepts {huge}");
+                }
+                checked.push(name);
+            }
+            for sub in cmd.get_subcommands() {
+                walk(sub, &format!("{path} {}", sub.get_name()), checked);
+            }
+        }
+        let mut checked = Vec::new();
+        walk(&Cli::command(), "tandem", &mut checked);
+        for want in [
+            "tandem simulate --steps",
+            "tandem eval --runs",
+            "tandem eval --transient_runs",
+        ] {
+            assert!(
+                checked.iter().any(|c| c == want),
+                "{want} not found in {checked:?}"
+            );
+        }
+        // As a user meets it: the flag, the value and the bound.
+        for (args, flag, bound) in [
+            (
+                &[
+                    "simulate",
+                    "--job",
+                    "j",
+                    "--seed",
+                    "1",
+                    "--out",
+                    "o.csv",
+                    "--steps",
+                    "1000000000000",
+                ][..],
+                "--steps",
+                MAX_STEPS,
+            ),
+            (
+                &["eval", "--job", "j", "--out", "o", "--runs", "1000000000000"][..],
+                "--runs",
+                MAX_RUNS,
+            ),
+        ] {
+            let e = Cli::try_parse_from(std::iter::once("tandem").chain(args.iter().copied()))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains(flag) && e.contains("1000000000000") && e.contains(&bound.to_string()),
+                "{e}"
+            );
+        }
     }
 
     #[test]
