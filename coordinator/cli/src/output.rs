@@ -1,4 +1,5 @@
-//! Writing results: atomic file replacement and the stdout/file choice.
+//! Writing results: atomic file replacement, the stdout/file choice, and
+//! the one check that an output path is not a special file.
 
 use anyhow::{Context, Result};
 use std::io::Write;
@@ -26,10 +27,66 @@ pub fn check_parent_dir(path: &Path, flag: &str) -> Result<()> {
     Ok(())
 }
 
+/// What `path` is when it exists and is not a regular file (the link
+/// itself for a symlink, not its target), else `None`.
+pub fn special_kind(path: &Path) -> Option<&'static str> {
+    let meta = std::fs::symlink_metadata(path).ok()?;
+    let t = meta.file_type();
+    if t.is_file() {
+        return None;
+    }
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        if t.is_fifo() {
+            return Some("a FIFO");
+        }
+        if t.is_char_device() {
+            return Some("a character device");
+        }
+        if t.is_block_device() {
+            return Some("a block device");
+        }
+        if t.is_socket() {
+            return Some("a socket");
+        }
+    }
+    Some(if t.is_symlink() {
+        "a symbolic link"
+    } else if t.is_dir() {
+        "a directory"
+    } else {
+        "not a regular file"
+    })
+}
+
+/// Refuses an output path that exists and is not a regular file: outputs
+/// are replaced atomically (a new file renamed into place), which would
+/// silently turn a device node, FIFO or symlink into a plain file. `what`
+/// names the path in the message (a flag and the path).
+fn refuse_special(path: &Path, what: &str) -> Result<()> {
+    match special_kind(path) {
+        None => Ok(()),
+        Some(kind) => anyhow::bail!(
+            "{what} is {kind}, not a regular file: Tandem writes its outputs as new files renamed into place, which would replace it; give the path of a regular file or a new one"
+        ),
+    }
+}
+
+/// The check of every output file a user names, before any work is done:
+/// its directory exists and the path is not a special file.
+pub fn check_output(path: &Path, flag: &str) -> Result<()> {
+    check_parent_dir(path, flag)?;
+    refuse_special(path, &format!("{flag} {}", path.display()))
+}
+
 /// Creates a temporary file next to `path` (same directory, so the final
 /// rename stays on one file system and is atomic), keeping `path`'s
 /// extension: some writers pick the format from it.
 pub fn temp_beside(path: &Path) -> Result<tempfile::NamedTempFile> {
+    // Every writer comes through here: the last line of defence for a
+    // path no command checked up front (files inside an eval directory).
+    refuse_special(path, &path.display().to_string())?;
     let dir = parent_dir(path);
     let suffix = path
         .extension()
@@ -50,6 +107,8 @@ pub fn temp_beside(path: &Path) -> Result<tempfile::NamedTempFile> {
 
 /// Moves a finished temporary file onto `path`, replacing it atomically.
 pub fn persist(tmp: tempfile::NamedTempFile, path: &Path) -> Result<()> {
+    // Again just before the rename: the path may have changed meanwhile.
+    refuse_special(path, &path.display().to_string())?;
     tmp.persist(path)
         .map_err(|e| e.error)
         .with_context(|| format!("cannot write {}", path.display()))?;
@@ -133,6 +192,52 @@ mod tests {
         assert!(check_parent_dir(Path::new("bare.csv"), "--out").is_ok());
         let e = check_parent_dir(&dir.path().join("no/a.csv"), "--plot").unwrap_err();
         assert!(e.to_string().starts_with("--plot "), "{e}");
+    }
+
+    /// Every kind of special file is refused as an output and left as it
+    /// was (the atomic rename used to replace it with a plain file).
+    #[cfg(unix)]
+    #[test]
+    fn special_files_are_refused_as_outputs_and_left_alone() {
+        let dir = tempfile::tempdir().unwrap();
+        let target = dir.path().join("target.csv");
+        std::fs::write(&target, b"keep").unwrap();
+        let link = dir.path().join("link.csv");
+        std::os::unix::fs::symlink(&target, &link).unwrap();
+        let fifo = dir.path().join("fifo.csv");
+        assert!(std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .unwrap()
+            .success());
+        let sock = dir.path().join("sock.csv");
+        let _listener = std::os::unix::net::UnixListener::bind(&sock).unwrap();
+        let sub = dir.path().join("sub");
+        std::fs::create_dir(&sub).unwrap();
+        let cases = [
+            (link.clone(), "a symbolic link"),
+            (fifo, "a FIFO"),
+            (sock, "a socket"),
+            (sub, "a directory"),
+            (Path::new("/dev/null").to_path_buf(), "a character device"),
+        ];
+        for (path, kind) in &cases {
+            let e = check_output(path, "--out").unwrap_err().to_string();
+            assert!(e.starts_with("--out ") && e.contains(kind), "{e}");
+            if path.starts_with("/dev") {
+                continue; // never written to, even were the check gone
+            }
+            let kind_before = std::fs::symlink_metadata(path).unwrap().file_type();
+            let e = error_report(&write_atomic(path, b"new").unwrap_err());
+            assert!(e.contains(kind), "{e}");
+            assert_eq!(std::fs::symlink_metadata(path).unwrap().file_type(), kind_before);
+        }
+        assert_eq!(std::fs::read(&target).unwrap(), b"keep");
+        // A regular file or a new path is fine.
+        check_output(&target, "--out").unwrap();
+        check_output(&dir.path().join("new.csv"), "--out").unwrap();
+        let leftovers = std::fs::read_dir(dir.path()).unwrap().count();
+        assert_eq!(leftovers, 5, "no temporaries left");
     }
 
     #[test]

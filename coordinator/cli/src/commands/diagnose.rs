@@ -15,7 +15,7 @@ use tandem::TransitionKernel;
 
 pub fn run(args: &DiagnoseArgs) -> Result<()> {
     if let Some(p) = &args.json {
-        output::check_parent_dir(p, "--json")?;
+        output::check_output(p, "--json")?;
     }
     let (m, policy, lib) = super::policy::load_job(&args.store.store, &args.job)?;
     let cfg = &policy.config;

@@ -39,17 +39,32 @@ pub(crate) fn uncoordinated_strategy(
     Ok(Box::new(UncoordinatedStrategy::new(&p).named(name)))
 }
 
-/// Creates `dir` if needed; an existing non-directory is an error naming the flag.
-fn out_dir(dir: &Path) -> Result<()> {
-    if dir.exists() && !dir.is_dir() {
-        bail!("--out {}: exists and is not a directory", dir.display());
+/// Checks `--out` before any work: an existing path must be a real
+/// directory (not a symlink, a file or a special file). Nothing is
+/// created yet, so a run refused later leaves no empty directory.
+fn check_out_dir(dir: &Path) -> Result<()> {
+    match output::special_kind(dir) {
+        None if dir.exists() => bail!("--out {}: exists and is not a directory", dir.display()),
+        None | Some("a directory") => Ok(()),
+        Some(kind) => bail!(
+            "--out {}: is {kind}, not a directory: give a directory's own path or a new one (outputs are never written through a link)",
+            dir.display()
+        ),
     }
+}
+
+/// Creates `dir` if needed, just before the results are written; true
+/// when this run created it (so a failed write can remove it again).
+fn create_out_dir(dir: &Path) -> Result<bool> {
+    check_out_dir(dir)?;
+    let existed = dir.exists();
     std::fs::create_dir_all(dir)
-        .with_context(|| format!("--out {}: cannot create the directory", dir.display()))
+        .with_context(|| format!("--out {}: cannot create the directory", dir.display()))?;
+    Ok(!existed)
 }
 
 pub fn run(args: &EvalArgs) -> Result<()> {
-    out_dir(&args.out)?;
+    check_out_dir(&args.out)?;
     let (m, policy, lib) = super::policy::load_job(&args.store.store, &args.job)?;
     let cfg = &policy.config;
     let kernel = TransitionKernel::new(cfg, &lib);
@@ -165,7 +180,14 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         );
     }
     let fd = FigureData::new(&results);
-    write_outputs(&args.out, &results, &summary, &fd)?;
+    let created = create_out_dir(&args.out)?;
+    if let Err(e) = write_outputs(&args.out, &results, &summary, &fd) {
+        if created {
+            // Nothing half-written: the directory was this run's alone.
+            let _ = std::fs::remove_dir_all(&args.out);
+        }
+        return Err(e);
+    }
     print!("{}", table_text(&summary));
     eprintln!(
         "evaluated {} strategies x ({} + {} transient) runs in {secs:.1} s; wrote {}",

@@ -155,7 +155,7 @@ fn show_uncoordinated(store: &PolicyStore, rt: &tokio::runtime::Runtime, job_ref
 }
 
 pub fn export(job_ref: &str, store_url: &str, out: &Path) -> Result<()> {
-    output::check_parent_dir(out, "--out")?;
+    output::check_output(out, "--out")?;
     let store = PolicyStore::open_existing(store_url)?;
     let rt = super::runtime()?;
     let (_, p) = load_policy(&store, &rt, job_ref)?;

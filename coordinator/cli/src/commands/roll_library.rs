@@ -6,7 +6,7 @@ use anyhow::Result;
 use tandem::RollLibrary;
 
 pub fn run(args: &RollLibraryArgs) -> Result<()> {
-    output::check_parent_dir(&args.out, "--out")?;
+    output::check_output(&args.out, "--out")?;
     let cfg = super::resolve_config(&args.source)?;
     let lib = RollLibrary::for_config(&cfg)?;
     output::write_atomic(&args.out, lib.to_csv().as_bytes())?;

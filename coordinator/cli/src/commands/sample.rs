@@ -132,10 +132,10 @@ fn target_csv(states: &[TargetState]) -> String {
 /// sampling, so a bad name fails fast.
 fn check_outputs(c: &SampleCommon) -> Result<Option<PlotFormat>> {
     if let Some(out) = &c.out {
-        output::check_parent_dir(out, "--out")?;
+        output::check_output(out, "--out")?;
     }
     if let Some(plot) = &c.plot {
-        output::check_parent_dir(plot, "--plot")?;
+        output::check_output(plot, "--plot")?;
     }
     c.plot.as_deref().map(PlotFormat::from_path).transpose()
 }

@@ -10,9 +10,9 @@ use tandem::strategy::registry;
 use tandem::TransitionKernel;
 
 pub fn run(args: &SimulateArgs) -> Result<()> {
-    output::check_parent_dir(&args.out, "--out")?;
+    output::check_output(&args.out, "--out")?;
     if let Some(p) = &args.plot {
-        output::check_parent_dir(p, "--plot")?;
+        output::check_output(p, "--plot")?;
         crate::plot::PlotFormat::from_path(p)?;
     }
     let (_, policy, lib) = super::policy::load_job(&args.store.store, &args.job)?;

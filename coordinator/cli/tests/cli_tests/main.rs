@@ -4,4 +4,5 @@
 
 mod commands;
 mod eval;
+mod refusals;
 mod train;

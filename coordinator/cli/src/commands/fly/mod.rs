@@ -61,6 +61,10 @@ fn ms(d: Duration) -> f64 {
 }
 
 pub fn run(args: &FlyArgs) -> Result<()> {
+    // The log is created (truncating) only once the link is up: refuse a
+    // special file first, so a FIFO cannot block and a symlink's target
+    // is never truncated.
+    crate::output::check_output(&args.log, "--log")?;
     check("--stale-s", args.stale_s, 0.01, 60.0, "s")?;
     check("--hold-s", args.hold_s, 0.0, 600.0, "s")?;
     check("--roll-tolerance-deg", args.roll_tolerance_deg, 0.0, 90.0, "deg")?;

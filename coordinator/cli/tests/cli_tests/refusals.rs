@@ -1,0 +1,331 @@
+//! Inputs a hostile or careless user gives (issue 29): oversized and
+//! unchecked policy files, special files as outputs, configs past their
+//! bounds or with arrays of the wrong length. Each is refused with an
+//! error naming what is wrong, a non-zero exit, and nothing written.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn tandem(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_tandem"))
+        .args(args)
+        .output()
+        .expect("run tandem")
+}
+
+fn ok(args: &[&str]) -> String {
+    let o = tandem(args);
+    assert!(
+        o.status.success(),
+        "tandem {args:?} failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// Fails cleanly: exit 1 (not an abort's 134 or a signal), the message.
+fn refused(args: &[&str]) -> String {
+    let o = tandem(args);
+    let e = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert_eq!(o.status.code(), Some(1), "tandem {args:?}: {e}");
+    e
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().expect("temp paths are UTF-8")
+}
+
+/// A tiny job `t` in `dir/store`, exported to `dir/t.tdp`.
+fn trained(dir: &Path) -> (String, PathBuf) {
+    let cfg = tandem_e2e::write_tiny_preset(dir, "tiny.toml", 20240601);
+    let store = p(&dir.join("store")).to_string();
+    ok(&[
+        "train", "--config", &cfg, "--job", "t", "--store", &store, "--quiet",
+    ]);
+    let tdp = dir.join("t.tdp");
+    ok(&["policy", "export", "t", "--store", &store, "--out", p(&tdp)]);
+    (store, tdp)
+}
+
+const STATE: &str = "60,10,-90,0,-20,70,45,15,8.5";
+
+/// Each kind of special file, made in `dir`: (path, the kind's name).
+/// A device node only where `mknod` is allowed (it needs privileges).
+fn special_files(dir: &Path, stem: &str, ext: &str) -> Vec<(PathBuf, &'static str)> {
+    let target = dir.join(format!("{stem}-target.{ext}"));
+    std::fs::write(&target, b"keep").unwrap();
+    let link = dir.join(format!("{stem}-link.{ext}"));
+    std::os::unix::fs::symlink(&target, &link).unwrap();
+    let fifo = dir.join(format!("{stem}-fifo.{ext}"));
+    assert!(Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+    let mut v = vec![(link, "a symbolic link"), (fifo, "a FIFO")];
+    let dev = dir.join(format!("{stem}-dev.{ext}"));
+    let made = Command::new("mknod")
+        .args([p(&dev), "c", "1", "3"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if made {
+        v.push((dev, "a character device"));
+    }
+    v
+}
+
+fn kind(path: &Path) -> std::fs::FileType {
+    std::fs::symlink_metadata(path).unwrap().file_type()
+}
+
+/// Policy files are read with a limit and their header first; a schema-2
+/// file (no checksum) is refused unless accepted. `/dev/zero` used to be
+/// read forever, a 3 GB sparse file whole before its magic was checked.
+#[test]
+fn policy_files_are_bounded_checked_first_and_schema_2_needs_a_flag() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, tdp) = trained(dir.path());
+    let query = |policy: &str, extra: &[&str]| {
+        let mut a = vec!["policy", "query", "--policy", policy, "--state", STATE];
+        a.extend_from_slice(extra);
+        a.into_iter().map(String::from).collect::<Vec<_>>()
+    };
+    let run = |a: &[String]| refused(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let e = run(&query("/dev/zero", &[]));
+    assert!(e.contains("--policy /dev/zero") && e.contains("magic"), "{e}");
+    // A valid header on a 3 GB sparse file: refused by its size, unread.
+    let bytes = std::fs::read(&tdp).unwrap();
+    let huge = dir.path().join("huge.tdp");
+    std::fs::write(&huge, &bytes[..12]).unwrap();
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(&huge)
+        .unwrap()
+        .set_len(3 << 30)
+        .unwrap();
+    let e = run(&query(p(&huge), &[]));
+    assert!(
+        e.contains(&(3u64 << 30).to_string()) && e.contains("over the limit"),
+        "{e}"
+    );
+    // Schema 2: the same body without the checksum trailer.
+    let mut old = bytes[..8].to_vec();
+    old.extend_from_slice(&2u32.to_le_bytes());
+    old.extend_from_slice(&bytes[12..bytes.len() - 32]);
+    let legacy = dir.path().join("legacy.tdp");
+    std::fs::write(&legacy, &old).unwrap();
+    let e = run(&query(p(&legacy), &[]));
+    assert!(
+        e.contains("schema 2") && e.contains("no checksum") && e.contains("--accept-unchecked-policy"),
+        "{e}"
+    );
+    let a = query(p(&legacy), &["--accept-unchecked-policy"]);
+    let accepted = ok(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert_eq!(
+        accepted,
+        ok(&["policy", "query", "--policy", p(&tdp), "--state", STATE])
+    );
+    // fly reads it through the same function, before anything else.
+    let log = dir.path().join("fly.jsonl");
+    let e = refused(&[
+        "fly",
+        "--policy",
+        p(&legacy),
+        "--preset",
+        "tiny",
+        "--listen",
+        "127.0.0.1:0",
+        "--log",
+        p(&log),
+    ]);
+    assert!(e.contains("--accept-unchecked-policy"), "{e}");
+    assert!(!log.exists());
+}
+
+/// Every command that writes a file the user names refuses a symlink, a
+/// FIFO or a device node there, before anything is written, and leaves
+/// it as it was (the atomic rename used to replace it with a plain file,
+/// exit 0). An eval refused after its checks leaves no `--out` directory.
+#[test]
+fn outputs_refuse_special_files_and_a_refused_eval_leaves_no_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    let (store, tdp) = trained(dir.path());
+    let csv = dir.path().join("sim.csv");
+    let sim = |extra: &[&str]| {
+        let mut a = v(&[
+            "simulate", "--job", "t", "--store", &store, "--steps", "3", "--seed", "1",
+        ]);
+        a.extend(v(extra));
+        a
+    };
+    let uav = |extra: &[&str]| {
+        let mut a = v(&[
+            "sample",
+            "uav",
+            "--roll",
+            "0",
+            "--setpoint",
+            "15",
+            "--n",
+            "3",
+            "--seed",
+            "1",
+        ]);
+        a.extend(v(extra));
+        a
+    };
+    // (flag, extension, the command line writing there)
+    type Writer<'a> = (&'a str, &'a str, Box<dyn Fn(&str) -> Vec<String> + 'a>);
+    let writers: Vec<Writer> = vec![
+        (
+            "--out",
+            "tdp",
+            Box::new(|o| v(&["policy", "export", "t", "--store", &store, "--out", o])),
+        ),
+        ("--out", "csv", Box::new(|o| sim(&["--out", o]))),
+        (
+            "--plot",
+            "svg",
+            Box::new(|o| sim(&["--out", p(&csv), "--plot", o])),
+        ),
+        (
+            "--out",
+            "csv",
+            Box::new(|o| v(&["roll-library", "--preset", "tiny", "--out", o])),
+        ),
+        ("--out", "csv", Box::new(|o| uav(&["--out", o]))),
+        ("--plot", "svg", Box::new(|o| uav(&["--plot", o]))),
+        (
+            "--json",
+            "json",
+            Box::new(|o| {
+                v(&[
+                    "diagnose",
+                    "--job",
+                    "t",
+                    "--base",
+                    "coordinated",
+                    "--store",
+                    &store,
+                    "--runs",
+                    "2",
+                    "--json",
+                    o,
+                ])
+            }),
+        ),
+        (
+            "--log",
+            "jsonl",
+            Box::new(|o| {
+                v(&[
+                    "fly",
+                    "--policy",
+                    p(&tdp),
+                    "--preset",
+                    "tiny",
+                    "--listen",
+                    "127.0.0.1:0",
+                    "--log",
+                    o,
+                ])
+            }),
+        ),
+        (
+            "--out",
+            "d",
+            Box::new(|o| v(&["eval", "--job", "t", "--store", &store, "--runs", "2", "--out", o])),
+        ),
+    ];
+    for (i, (flag, ext, args)) in writers.iter().enumerate() {
+        for (path, what) in special_files(dir.path(), &format!("w{i}"), ext) {
+            let before = kind(&path);
+            let a = args(p(&path));
+            let e = refused(&a.iter().map(String::as_str).collect::<Vec<_>>());
+            assert!(
+                e.contains(&format!("{flag} {}", p(&path))) && e.contains(what),
+                "{a:?}: {e}"
+            );
+            assert_eq!(kind(&path), before, "{a:?} changed {what}");
+        }
+        assert_eq!(
+            std::fs::read(dir.path().join(format!("w{i}-target.{ext}"))).unwrap(),
+            b"keep"
+        );
+    }
+    assert!(!csv.exists());
+    // Refused after its first checks (a rollout base that is not there).
+    let out = dir.path().join("new-eval-dir");
+    let e = refused(&[
+        "eval",
+        "--job",
+        "t",
+        "--store",
+        &store,
+        "--runs",
+        "2",
+        "--out",
+        p(&out),
+        "--rollout",
+        "nope",
+    ]);
+    assert!(e.contains("--rollout nope"), "{e}");
+    assert!(!out.exists(), "a refused eval created {}", out.display());
+}
+
+fn v(a: &[&str]) -> Vec<String> {
+    a.iter().map(|s| s.to_string()).collect()
+}
+
+/// A config past a size bound or with an array of the wrong length fails
+/// at load through every command that reads one, naming the field (they
+/// used to abort allocating, or load the array cut to its length).
+#[test]
+fn configs_past_their_bounds_or_with_wrong_arrays_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(tandem_e2e::write_tiny_preset(dir.path(), "t.toml", 1)).unwrap();
+    let cases = [
+        (
+            "\nhorizon = 3\n",
+            "\nhorizon = 1000000000\n",
+            "timing.horizon",
+            "1000000000",
+        ),
+        (
+            "\nsamples = 200\n",
+            "\nsamples = 1000000000\n",
+            "uncoordinated.samples",
+            "over the bound",
+        ),
+        (
+            "    1,\n]\npoints_per_cell",
+            "    1,\n    1,\n]\npoints_per_cell",
+            "partition.cells",
+            "exactly 7 values, got 8",
+        ),
+        (
+            "wn = [\n    3.5,\n",
+            "wn = [\n    3.5,\n    4.0,\n",
+            "roll_library.wn",
+            "exactly 2 values, got 3",
+        ),
+    ];
+    for (i, (from, to, field, what)) in cases.iter().enumerate() {
+        assert!(text.contains(from), "{from:?} not in\n{text}");
+        let path = dir.path().join(format!("c{i}.toml"));
+        std::fs::write(&path, text.replacen(from, to, 1)).unwrap();
+        let store = dir.path().join(format!("s{i}"));
+        for args in [
+            vec!["config", "show", "--config", p(&path)],
+            vec![
+                "train",
+                "--config",
+                p(&path),
+                "--job",
+                "j",
+                "--store",
+                p(&store),
+                "--quiet",
+            ],
+        ] {
+            let e = refused(&args);
+            assert!(e.contains(field) && e.contains(what), "{args:?}: {e}");
+        }
+    }
+}
