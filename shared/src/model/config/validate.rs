@@ -1,5 +1,6 @@
-//! Validation that names the field and the rule it breaks: every float
-//! field against its plausible range first, then the rules SPEC implies
+//! Validation that names the field and the rule it breaks: every integer
+//! field against its size bound first (before any rule computes with it),
+//! every float field against its plausible range, then the rules SPEC implies
 //! (per section, roll set, grids dividing their spans). Separate from the
 //! section structs so the data stays plain and the rules read in one place.
 

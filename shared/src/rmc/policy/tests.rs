@@ -422,7 +422,10 @@ fn policy_files_are_read_bounded_header_first_and_schema_2_only_when_accepted() 
     let f = std::fs::OpenOptions::new().write(true).open(&huge).unwrap();
     f.set_len(3 << 30).unwrap();
     let e = DeployedPolicy::read_file(&huge, false).unwrap_err().to_string();
-    assert!(e.contains("huge.tdp") && e.contains(&(3u64 << 30).to_string()), "{e}");
+    assert!(
+        e.contains("huge.tdp") && e.contains(&(3u64 << 30).to_string()),
+        "{e}"
+    );
     let mut old = MAGIC_DEPLOY.to_vec();
     old.extend_from_slice(&LEGACY_SCHEMA.to_le_bytes());
     old.extend_from_slice(&postcard::to_allocvec(&d).unwrap());
