@@ -28,6 +28,10 @@ pub const MAX_MESSAGE_BYTES: usize = 8 << 20;
 /// framing of many small results.
 pub const MAX_RESULT_BYTES: usize = 4 << 20;
 
+/// Largest PEM file (certificate, key, CA bundle) read, bytes: a CA
+/// bundle is about 200 KB, so `/dev/zero` or a wrong path fails at once.
+pub const MAX_PEM_BYTES: u64 = 1 << 20;
+
 /// Selects rustls's crypto provider for the process. Two providers are
 /// compiled in (object_store brings aws-lc-rs, other crates ring), and
 /// rustls refuses to guess; call before any TLS use. Idempotent.

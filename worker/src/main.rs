@@ -88,7 +88,10 @@ fn run(args: Args) -> Result<Exit> {
     let token = std::env::var(tandem_proto::TOKEN_ENV)
         .context("TANDEM_TOKEN is not set: workers must present the job's token")?;
     let ca_cert = match &args.ca_cert {
-        Some(p) => Some(std::fs::read(p).with_context(|| format!("--ca-cert {}", p.display()))?),
+        Some(p) => Some(
+            tandem::num::bounded::read(p, tandem_proto::MAX_PEM_BYTES)
+                .with_context(|| format!("--ca-cert {}", p.display()))?,
+        ),
         None => None,
     };
     let threads = args

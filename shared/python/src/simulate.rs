@@ -15,9 +15,10 @@ use tandem::strategy::rollout::{RolloutError, RolloutParams};
 use tandem::strategy::uncoordinated::UncoordinatedStrategy;
 use tandem::strategy::Strategy;
 
-/// More steps than any study needs (a year of 2 s steps is 1.6e7): a
-/// typo should fail at once, not allocate gigabytes first.
-const MAX_STEPS: i64 = 100_000_000;
+/// The library's bound on a run's steps (`tandem simulate --steps` and
+/// `evaluation.steps` take the same): a typo fails at once, not after
+/// allocating gigabytes.
+const MAX_STEPS: i64 = tandem::model::config::MAX_STEPS as i64;
 
 /// A strategy of the library's registry, refused by its argument's name.
 fn name(s: &str) -> Result<&'static str> {

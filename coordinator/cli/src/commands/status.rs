@@ -11,7 +11,10 @@ pub fn run(args: &StatusArgs) -> Result<()> {
     let rt = super::runtime()?;
     let s = rt.block_on(async {
         let ca = match &args.ca_cert {
-            Some(p) => Some(std::fs::read(p).with_context(|| format!("--ca-cert {}", p.display()))?),
+            Some(p) => Some(
+                tandem::num::bounded::read(p, tandem_proto::MAX_PEM_BYTES)
+                    .with_context(|| format!("--ca-cert {}", p.display()))?,
+            ),
             None => None,
         };
         let mut c = tandem_proto::connect(&args.coordinator, ca.as_deref(), &token).await?;

@@ -36,8 +36,10 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     };
     let tls = match (&args.tls_cert, &args.tls_key) {
         (Some(c), Some(k)) => Some(TlsFiles {
-            cert: std::fs::read(c).with_context(|| format!("--tls-cert {}", c.display()))?,
-            key: std::fs::read(k).with_context(|| format!("--tls-key {}", k.display()))?,
+            cert: tandem::num::bounded::read(c, tandem_proto::MAX_PEM_BYTES)
+                .with_context(|| format!("--tls-cert {}", c.display()))?,
+            key: tandem::num::bounded::read(k, tandem_proto::MAX_PEM_BYTES)
+                .with_context(|| format!("--tls-key {}", k.display()))?,
         }),
         _ => None,
     };

@@ -329,3 +329,46 @@ fn configs_past_their_bounds_or_with_wrong_arrays_are_refused() {
         }
     }
 }
+
+/// PEM files (TLS certificate and key, a CA bundle) are read with a
+/// limit too: `/dev/zero` used to be read until memory ran out.
+#[test]
+fn pem_files_are_read_bounded() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("s");
+    let e = refused(&[
+        "train",
+        "--preset",
+        "tiny",
+        "--job",
+        "j",
+        "--store",
+        p(&store),
+        "--quiet",
+        "--tls-cert",
+        "/dev/zero",
+        "--tls-key",
+        "/dev/zero",
+    ]);
+    assert!(
+        e.contains("--tls-cert /dev/zero") && e.contains("over the limit"),
+        "{e}"
+    );
+    let o = Command::new(env!("CARGO_BIN_EXE_tandem"))
+        .args([
+            "status",
+            "--coordinator",
+            "https://127.0.0.1:9",
+            "--ca-cert",
+            "/dev/zero",
+        ])
+        .env("TANDEM_TOKEN", "t")
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(
+        e.contains("--ca-cert /dev/zero") && e.contains("over the limit"),
+        "{e}"
+    );
+}
