@@ -114,7 +114,9 @@ impl Policy {
     /// corrupt file raises ValueError). `config=` (a TOML file) or
     /// `preset=` names the config it was trained with, checked against
     /// the file's provenance: then `horizon`, `config_toml` and
-    /// `tandem.simulate` work without naming it again.
+    /// `tandem.simulate` work without naming it again. A schema-2 file
+    /// (written before files carried a checksum) raises ValueError unless
+    /// `accept_unchecked=True`, as `--accept-unchecked-policy` in the CLI.
     #[staticmethod]
     #[pyo3(signature = (path, *, config=None, preset=None, accept_unchecked=false))]
     fn load(

@@ -206,6 +206,17 @@ def test_bad_inputs_name_the_field(trained, policy, tmp_path):
         tandem.Policy.load(tmp_path / "junk.tdp")
     with pytest.raises(ValueError, match="config hash .* is not the policy's"):
         tandem.Policy.load(trained.tdp, preset="quick")
+    # Read bounded and header first: /dev/zero fails on its magic at once.
+    with pytest.raises(ValueError, match="not a tandem policy file"):
+        tandem.Policy.load("/dev/zero")
+    # Schema 2 (no checksum): refused unless accepted.
+    good = trained.tdp.read_bytes()
+    old = good[:8] + (2).to_bytes(4, "little") + good[12:-32]
+    (tmp_path / "legacy.tdp").write_bytes(old)
+    with pytest.raises(ValueError, match="schema 2, which has no checksum.*accept_unchecked=True"):
+        tandem.Policy.load(tmp_path / "legacy.tdp")
+    legacy = tandem.Policy.load(tmp_path / "legacy.tdp", accept_unchecked=True)
+    assert legacy.digest == tandem.Policy.load(trained.tdp).digest
     with pytest.raises(FileNotFoundError, match="no store here"):
         tandem.Policy.from_store(tmp_path / "nostore", "small")
     with pytest.raises(ValueError, match="job = `nope`: not found"):
@@ -228,6 +239,8 @@ def test_bad_inputs_name_the_field(trained, policy, tmp_path):
     # simulate
     with pytest.raises(ValueError, match="steps = 0"):
         tandem.simulate(policy, config=trained.config, steps=0, seed=1)
+    with pytest.raises(ValueError, match=r"steps = 100001: must be in \[1, 100000\]"):
+        tandem.simulate(policy, config=trained.config, steps=100_001, seed=1)
     with pytest.raises(ValueError, match="seed = -1"):
         tandem.simulate(policy, config=trained.config, steps=3, seed=-1)
     with pytest.raises(ValueError, match="strategy = `best`"):
