@@ -155,7 +155,7 @@ fn show_uncoordinated(store: &PolicyStore, rt: &tokio::runtime::Runtime, job_ref
 }
 
 pub fn export(job_ref: &str, store_url: &str, out: &Path) -> Result<()> {
-    output::check_parent_dir(out, "--out")?;
+    output::check_output(out, "--out")?;
     let store = PolicyStore::open_existing(store_url)?;
     let rt = super::runtime()?;
     let (_, p) = load_policy(&store, &rt, job_ref)?;
@@ -172,9 +172,8 @@ pub fn export(job_ref: &str, store_url: &str, out: &Path) -> Result<()> {
 pub fn query(args: &QueryArgs) -> Result<()> {
     let controller = match (&args.policy, &args.job) {
         (Some(path), _) => {
-            let bytes = std::fs::read(path).with_context(|| format!("--policy {}", path.display()))?;
-            let d =
-                DeployedPolicy::from_bytes(&bytes).with_context(|| format!("--policy {}", path.display()))?;
+            let d = DeployedPolicy::read_file(path, args.accept_unchecked_policy)
+                .with_context(|| format!("--policy {}", path.display()))?;
             Controller::from_deployed(&d)?
         }
         (None, Some(job_ref)) => {

@@ -61,6 +61,10 @@ fn ms(d: Duration) -> f64 {
 }
 
 pub fn run(args: &FlyArgs) -> Result<()> {
+    // The log is created (truncating) only once the link is up: refuse a
+    // special file first, so a FIFO cannot block and a symlink's target
+    // is never truncated.
+    crate::output::check_output(&args.log, "--log")?;
     check("--stale-s", args.stale_s, 0.01, 60.0, "s")?;
     check("--hold-s", args.hold_s, 0.0, 600.0, "s")?;
     check("--roll-tolerance-deg", args.roll_tolerance_deg, 0.0, 90.0, "deg")?;
@@ -78,9 +82,8 @@ pub fn run(args: &FlyArgs) -> Result<()> {
         .map(|d| check("--duration-s", d, 0.0, 1e9, "s"))
         .transpose()?;
 
-    let bytes = std::fs::read(&args.policy).with_context(|| format!("--policy {}", args.policy.display()))?;
-    let deployed =
-        DeployedPolicy::from_bytes(&bytes).with_context(|| format!("--policy {}", args.policy.display()))?;
+    let deployed = DeployedPolicy::read_file(&args.policy, args.accept_unchecked_policy)
+        .with_context(|| format!("--policy {}", args.policy.display()))?;
     let cfg = super::resolve_config(&args.source)?;
     // The deployment file carries Q_0, not the models: the config gives Ts,
     // the altitudes and the standoff fallback, so it must be the one the
