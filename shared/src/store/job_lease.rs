@@ -17,7 +17,7 @@
 //! Expiry compares wall clocks, so coordinators on different hosts need
 //! clocks within a small fraction of the TTL of each other.
 
-use crate::store::{PolicyStore, StoreError};
+use crate::store::{PolicyStore, StoreError, MAX_SMALL_OBJECT_BYTES};
 use serde::{Deserialize, Serialize};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
@@ -229,7 +229,7 @@ impl JobLease {
                 return Ok(None);
             };
             let p = path(job, g);
-            if let Some(bytes) = store.get_optional(&p).await? {
+            if let Some(bytes) = store.get_optional(&p, MAX_SMALL_OBJECT_BYTES).await? {
                 let rec: LeaseRecord = serde_json::from_slice(&bytes).map_err(|e| JobLeaseError::Bad {
                     path: p.clone(),
                     msg: e.to_string(),

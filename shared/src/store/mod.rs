@@ -30,10 +30,25 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 
 /// Manifest schema version written by this build (2 added `in_progress`,
-/// 3 added `kind`; older manifests are coordinated jobs).
-pub const MANIFEST_SCHEMA: u32 = 3;
+/// 3 added `kind`, older manifests are coordinated jobs; 4 added `sizes`,
+/// the byte size of every blob it names, older blobs are read under
+/// [`MAX_BLOB_BYTES`]).
+pub const MANIFEST_SCHEMA: u32 = 4;
 /// Oldest manifest schema this build still reads.
 pub const MANIFEST_SCHEMA_MIN: u32 = 1;
+
+/// Largest manifest read: a manifest names a job's inputs, its steps and
+/// the checkpoints of one step (about 80 bytes each), far below this.
+pub const MAX_MANIFEST_BYTES: u64 = 16 << 20;
+
+/// Largest blob read whose size no manifest records (a schema 1-3
+/// manifest's blobs, and a worker's reads by content hash): far above any
+/// policy, step or table blob, and a bound on what one object can make the
+/// process allocate.
+pub const MAX_BLOB_BYTES: u64 = 4 << 30;
+
+/// Largest small object read (job-lease records, the `latest` pointer).
+pub const MAX_SMALL_OBJECT_BYTES: u64 = 64 << 10;
 
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
@@ -47,8 +62,16 @@ pub enum StoreError {
     },
     #[error("object {path} is corrupt: content hash {found} does not match its name")]
     Corrupt { path: String, found: String },
+    #[error("object {path} has {found} bytes where {expected} bytes are expected")]
+    WrongSize { path: String, found: u64, expected: u64 },
+    #[error("object {path} has {found} bytes, more than the {limit} bytes this build reads for it")]
+    TooLarge { path: String, found: u64, limit: u64 },
     #[error("object {path} is not a valid manifest: {msg}")]
     BadManifest { path: String, msg: String },
+    #[error(
+        "object {path} is a manifest of schema {schema}; this build reads schemas {MANIFEST_SCHEMA_MIN}..={MANIFEST_SCHEMA} (written by a newer tandem?)"
+    )]
+    ManifestSchema { path: String, schema: u64 },
     #[error("job name `{0}` is invalid: use letters, digits, '-', '_' or '.', not starting with '.'")]
     BadJobName(String),
     #[error("job `{job}` has no manifest version {version}")]
@@ -66,11 +89,20 @@ impl StoreError {
         matches!(
             self,
             StoreError::Corrupt { .. }
+                | StoreError::WrongSize { .. }
                 | StoreError::Object {
                     source: object_store::Error::NotFound { .. },
                     ..
                 }
         )
+    }
+
+    /// A manifest that cannot be this job's commit at its name: not a
+    /// manifest at all (truncated, bit rot), or one naming another job or
+    /// version or inputs than the job's history (relabelled). Not a
+    /// manifest of a newer schema, which is intact but not for this build.
+    pub fn is_damaged_manifest(&self) -> bool {
+        matches!(self, StoreError::BadManifest { .. } | StoreError::TooLarge { .. })
     }
 }
 
@@ -120,6 +152,87 @@ pub struct Manifest {
     /// Checkpointed task results of the step being trained, if any.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub in_progress: Option<StepProgress>,
+    /// Byte size of each blob this manifest (or a step it names) names, by
+    /// content hash (schema 4; absent before: such blobs are read under
+    /// [`MAX_BLOB_BYTES`]).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub sizes: BTreeMap<String, u64>,
+}
+
+impl Manifest {
+    /// Records the size of blob `hex`.
+    pub fn record_size(&mut self, hex: &str, len: usize) {
+        self.sizes.insert(hex.to_string(), len as u64);
+    }
+
+    /// The recorded size of blob `hex`, if this manifest has one.
+    pub fn size_of(&self, hex: &str) -> Option<u64> {
+        self.sizes.get(hex).copied()
+    }
+}
+
+/// Why `next` cannot be the commit after `prev` of the same job, or `None`:
+/// a job's inputs and kind never change, a committed step is never
+/// dropped or renamed (a repaired step is rewritten under its name), and a
+/// policy digest once committed is kept. What a manifest of another job
+/// relabelled as this one's breaks.
+pub fn lineage_break(prev: &Manifest, next: &Manifest) -> Option<String> {
+    let differs = |what: &str, a: &str, b: &str| {
+        Some(format!(
+            "names {what} {b}, where manifest {} of the job names {a}: another job's manifest?",
+            prev.version
+        ))
+    };
+    if prev.kind != next.kind {
+        return differs("kind", &prev.kind.to_string(), &next.kind.to_string());
+    }
+    if prev.config_blob != next.config_blob {
+        return differs("config blob", &prev.config_blob, &next.config_blob);
+    }
+    if prev.roll_library_blob != next.roll_library_blob {
+        return differs(
+            "roll library blob",
+            &prev.roll_library_blob,
+            &next.roll_library_blob,
+        );
+    }
+    for (k, hex) in &prev.steps {
+        match next.steps.get(k) {
+            Some(h) if h == hex => {}
+            other => {
+                return differs(
+                    &format!("step {k} as"),
+                    hex,
+                    other.map_or("nothing", |h| h.as_str()),
+                );
+            }
+        }
+    }
+    match (&prev.policy_digest, &next.policy_digest) {
+        (Some(a), Some(b)) if a != b => differs("policy digest", a, b),
+        (Some(a), None) => differs("policy digest", a, "none"),
+        _ => None,
+    }
+}
+
+/// The newest intact manifest of a job and the damaged ones above it.
+#[derive(Debug)]
+pub struct Latest {
+    /// The newest manifest that reads back and continues the job's
+    /// history; `None` if there is none.
+    pub manifest: Option<Manifest>,
+    /// Manifests newer than it that do not (newest first): their version
+    /// and why.
+    pub damaged: Vec<(u64, StoreError)>,
+}
+
+impl Latest {
+    /// The highest manifest version taken, intact or not: the next commit
+    /// goes above it.
+    pub fn top_version(&self) -> u64 {
+        let intact = self.manifest.as_ref().map_or(0, |m| m.version);
+        self.damaged.iter().map(|d| d.0).fold(intact, u64::max)
+    }
 }
 
 /// Task results of one unfinished backward step, as checkpoint blobs
@@ -321,29 +434,34 @@ impl PolicyStore {
             .await
         {
             Ok(_) => Ok(hex),
-            Err(object_store::Error::AlreadyExists { .. }) => match self.get_blob(&hex).await {
-                Ok(_) => Ok(hex),
-                Err(StoreError::Corrupt { .. }) => {
-                    self.replace(path.as_ref(), bytes.to_vec()).await?;
-                    Ok(hex)
+            Err(object_store::Error::AlreadyExists { .. }) => {
+                match self.get_blob_sized(&hex, Some(bytes.len() as u64)).await {
+                    Ok(_) => Ok(hex),
+                    Err(StoreError::Corrupt { .. } | StoreError::WrongSize { .. }) => {
+                        self.replace(path.as_ref(), bytes.to_vec()).await?;
+                        Ok(hex)
+                    }
+                    Err(e) => Err(e),
                 }
-                Err(e) => Err(e),
-            },
+            }
             Err(e) => Err(Self::obj_err(&path)(e)),
         }
     }
 
-    /// Reads a blob and verifies its hash.
+    /// Reads a blob and verifies its hash; one over [`MAX_BLOB_BYTES`] is
+    /// refused before it is read.
     pub async fn get_blob(&self, hex: &str) -> Result<Vec<u8>, StoreError> {
+        self.get_blob_sized(hex, None).await
+    }
+
+    /// Reads a blob of `size` bytes (as its manifest records; `None`: not
+    /// recorded, at most [`MAX_BLOB_BYTES`]) and verifies its hash. Any
+    /// other size is refused before the object is read.
+    pub async fn get_blob_sized(&self, hex: &str, size: Option<u64>) -> Result<Vec<u8>, StoreError> {
         let path = Path::from(format!("blobs/sha256/{hex}"));
         let bytes = self
-            .inner
-            .get(&path)
-            .await
-            .map_err(Self::obj_err(&path))?
-            .bytes()
-            .await
-            .map_err(Self::obj_err(&path))?;
+            .get_limited(&path, size.map_or(Limit::AtMost(MAX_BLOB_BYTES), Limit::Exactly))
+            .await?;
         let found = sha256_hex(&bytes);
         if found != hex {
             return Err(StoreError::Corrupt {
@@ -356,6 +474,16 @@ impl PolicyStore {
 
     fn manifest_path(job: &str, version: u64) -> Path {
         Path::from(format!("jobs/{job}/manifest/{version:020}.json"))
+    }
+
+    /// Reads the object at `path` within `limit`, checked on its listed
+    /// size before the body is read and on the bytes received after.
+    async fn get_limited(&self, path: &Path, limit: Limit) -> Result<Bytes, StoreError> {
+        let r = self.inner.get(path).await.map_err(Self::obj_err(path))?;
+        limit.check(path, r.meta.size)?;
+        let bytes = r.bytes().await.map_err(Self::obj_err(path))?;
+        limit.check(path, bytes.len() as u64)?;
+        Ok(bytes)
     }
 
     /// Commits `m` as version `m.version` (must not exist yet).
@@ -415,7 +543,7 @@ impl PolicyStore {
         check_job(job)?;
         let path = Self::manifest_path(job, version);
         let bytes = self
-            .get_optional(path.as_ref())
+            .get_optional(path.as_ref(), MAX_MANIFEST_BYTES)
             .await?
             .ok_or_else(|| StoreError::NoVersion {
                 job: job.to_string(),
@@ -425,15 +553,27 @@ impl PolicyStore {
             path: path.to_string(),
             msg,
         };
-        let m: Manifest = serde_json::from_slice(&bytes).map_err(|e| bad(e.to_string()))?;
-        if !(MANIFEST_SCHEMA_MIN..=MANIFEST_SCHEMA).contains(&m.schema) {
-            return Err(bad(format!(
-                "schema {} (this build reads {MANIFEST_SCHEMA_MIN}..={MANIFEST_SCHEMA})",
-                m.schema
-            )));
+        // The schema first: a newer build's manifest (fields this one does
+        // not know) is intact, not damage to repair.
+        #[derive(Deserialize)]
+        struct Head {
+            schema: u64,
         }
+        let head: Head = serde_json::from_slice(&bytes).map_err(|e| bad(e.to_string()))?;
+        if !(u64::from(MANIFEST_SCHEMA_MIN)..=u64::from(MANIFEST_SCHEMA)).contains(&head.schema) {
+            return Err(StoreError::ManifestSchema {
+                path: path.to_string(),
+                schema: head.schema,
+            });
+        }
+        let m: Manifest = serde_json::from_slice(&bytes).map_err(|e| bad(e.to_string()))?;
+        // The object key is the commit point: a manifest that names another
+        // job or version is not this one's (copied or relabelled).
         if m.job != job || m.version != version {
-            return Err(bad(format!("names job `{}` version {}", m.job, m.version)));
+            return Err(bad(format!(
+                "names job `{}` version {}, not job `{job}` version {version} as its name says",
+                m.job, m.version
+            )));
         }
         let hex_ok = |h: &str| h.len() == 64 && h.chars().all(|c| c.is_ascii_hexdigit());
         let blobs = [&m.config_blob, &m.roll_library_blob]
@@ -458,7 +598,79 @@ impl PolicyStore {
     /// stale one costs a probe per missed version, and a missing or
     /// unusable one (older stores, a crash between commit and pointer)
     /// falls back to listing. The manifest names stay the commit points.
+    ///
+    /// The newest manifest must continue its predecessor ([`lineage_break`]):
+    /// one that names other inputs, drops a step or changes the digest is
+    /// not this job's commit (another job's manifest relabelled), an error.
     pub async fn latest(&self, job: &str) -> Result<Option<Manifest>, StoreError> {
+        let Some(m) = self.newest(job).await? else {
+            return Ok(None);
+        };
+        self.check_lineage(job, &m).await?;
+        Ok(Some(m))
+    }
+
+    /// `m` (version `v` of `job`) against version `v - 1`, when that one
+    /// reads back (a damaged or absent predecessor is history, not this).
+    async fn check_lineage(&self, job: &str, m: &Manifest) -> Result<(), StoreError> {
+        if m.version <= 1 {
+            return Ok(());
+        }
+        let prev = match self.manifest(job, m.version - 1).await {
+            Ok(p) => p,
+            Err(e) if e.is_damaged_manifest() || matches!(e, StoreError::NoVersion { .. }) => return Ok(()),
+            Err(e) => return Err(e),
+        };
+        match lineage_break(&prev, m) {
+            None => Ok(()),
+            Some(msg) => Err(StoreError::BadManifest {
+                path: Self::manifest_path(job, m.version).to_string(),
+                msg,
+            }),
+        }
+    }
+
+    /// The newest manifest that is intact, and the damaged ones above it
+    /// ([`StoreError::is_damaged_manifest`]: truncated, not JSON, naming
+    /// another job, version or inputs): what a resume continues from. Any
+    /// other error (an unreachable store, a newer schema) is returned.
+    pub async fn latest_intact(&self, job: &str) -> Result<Latest, StoreError> {
+        match self.latest(job).await {
+            Ok(manifest) => {
+                return Ok(Latest {
+                    manifest,
+                    damaged: Vec::new(),
+                })
+            }
+            Err(e) if e.is_damaged_manifest() => {}
+            Err(e) => return Err(e),
+        }
+        let mut damaged = Vec::new();
+        for &v in self.versions(job).await?.iter().rev() {
+            let read = match self.manifest(job, v).await {
+                Ok(m) => self.check_lineage(job, &m).await.map(|()| m),
+                Err(e) => Err(e),
+            };
+            match read {
+                Ok(m) => {
+                    return Ok(Latest {
+                        manifest: Some(m),
+                        damaged,
+                    })
+                }
+                Err(e) if e.is_damaged_manifest() => damaged.push((v, e)),
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(Latest {
+            manifest: None,
+            damaged,
+        })
+    }
+
+    /// The newest manifest by the pointer (see [`latest`](Self::latest)),
+    /// read back without its lineage check.
+    async fn newest(&self, job: &str) -> Result<Option<Manifest>, StoreError> {
         check_job(job)?;
         if let Some(mut v) = self.pointer(job).await {
             match self.manifest(job, v).await {
@@ -492,23 +704,23 @@ impl PolicyStore {
     /// The version the job's pointer names; `None` if absent or unreadable.
     async fn pointer(&self, job: &str) -> Option<u64> {
         let bytes = self
-            .inner
-            .get(&Self::pointer_path(job))
-            .await
-            .ok()?
-            .bytes()
+            .get_limited(&Self::pointer_path(job), Limit::AtMost(MAX_SMALL_OBJECT_BYTES))
             .await
             .ok()?;
         std::str::from_utf8(&bytes).ok()?.trim().parse().ok()
     }
 
-    /// Reads an object that may be absent (job leases).
-    pub(crate) async fn get_optional(&self, path: &str) -> Result<Option<Bytes>, StoreError> {
+    /// Reads an object that may be absent (manifests, job leases), of at
+    /// most `limit` bytes.
+    pub(crate) async fn get_optional(&self, path: &str, limit: u64) -> Result<Option<Bytes>, StoreError> {
         let p = Path::from(path);
-        match self.inner.get(&p).await {
-            Ok(r) => Ok(Some(r.bytes().await.map_err(Self::obj_err(&p))?)),
-            Err(object_store::Error::NotFound { .. }) => Ok(None),
-            Err(e) => Err(Self::obj_err(&p)(e)),
+        match self.get_limited(&p, Limit::AtMost(limit)).await {
+            Ok(b) => Ok(Some(b)),
+            Err(StoreError::Object {
+                source: object_store::Error::NotFound { .. },
+                ..
+            }) => Ok(None),
+            Err(e) => Err(e),
         }
     }
 
@@ -584,6 +796,33 @@ impl PolicyStore {
     }
 }
 
+/// What size an object read may have.
+#[derive(Debug, Clone, Copy)]
+enum Limit {
+    /// Recorded by its manifest: anything else is damage.
+    Exactly(u64),
+    /// Not recorded: at most this.
+    AtMost(u64),
+}
+
+impl Limit {
+    fn check(self, path: &Path, found: u64) -> Result<(), StoreError> {
+        match self {
+            Limit::Exactly(expected) if found != expected => Err(StoreError::WrongSize {
+                path: path.to_string(),
+                found,
+                expected,
+            }),
+            Limit::AtMost(limit) if found > limit => Err(StoreError::TooLarge {
+                path: path.to_string(),
+                found,
+                limit,
+            }),
+            _ => Ok(()),
+        }
+    }
+}
+
 /// A one-thread runtime for the store's async API in unit tests.
 #[cfg(test)]
 pub(crate) fn test_runtime() -> tokio::runtime::Runtime {
@@ -611,6 +850,7 @@ mod tests {
             policy_blob: None,
             policy_digest: None,
             in_progress: None,
+            sizes: BTreeMap::new(),
         }
     }
 
@@ -731,6 +971,180 @@ mod tests {
                 e.contains("00000000000000000002.json") && e.contains("sideways"),
                 "{e}"
             );
+        });
+    }
+
+    /// A manifest of job `j1` with inputs of its own, one committed step
+    /// per version, the last one complete.
+    fn history(s: &PolicyStore, versions: u64) -> Vec<Manifest> {
+        let mut out = Vec::new();
+        let mut m = manifest(0);
+        for v in 1..=versions {
+            m.version = v;
+            m.steps
+                .insert((versions - v) as usize, sha256_hex(&v.to_le_bytes()));
+            if v == versions {
+                m.policy_blob = Some(sha256_hex(b"policy"));
+                m.policy_digest = Some("d".into());
+            }
+            rt().block_on(s.commit(&m)).unwrap();
+            out.push(m.clone());
+        }
+        out
+    }
+
+    fn mpath(job: &str, v: u64) -> String {
+        format!("jobs/{job}/manifest/{v:020}.json")
+    }
+
+    /// Issue 29: the newest manifest cut at any length is damage that
+    /// names the object; a resume continues from the newest intact one,
+    /// and commits above the damaged one.
+    #[test]
+    fn a_truncated_newest_manifest_falls_back_to_the_newest_intact_one() {
+        let s = PolicyStore::open("memory://").unwrap();
+        let ms = history(&s, 3);
+        let full = serde_json::to_vec_pretty(&ms[2]).unwrap();
+        rt().block_on(async {
+            for cut in [0, 1, full.len() / 3, full.len() / 2, full.len() - 2] {
+                s.overwrite_raw(&mpath("j1", 3), full[..cut].to_vec())
+                    .await
+                    .unwrap();
+                let e = s.latest("j1").await.unwrap_err();
+                assert!(e.is_damaged_manifest(), "cut {cut}: {e}");
+                assert!(e.to_string().contains(&mpath("j1", 3)), "{e}");
+                let l = s.latest_intact("j1").await.unwrap();
+                assert_eq!(l.manifest.as_ref(), Some(&ms[1]), "cut {cut}");
+                assert_eq!(l.damaged.len(), 1);
+                assert_eq!(l.damaged[0].0, 3);
+                assert_eq!(l.top_version(), 3);
+            }
+            // Every manifest damaged: nothing to continue, versions taken.
+            for v in 1..=2 {
+                s.overwrite_raw(&mpath("j1", v), b"{".to_vec()).await.unwrap();
+            }
+            let l = s.latest_intact("j1").await.unwrap();
+            assert!(l.manifest.is_none());
+            assert_eq!(l.top_version(), 3);
+        });
+        // An intact job has nothing damaged.
+        let t = PolicyStore::open("memory://").unwrap();
+        let ms = history(&t, 2);
+        rt().block_on(async {
+            let l = t.latest_intact("j1").await.unwrap();
+            assert_eq!(l.manifest.as_ref(), Some(&ms[1]));
+            assert!(l.damaged.is_empty());
+        });
+    }
+
+    /// Issue 29: another job's manifest put at this job's next version is
+    /// refused whether copied as is (its job and version contradict the
+    /// object key) or relabelled (it breaks the job's history: other
+    /// inputs, a step dropped or renamed, another digest).
+    #[test]
+    fn another_jobs_manifest_relabelled_as_this_ones_is_refused() {
+        let s = PolicyStore::open("memory://").unwrap();
+        let ms = history(&s, 2);
+        let mut other = ms[1].clone();
+        other.job = "j2".into();
+        other.version = 7;
+        other.config_blob = sha256_hex(b"other config");
+        let relabel = |m: &Manifest| {
+            let mut m = m.clone();
+            m.job = "j1".into();
+            m.version = 3;
+            m
+        };
+        let mut cases: Vec<(&str, Manifest, &str)> = vec![
+            ("copied", other.clone(), "names job `j2` version 7"),
+            ("relabelled", relabel(&other), "config blob"),
+        ];
+        let mut m = relabel(&ms[1]);
+        m.roll_library_blob = sha256_hex(b"other library");
+        cases.push(("other roll library", m, "roll library blob"));
+        let mut m = relabel(&ms[1]);
+        m.kind = JobKind::Uncoordinated;
+        cases.push(("other kind", m, "kind"));
+        let mut m = relabel(&ms[1]);
+        m.steps.remove(&0);
+        cases.push(("a step dropped", m, "step 0"));
+        let mut m = relabel(&ms[1]);
+        m.steps.insert(1, sha256_hex(b"another step"));
+        cases.push(("a step renamed", m, "step 1"));
+        let mut m = relabel(&ms[1]);
+        m.policy_digest = Some("e".into());
+        cases.push(("another digest", m, "policy digest"));
+        rt().block_on(async {
+            for (what, m, says) in cases {
+                let body = serde_json::to_vec_pretty(&m).unwrap();
+                s.overwrite_raw(&mpath("j1", 3), body).await.unwrap();
+                s.overwrite_raw("jobs/j1/latest", b"3".to_vec()).await.unwrap();
+                let e = s.latest("j1").await.unwrap_err();
+                assert!(e.is_damaged_manifest(), "{what}: {e}");
+                let text = e.to_string();
+                assert!(
+                    text.contains(&mpath("j1", 3)) && text.contains(says),
+                    "{what}: {text}"
+                );
+                let l = s.latest_intact("j1").await.unwrap();
+                assert_eq!(l.manifest.as_ref(), Some(&ms[1]), "{what}");
+                assert_eq!(l.top_version(), 3, "{what}");
+            }
+            // The same manifest committed again (a repair) continues it.
+            s.remove(&mpath("j1", 3)).await.unwrap();
+            s.commit(&relabel(&ms[1])).await.unwrap();
+            assert_eq!(s.latest("j1").await.unwrap().unwrap().version, 3);
+        });
+    }
+
+    /// A manifest of a newer schema is not damage: refused by name, never
+    /// skipped over by a resume.
+    #[test]
+    fn a_newer_schema_is_refused_not_repaired() {
+        let s = PolicyStore::open("memory://").unwrap();
+        history(&s, 1);
+        rt().block_on(async {
+            let body = format!(
+                r#"{{"schema": {}, "job": "j1", "version": 2, "new": 1}}"#,
+                MANIFEST_SCHEMA + 1
+            );
+            s.overwrite_raw(&mpath("j1", 2), body.into_bytes()).await.unwrap();
+            let e = s.latest("j1").await.unwrap_err();
+            assert!(matches!(e, StoreError::ManifestSchema { .. }), "{e}");
+            assert!(!e.is_damaged_manifest());
+            assert!(e.to_string().contains("newer"), "{e}");
+            assert!(s.latest_intact("j1").await.is_err());
+        });
+    }
+
+    /// Issue 29: reads are size-checked before the body is read: a blob by
+    /// the size its manifest records (any other is damage, repaired by
+    /// storing the content again), a manifest and an unrecorded blob under
+    /// a cap.
+    #[test]
+    fn reads_are_size_checked() {
+        let s = PolicyStore::open("memory://").unwrap();
+        history(&s, 1);
+        rt().block_on(async {
+            let h = s.put_blob(b"a step").await.unwrap();
+            assert_eq!(s.get_blob_sized(&h, Some(6)).await.unwrap(), b"a step");
+            let path = format!("blobs/sha256/{h}");
+            for bad in [&b""[..], b"a ste", b"a step and more"] {
+                s.overwrite_raw(&path, bad.to_vec()).await.unwrap();
+                let e = s.get_blob_sized(&h, Some(6)).await.unwrap_err();
+                assert!(matches!(e, StoreError::WrongSize { .. }) && e.is_damage(), "{e}");
+                assert!(e.to_string().contains(&path), "{e}");
+                assert_eq!(s.put_blob(b"a step").await.unwrap(), h);
+                assert_eq!(s.get_blob_sized(&h, Some(6)).await.unwrap(), b"a step");
+            }
+            let big = vec![b' '; MAX_MANIFEST_BYTES as usize + 1];
+            s.overwrite_raw(&mpath("j1", 2), big).await.unwrap();
+            let e = s.manifest("j1", 2).await.unwrap_err();
+            assert!(
+                matches!(e, StoreError::TooLarge { .. }) && e.is_damaged_manifest(),
+                "{e}"
+            );
+            assert_eq!(s.latest_intact("j1").await.unwrap().manifest.unwrap().version, 1);
         });
     }
 }

@@ -485,6 +485,7 @@ static SEEDS: LazyLock<Seeds> = LazyLock::new(|| {
             k: 0,
             checkpoints: vec![hex(b"x")],
         }),
+        sizes: [(hex(b"p"), 1)].into_iter().collect(),
     };
     Seeds {
         toml: Box::leak(toml.into_boxed_str()),

@@ -39,6 +39,7 @@ fn manifest(job: &str, version: u64, blob: &str) -> Manifest {
         policy_blob: None,
         policy_digest: None,
         in_progress: None,
+        sizes: Default::default(),
     }
 }
 

@@ -403,6 +403,7 @@ pub fn store(args: &BenchStoreArgs) -> Result<()> {
         policy_blob: None,
         policy_digest: None,
         in_progress: None,
+        sizes: Default::default(),
     };
     let n = args.manifests;
     let t0 = Instant::now();
