@@ -174,7 +174,7 @@ impl Manifest {
 /// Why `next` cannot be the commit after `prev` of the same job, or `None`:
 /// a job's inputs and kind never change, a committed step is never
 /// dropped or renamed (a repaired step is rewritten under its name), and a
-/// policy digest once committed is kept. What a manifest of another job
+/// policy digest once committed is never replaced by another. What a manifest of another job
 /// relabelled as this one's breaks.
 pub fn lineage_break(prev: &Manifest, next: &Manifest) -> Option<String> {
     let differs = |what: &str, a: &str, b: &str| {
@@ -208,9 +208,10 @@ pub fn lineage_break(prev: &Manifest, next: &Manifest) -> Option<String> {
             }
         }
     }
+    // A repair clears the policy until it is assembled again (with the
+    // digest it had), so only a different digest breaks the history.
     match (&prev.policy_digest, &next.policy_digest) {
         (Some(a), Some(b)) if a != b => differs("policy digest", a, b),
-        (Some(a), None) => differs("policy digest", a, "none"),
         _ => None,
     }
 }
@@ -227,8 +228,8 @@ pub struct Latest {
 }
 
 impl Latest {
-    /// The highest manifest version taken, intact or not: the next commit
-    /// goes above it.
+    /// The highest manifest version taken, intact or not (until the
+    /// damaged ones are [set aside](PolicyStore::set_aside)).
     pub fn top_version(&self) -> u64 {
         let intact = self.manifest.as_ref().map_or(0, |m| m.version);
         self.damaged.iter().map(|d| d.0).fold(intact, u64::max)
@@ -668,6 +669,49 @@ impl PolicyStore {
         })
     }
 
+    /// Moves damaged manifest `version` of `job` out of its commit log to
+    /// `jobs/<job>/damaged/<version>.json` (kept, not deleted; an earlier
+    /// one of the same number is kept too, as `<version>-<n>.json`), so that the log
+    /// reads as the intact history again and the next commit takes its
+    /// number. Only the holder of the job lease may call it. Returns where
+    /// it now is.
+    pub async fn set_aside(&self, job: &str, version: u64) -> Result<String, StoreError> {
+        check_job(job)?;
+        let from = Self::manifest_path(job, version);
+        for n in 0..1000u32 {
+            let suffix = if n == 0 { String::new() } else { format!("-{n}") };
+            let to = Path::from(format!("jobs/{job}/damaged/{version:020}{suffix}.json"));
+            match self.inner.copy_if_not_exists(&from, &to).await {
+                Ok(()) => {
+                    self.remove(from.as_ref()).await?;
+                    return Ok(to.to_string());
+                }
+                Err(object_store::Error::AlreadyExists { .. }) => continue,
+                // S3 without a configured conditional copy: look, then copy
+                // (only the lease holder writes here).
+                Err(
+                    object_store::Error::NotImplemented { .. } | object_store::Error::NotSupported { .. },
+                ) => {
+                    match self.inner.head(&to).await {
+                        Ok(_) => continue,
+                        Err(object_store::Error::NotFound { .. }) => {}
+                        Err(e) => return Err(Self::obj_err(&to)(e)),
+                    }
+                    self.inner.copy(&from, &to).await.map_err(Self::obj_err(&from))?;
+                    self.remove(from.as_ref()).await?;
+                    return Ok(to.to_string());
+                }
+                Err(e) => return Err(Self::obj_err(&from)(e)),
+            }
+        }
+        Err(StoreError::BadManifest {
+            path: from.to_string(),
+            msg: format!(
+                "cannot set it aside: jobs/{job}/damaged/ already holds 1000 copies of this version"
+            ),
+        })
+    }
+
     /// The newest manifest by the pointer (see [`latest`](Self::latest)),
     /// read back without its lineage check.
     async fn newest(&self, job: &str) -> Result<Option<Manifest>, StoreError> {
@@ -1019,6 +1063,19 @@ mod tests {
                 assert_eq!(l.damaged[0].0, 3);
                 assert_eq!(l.top_version(), 3);
             }
+            // Set aside (a resume's repair), the log is intact again.
+            let aside = s.set_aside("j1", 3).await.unwrap();
+            assert_eq!(aside, "jobs/j1/damaged/00000000000000000003.json");
+            assert!(s
+                .get_optional(&aside, MAX_MANIFEST_BYTES)
+                .await
+                .unwrap()
+                .is_some());
+            assert_eq!(s.latest("j1").await.unwrap().as_ref(), Some(&ms[1]));
+            assert_eq!(s.versions("j1").await.unwrap(), vec![1, 2]);
+            s.overwrite_raw(&mpath("j1", 3), full[..3].to_vec())
+                .await
+                .unwrap();
             // Every manifest damaged: nothing to continue, versions taken.
             for v in 1..=2 {
                 s.overwrite_raw(&mpath("j1", v), b"{".to_vec()).await.unwrap();
