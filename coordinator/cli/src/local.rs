@@ -22,8 +22,30 @@ pub struct ServeOptions {
     pub threads: usize,
 }
 
-/// Serves `job` until it ends and returns the policy digest. `on_listen`
-/// sees the bound URL (port-0 servers are announced this way).
+/// The job's listener, bound, and its server with the TLS material
+/// checked: what can refuse a start, done before the job is opened, so a
+/// refused start writes nothing to the store.
+pub struct Listening {
+    listener: tokio::net::TcpListener,
+    addr: std::net::SocketAddr,
+    server: tonic::transport::Server,
+}
+
+/// Checks the TLS material and binds `opts.listen`.
+pub async fn listen(opts: &ServeOptions) -> Result<Listening> {
+    // TLS material is checked before anything is announced.
+    let server = server(opts.tls.as_ref())?;
+    let (listener, addr) = bind(&opts.listen).await?;
+    Ok(Listening {
+        listener,
+        addr,
+        server,
+    })
+}
+
+/// Serves `job` on `listening` (from [`listen`]) until it ends and returns
+/// the policy digest. `on_listen` sees the bound URL (port-0 servers are
+/// announced this way).
 ///
 /// A local worker or server task that dies fails the job with its error
 /// (a job nobody can finish must not wait forever); progress stays
@@ -32,11 +54,14 @@ pub async fn run(
     job: Arc<Job>,
     manifest: Manifest,
     opts: ServeOptions,
+    listening: Listening,
     on_listen: impl FnOnce(&str),
 ) -> Result<String> {
-    // TLS material is checked before anything is announced.
-    let server_cfg = server(opts.tls.as_ref())?;
-    let (listener, addr) = bind(&opts.listen).await?;
+    let Listening {
+        listener,
+        addr,
+        server: server_cfg,
+    } = listening;
     let scheme = if opts.tls.is_some() { "https" } else { "http" };
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let mut servers = JoinSet::new();
@@ -186,7 +211,8 @@ mod tests {
             local_workers: 1,
             threads: 1,
         };
-        let run = run(Arc::clone(&job), opened.manifest, opts, |_| {});
+        let listening = rt.block_on(listen(&opts)).unwrap();
+        let run = run(Arc::clone(&job), opened.manifest, opts, listening, |_| {});
         let result = rt
             .block_on(async { tokio::time::timeout(Duration::from_secs(120), run).await })
             .expect("the job must end when its only worker dies, not wait");

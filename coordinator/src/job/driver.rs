@@ -13,7 +13,7 @@ use std::collections::{BTreeMap, HashSet, VecDeque};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 use tandem::store::job_lease::{JobLease, JobLeaseError};
-use tandem::store::{Manifest, PolicyStore, StepProgress};
+use tandem::store::{Manifest, PolicyStore, StepProgress, MANIFEST_SCHEMA};
 use tandem_proto::{WireProblem, MAX_RESULT_BYTES};
 
 /// Coordinator settings beyond the lease rules.
@@ -86,6 +86,8 @@ pub struct Job {
     pub(super) step_work: Vec<u64>,
     /// This coordinator's hold on the job (None for a complete job).
     lease: tokio::sync::Mutex<Option<JobLease>>,
+    /// The digest the repaired policy of a complete job must have.
+    expected_digest: Option<String>,
 }
 
 impl Job {
@@ -128,6 +130,7 @@ impl Job {
             }),
             opts,
             lease: tokio::sync::Mutex::new(opened.lease.clone()),
+            expected_digest: opened.expected_digest.clone(),
             wake: tokio::sync::Notify::new(),
             leasable: tokio::sync::Notify::new(),
         })
@@ -151,6 +154,9 @@ impl Job {
 
     async fn commit(&self, m: &mut Manifest) -> Result<()> {
         m.version += 1;
+        // This build's fields (`sizes`) under this build's schema, also
+        // when it continues an older build's job.
+        m.schema = MANIFEST_SCHEMA;
         self.store.commit(m).await.with_context(|| {
             format!(
                 "committing manifest {} of job `{}` (is another coordinator running this job?)",
@@ -175,6 +181,7 @@ impl Job {
             .await
             .context("encoding a checkpoint")??;
         let hex = self.store.put_blob(&bytes).await?;
+        m.record_size(&hex, bytes.len());
         let p = m.in_progress.get_or_insert(StepProgress {
             k,
             checkpoints: Vec::new(),
@@ -196,7 +203,7 @@ impl Job {
             return Ok(out);
         };
         for hex in &p.checkpoints {
-            let bytes = self.store.get_blob(hex).await?;
+            let bytes = self.store.get_blob_sized(hex, m.size_of(hex)).await?;
             let results = ctx
                 .decode_checkpoint(&bytes, k)
                 .with_context(|| format!("checkpoint blob {hex}"))?;
@@ -325,8 +332,8 @@ impl Job {
     /// then trained again from the later steps, which reproduces it bit
     /// for bit under the same name (tasks are pure functions of the job
     /// seed and their key), so the repair changes no digest.
-    async fn step_blob(&self, k: usize, hex: &str) -> Result<Option<Vec<u8>>> {
-        match self.store.get_blob(hex).await {
+    async fn step_blob(&self, k: usize, hex: &str, m: &Manifest) -> Result<Option<Vec<u8>>> {
+        match self.store.get_blob_sized(hex, m.size_of(hex)).await {
             Ok(b) => Ok(Some(b)),
             Err(e) if e.is_damage() => {
                 tracing::warn!(k, error = %e, "a committed step's blob is unreadable; training the step again");
@@ -411,9 +418,13 @@ impl Job {
             }
             self.run_step::<P>(manifest, k).await?;
             let results = table_of::<P>(&mut self.lock().table)?.take_fits();
-            let (committed, hex) = self.commit_step(&ctx, k, results).await?;
+            let (committed, hex) = self.commit_step(&ctx, k, results, manifest).await?;
             manifest.steps.insert(k, hex);
-            manifest.in_progress = None;
+            if let Some(p) = manifest.in_progress.take() {
+                for c in &p.checkpoints {
+                    manifest.sizes.remove(c);
+                }
+            }
             self.commit(manifest).await?;
             P::log_committed(k, &committed, manifest.version);
             self.step_done();
@@ -423,17 +434,28 @@ impl Job {
         let (digest, bytes) = tokio::task::spawn_blocking(move || ctx2.policy(steps))
             .await
             .context("assembling the policy")??;
+        // A repair of a complete job must give back the digest it had
+        // (tasks are pure functions): anything else is committed nowhere.
+        if let Some(expected) = self.expected_digest.as_ref().filter(|e| **e != digest) {
+            bail!(
+                "job `{}`: the repaired policy has digest {digest}, not the {expected} the job had; nothing committed",
+                self.name
+            );
+        }
         let hex = self.store.put_blob(&bytes).await?;
+        manifest.record_size(&hex, bytes.len());
         manifest.policy_blob = Some(hex);
         manifest.policy_digest = Some(digest.clone());
         self.commit(manifest).await?;
         Ok(digest)
     }
 
-    /// The manifest's committed steps that are intact; a damaged one is
-    /// left out, so it is trained again (bit for bit, same name). Only the
-    /// lowest committed step's parts are read again (by the next step's
-    /// workers, or for the policy), so only theirs are checked here.
+    /// The manifest's committed steps that are intact, with their parts; a
+    /// damaged one (its blob or a part) is left out, so it is trained again
+    /// (bit for bit, same names). The lowest committed step's parts are
+    /// kept (the next step's workers or the policy read them); the others'
+    /// are only checked, so that what `store verify` reports as damaged is
+    /// what a resume repairs.
     async fn load<P: StepKind>(&self, ctx: &Arc<P>, m: &Manifest) -> Result<BTreeMap<usize, P::Step>> {
         let horizon = ctx.horizon();
         let lowest = m.steps.keys().next().copied();
@@ -446,22 +468,24 @@ impl Job {
                     self.name
                 );
             }
-            let Some(bytes) = self.step_blob(k, hex).await? else {
+            let Some(bytes) = self.step_blob(k, hex, m).await? else {
                 continue;
             };
             let mut step = ctx
                 .decode_step(k, &bytes)
                 .with_context(|| format!("step {k} of job `{}` (blob {hex})", self.name))?;
-            if Some(k) == lowest {
-                let mut parts = Vec::new();
-                for part in P::step_parts(&step) {
-                    // A damaged part is recomputed with its step rather
-                    // than failing every worker that reads it.
-                    let Some(b) = self.step_blob(k, &part).await? else {
-                        continue 'steps;
-                    };
+            let mut parts = Vec::new();
+            for part in P::step_parts(&step) {
+                // A damaged part is recomputed with its step rather
+                // than failing every worker that reads it.
+                let Some(b) = self.step_blob(k, &part, m).await? else {
+                    continue 'steps;
+                };
+                if Some(k) == lowest {
                     parts.push(b);
                 }
+            }
+            if Some(k) == lowest {
                 let ctx2 = Arc::clone(ctx);
                 step = tokio::task::spawn_blocking(move || ctx2.with_parts(k, step, parts))
                     .await
@@ -480,6 +504,7 @@ impl Job {
         ctx: &Arc<P>,
         k: usize,
         results: BTreeMap<P::Task, P::Result>,
+        m: &mut Manifest,
     ) -> Result<(P::Step, String)> {
         let ctx2 = Arc::clone(ctx);
         let c = tokio::task::spawn_blocking(move || ctx2.commit_step(k, results))
@@ -487,9 +512,11 @@ impl Job {
             .context("assembling the step")?
             .with_context(|| format!("assembling step {k}"))?;
         for part in &c.parts {
-            self.store.put_blob(part).await?;
+            let hex = self.store.put_blob(part).await?;
+            m.record_size(&hex, part.len());
         }
         let hex = self.store.put_blob(&c.blob).await?;
+        m.record_size(&hex, c.blob.len());
         Ok((c.step, hex))
     }
 

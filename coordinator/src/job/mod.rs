@@ -19,7 +19,9 @@
 //! library and what it takes from other jobs by content, resolved and
 //! checked by [`resolve_inputs`]; what workers are told at registration),
 //! `status` (what the job reports), `stored` (a finished job's policy
-//! read back by reference, verified) and `driver` ([`Job`]: the step loop,
+//! read back by reference, verified), `verify` (every object a manifest
+//! names read back: what `store verify` reports and what makes a complete
+//! job with damage be repaired) and `driver` ([`Job`]: the step loop,
 //! checkpoints and commits).
 
 mod context;
@@ -28,6 +30,7 @@ mod inputs;
 mod open;
 mod status;
 pub mod stored;
+mod verify;
 
 pub(crate) use context::with_context;
 pub use context::{CellTable, ChunkTable, JobContext, StepKind, Table};
@@ -35,3 +38,4 @@ pub use driver::{Job, JobOptions, JobState};
 pub use inputs::{resolve_inputs, same_model, Dependencies, Dependency, JobInputs, ResolvedInputs};
 pub use open::{open_job, OpenedJob, StartMode, JOB_LEASE_TTL};
 pub use status::{JobStatus, Phase, WorkerStatus};
+pub use verify::{check_objects, Checked, Finding};

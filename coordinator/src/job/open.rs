@@ -1,9 +1,11 @@
 //! Opening a job in the store: its inputs resolved
 //! ([`resolve_inputs`]) and stored, its newest manifest
-//! found (or a fresh one made) under the start mode's rules, a damaged
-//! policy blob noticed, and the job lease taken.
+//! found (or a fresh one made) under the start mode's rules (damaged
+//! manifests above the newest intact one skipped), a complete job's
+//! damaged objects noticed (so they are repaired), and the job lease taken.
 
 use super::inputs::{resolve_inputs, ResolvedInputs};
+use super::verify::{check_objects, first_failure};
 use anyhow::{bail, Result};
 use std::collections::BTreeMap;
 use std::time::Duration;
@@ -34,6 +36,9 @@ pub struct OpenedJob {
     /// This coordinator's hold on the job; `None` when the job is complete
     /// (nothing will be written).
     pub lease: Option<JobLease>,
+    /// The digest a complete job being repaired had: the repaired policy
+    /// must have it (the job is deterministic), or nothing is committed.
+    pub expected_digest: Option<String>,
 }
 
 /// How long a coordinator's job lease lasts without renewal (renewed every
@@ -59,9 +64,23 @@ pub async fn open_job(
     // The stored config names an imported library by content, not path.
     let cfg = &inputs.stored_config();
     // Inputs first, so a manifest never names a blob that is not there.
-    let config_blob = store.put_blob(cfg.to_toml().as_bytes()).await?;
-    let roll_library_blob = store.put_blob(lib.to_csv().as_bytes()).await?;
-    let latest = store.latest(job).await?;
+    let (toml, csv) = (cfg.to_toml(), lib.to_csv());
+    let (config_len, library_len) = (toml.len(), csv.len());
+    let config_blob = store.put_blob(toml.as_bytes()).await?;
+    let roll_library_blob = store.put_blob(csv.as_bytes()).await?;
+    // The newest intact manifest: those above it that are damaged
+    // (truncated, relabelled) are skipped, and set aside below once the job
+    // is held, so the next commit continues the intact history.
+    let found = store.latest_intact(job).await?;
+    let manifest_damaged = !found.damaged.is_empty();
+    for (v, e) in &found.damaged {
+        let from = found
+            .manifest
+            .as_ref()
+            .map_or("the start".to_string(), |m| format!("manifest {}", m.version));
+        tracing::warn!(job, error = %e, "manifest {v} is damaged; continuing from {from}");
+    }
+    let latest = found.manifest.clone();
     let same_inputs = |m: &Manifest| m.config_blob == config_blob && m.roll_library_blob == roll_library_blob;
     if let Some(m) = latest.as_ref().filter(|m| m.kind != kind) {
         let flag = match m.kind {
@@ -79,24 +98,26 @@ pub async fn open_job(
             a(kind)
         );
     }
-    // A complete job whose policy blob is damaged is rebuilt from its
-    // committed steps (bit-identical, so the digest is kept), not reported
-    // as complete while every command that reads the policy fails.
+    // A complete job with a damaged object (a step, a step's table, the
+    // policy; inputs were rewritten above) or a damaged manifest above it
+    // is repaired, not reported as complete while verify reports damage:
+    // the damaged steps are trained again and the policy assembled again
+    // (bit-identical, so the digest is kept; the driver checks it).
     let mut rebuilding = false;
+    let mut expected_digest = None;
     let latest = match latest {
         Some(mut m) if m.policy_digest.is_some() => {
-            let hex = m.policy_blob.clone().unwrap_or_default();
-            match store.get_blob(&hex).await {
-                Ok(_) => Some(m),
-                Err(e) if e.is_damage() => {
-                    tracing::warn!(job, error = %e, "the policy blob is unreadable; rebuilding it from the committed steps");
-                    m.policy_blob = None;
-                    m.policy_digest = None;
-                    rebuilding = true;
-                    Some(m)
-                }
-                Err(e) => return Err(e.into()),
+            let checked = check_objects(store, &m).await;
+            first_failure(&checked)?;
+            for f in &checked.bad {
+                tracing::warn!(job, object = %f.what, error = %f.error, "damaged; training it again bit for bit");
             }
+            if !checked.bad.is_empty() || manifest_damaged {
+                expected_digest = m.policy_digest.take();
+                m.policy_blob = None;
+                rebuilding = true;
+            }
+            Some(m)
         }
         other => other,
     };
@@ -104,41 +125,62 @@ pub async fn open_job(
         // Same inputs, already complete: nothing to do (re-running the
         // README's command is harmless).
         (Some(m), StartMode::New) if m.policy_digest.is_some() && same_inputs(&m) => m,
-        // A rebuild of a damaged policy (only its blob was cleared above).
-        (Some(m), StartMode::New) if rebuilding && same_inputs(&m) => m,
+        // A repair of a complete job (its policy was cleared above), or a
+        // job whose newest manifest was damaged: the same command goes on.
+        (Some(m), StartMode::New) if (rebuilding || manifest_damaged) && same_inputs(&m) => m,
         (Some(m), StartMode::New) => bail!(
             "job `{job}` already exists in {} (manifest version {}, {}); pass --resume to continue it or choose another --job",
             store.url(),
             m.version,
             if m.policy_digest.is_some() { "complete, other inputs" } else { "in progress" }
         ),
-        (None, StartMode::Resume) => bail!("--resume: job `{job}` not found in {}", store.url()),
+        (None, StartMode::Resume) if !manifest_damaged => {
+            bail!("--resume: job `{job}` not found in {}", store.url())
+        }
         (Some(m), StartMode::Resume | StartMode::ResumeIfExists) => {
             check_resume(store, &m, cfg, &config_blob, &roll_library_blob, lib).await?;
             m
         }
-        (None, StartMode::New | StartMode::ResumeIfExists) => Manifest {
+        // No intact manifest (every one damaged): the job starts again from
+        // its inputs, committing above the damaged ones.
+        (None, _) => Manifest {
             schema: MANIFEST_SCHEMA,
             job: job.to_string(),
             version: 0,
             kind,
-            config_blob,
-            roll_library_blob,
+            config_blob: config_blob.clone(),
+            roll_library_blob: roll_library_blob.clone(),
             roll_library_hash: lib.content_hash(),
             steps: BTreeMap::new(),
             policy_blob: None,
             policy_digest: None,
             in_progress: None,
+            sizes: BTreeMap::new(),
         },
     };
+    let mut manifest = manifest;
+    if same_inputs(&manifest) {
+        manifest.record_size(&config_blob, config_len);
+        manifest.record_size(&roll_library_blob, library_len);
+    }
     let lease = match manifest.policy_digest {
         Some(_) => None,
         None => Some(JobLease::acquire(store, job, JOB_LEASE_TTL).await?),
     };
+    // Damaged manifests leave the commit log (kept beside it) once the job
+    // is held, so the log is the intact history again and the next commit
+    // takes the first damaged one's number.
+    if lease.is_some() {
+        for (v, _) in &found.damaged {
+            let aside = store.set_aside(job, *v).await?;
+            tracing::warn!(job, "damaged manifest {v} moved to {aside}");
+        }
+    }
     Ok(OpenedJob {
         manifest,
         inputs,
         lease,
+        expected_digest,
     })
 }
 

@@ -105,7 +105,7 @@ pub async fn load_stored<P: StoredPolicy>(store: &PolicyStore, job_ref: &str) ->
             P::resume(&m.job)
         );
     };
-    let bytes = store.get_blob(hex).await?;
+    let bytes = store.get_blob_sized(hex, m.size_of(hex)).await?;
     let p = P::decode(&bytes).with_context(|| format!("policy blob {hex} of job `{}`", m.job))?;
     let digest = p.digest();
     if m.policy_digest.as_deref() != Some(digest.as_str()) {

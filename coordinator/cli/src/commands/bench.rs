@@ -196,7 +196,8 @@ fn run_mode(cfg: &tandem::Config, mode: &str) -> Result<ModeResult> {
             local_workers: n,
             threads: 1,
         };
-        timed(|| rt.block_on(local::run(job, opened.manifest, serve, |_| {})))?
+        let listening = rt.block_on(local::listen(&serve))?;
+        timed(|| rt.block_on(local::run(job, opened.manifest, serve, listening, |_| {})))?
     };
     Ok(ModeResult {
         wall,

@@ -1,88 +1,57 @@
-//! `tandem store verify`: reads back every object the newest manifest of
-//! each job names and checks its content hash, so damage is found before a
-//! resume or a deployment trips over it.
+//! `tandem store verify`: reads back the newest intact manifest of each job
+//! and every object it names (by recorded size and content hash), and
+//! reports the damaged manifests above it, so damage is found before a
+//! resume or a deployment trips over it. A job with no manifest at all (a
+//! start refused or stopped before its first commit) is reported as never
+//! started, not as damage.
 
 use anyhow::{bail, Result};
-use tandem::store::{JobKind, Manifest, PolicyStore};
-use tandem::uncoordinated::StepTables;
-
-/// One object a manifest names, and what it is for the job.
-struct Named {
-    what: String,
-    hex: String,
-}
-
-fn named(m: &Manifest) -> Vec<Named> {
-    let n = |what: String, hex: &str| Named {
-        what,
-        hex: hex.to_string(),
-    };
-    let mut out = vec![
-        n("config".into(), &m.config_blob),
-        n("roll library".into(), &m.roll_library_blob),
-    ];
-    out.extend(m.steps.iter().map(|(k, h)| n(format!("step {k}"), h)));
-    if let Some(p) = &m.in_progress {
-        out.extend(
-            p.checkpoints
-                .iter()
-                .enumerate()
-                .map(|(i, h)| n(format!("step {} checkpoint {i}", p.k), h)),
-        );
-    }
-    if let Some(h) = &m.policy_blob {
-        out.push(n("policy".into(), h));
-    }
-    out
-}
+use tandem::store::PolicyStore;
+use tandem_coordinator::job::check_objects;
 
 pub fn verify(jobs: &[String], location: &str) -> Result<()> {
     let store = PolicyStore::open_existing(location)?;
     let rt = super::runtime()?;
+    let listed = rt.block_on(store.jobs())?;
     let jobs = if jobs.is_empty() {
-        rt.block_on(store.jobs())?
+        listed.clone()
     } else {
         jobs.to_vec()
     };
     let mut damaged = 0usize;
     for job in &jobs {
-        let m = match rt.block_on(store.latest(job)) {
-            Ok(Some(m)) => m,
-            Ok(None) => {
-                println!("job {job}: not found");
-                damaged += 1;
-                continue;
-            }
+        let found = match rt.block_on(store.latest_intact(job)) {
+            Ok(l) => l,
             Err(e) => {
                 println!("job {job}: DAMAGED {e}");
                 damaged += 1;
                 continue;
             }
         };
-        let mut objects = named(&m);
-        let mut bad = Vec::new();
-        let mut i = 0;
-        while i < objects.len() {
-            let o = &objects[i];
-            match rt.block_on(store.get_blob(&o.hex)) {
-                Ok(bytes) => {
-                    // An uncoordinated step is an index naming its tables.
-                    if m.kind == JobKind::Uncoordinated {
-                        if let Some(k) = o.what.strip_prefix("step ").and_then(|k| k.parse::<usize>().ok()) {
-                            match StepTables::from_bytes(&bytes, k) {
-                                Ok(t) => objects.extend(t.tables.iter().enumerate().map(|(a, h)| Named {
-                                    what: format!("step {k} altitude {a} table"),
-                                    hex: h.clone(),
-                                })),
-                                Err(e) => bad.push(format!("{} (blob {}): {e}", o.what, o.hex)),
-                            }
-                        }
-                    }
+        let mut bad: Vec<String> = found
+            .damaged
+            .iter()
+            .map(|(_, e)| format!("manifest: {e}"))
+            .collect();
+        let Some(m) = found.manifest else {
+            if bad.is_empty() {
+                if listed.contains(job) {
+                    println!("job {job}: never started (no manifest: a start refused or stopped before its first commit; nothing to repair)");
+                } else {
+                    println!("job {job}: not found");
+                    damaged += 1;
                 }
-                Err(e) => bad.push(format!("{}: {e}", o.what)),
+            } else {
+                damaged += 1;
+                println!("job {job}: DAMAGED: no intact manifest");
+                for b in &bad {
+                    println!("  {b}");
+                }
             }
-            i += 1;
-        }
+            continue;
+        };
+        let checked = rt.block_on(check_objects(&store, &m));
+        bad.extend(checked.bad.iter().map(|f| format!("{}: {}", f.what, f.error)));
         let state = if m.policy_digest.is_some() {
             "complete"
         } else {
@@ -91,18 +60,17 @@ pub fn verify(jobs: &[String], location: &str) -> Result<()> {
         if bad.is_empty() {
             println!(
                 "job {job}: ok ({} job, {state}, manifest {}, {} objects verified)",
-                m.kind,
-                m.version,
-                objects.len()
+                m.kind, m.version, checked.objects
             );
         } else {
             damaged += 1;
             println!(
-                "job {job}: DAMAGED ({} job, {state}, manifest {}): {} of {} objects",
+                "job {job}: DAMAGED ({} job, {state}, manifest {} intact): {} damaged of {} objects and {} manifests above it",
                 m.kind,
                 m.version,
-                bad.len(),
-                objects.len()
+                checked.bad.len(),
+                checked.objects,
+                found.damaged.len()
             );
             for b in &bad {
                 println!("  {b}");
@@ -111,7 +79,7 @@ pub fn verify(jobs: &[String], location: &str) -> Result<()> {
     }
     if damaged > 0 {
         bail!(
-            "{damaged} of {} jobs damaged. `tandem train --resume --job JOB` with the job's own config repairs them: damaged steps and the policy are trained again bit for bit (same digest), and damaged config or roll-library blobs are rewritten from the inputs",
+            "{damaged} of {} jobs damaged. `tandem train --resume --job JOB` with the job's own config repairs them: damaged steps, step tables and the policy are trained again bit for bit (same digest), damaged config or roll-library blobs are rewritten from the inputs, and damaged manifests are skipped (the job continues from the newest intact one)",
             jobs.len()
         );
     }

@@ -15,7 +15,7 @@ use tandem::rmc::training::TrainingContext;
 use tandem::store::{JobKind, PolicyStore};
 use tandem::uncoordinated::UncoordinatedContext;
 use tandem::RollLibrary;
-use tandem_coordinator::job::{open_job, Job, JobContext, JobOptions, Phase, StartMode};
+use tandem_coordinator::job::{open_job, Job, JobContext, JobOptions, Phase, ResolvedInputs, StartMode};
 use tandem_coordinator::lease::LeaseConfig;
 use tandem_coordinator::service::TlsFiles;
 
@@ -52,6 +52,29 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         Some(Baseline::Uncoordinated) => JobKind::Uncoordinated,
     };
     let rt = super::server_runtime()?;
+    let listen = args.listen.clone().unwrap_or_else(|| {
+        if local {
+            "127.0.0.1:0".into()
+        } else {
+            "0.0.0.0:7070".into()
+        }
+    });
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let threads = args
+        .threads
+        .map(|t| t as usize)
+        .unwrap_or_else(|| (cores / (args.workers.max(1) as usize)).max(1));
+    let serve_opts = ServeOptions {
+        listen,
+        token,
+        tls,
+        local_workers: args.workers,
+        threads,
+    };
+    // Everything that can refuse the start (the TLS material, the listen
+    // address) is checked before the job is opened, so a refused start
+    // writes nothing: no input blobs, no job lease.
+    let listening = rt.block_on(local::listen(&serve_opts))?;
     // The coordinator resolves the job's inputs (decoupled-value features,
     // SPEC 6.1: the baseline job's tables, by content) as it opens it.
     let opened = rt.block_on(open_job(&store, &job_name, &cfg, &lib, kind, mode))?;
@@ -62,11 +85,61 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         );
         return Ok(());
     }
-
     let t0 = Instant::now();
-    let inputs = &opened.inputs;
+    // A start refused after the job is opened (its context cannot be
+    // built) gives the job lease back, so the next start need not wait.
+    let context = match build_context(kind, &opened.inputs, t0) {
+        Ok(c) => c,
+        Err(e) => {
+            if let Some(l) = opened.lease.clone() {
+                if let Err(r) = rt.block_on(l.release()) {
+                    tracing::warn!(error = %r, "could not release the job lease; it expires by itself");
+                }
+            }
+            return Err(e);
+        }
+    };
+    let opts = JobOptions {
+        lease: LeaseConfig {
+            max_tasks_per_lease: args.lease_tasks as usize,
+            lease_ttl: Duration::from_millis(args.lease_ttl_ms),
+            lease_max: Duration::from_secs(args.lease_max_s),
+            worker_timeout: Duration::from_millis(args.worker_timeout_ms),
+            max_attempts: args.max_attempts,
+            max_deterministic: 3,
+        },
+        heartbeat_interval: Duration::from_millis(args.heartbeat_ms),
+        checkpoint_interval: Duration::from_millis(args.checkpoint_ms),
+        store_url: store.url().to_string(),
+    };
+    let job = Job::new(store.clone(), &opened, context, opts);
+    rt.block_on(async {
+        let progress = tokio::spawn(show_progress(Arc::clone(&job), args.quiet));
+        let result = local::run(Arc::clone(&job), opened.manifest, serve_opts, listening, |url| {
+            // Announced on stderr so scripts and tests can find a port-0 server.
+            eprintln!("coordinator listening on {url} (job {job_name})");
+        })
+        .await;
+        progress.abort();
+        let _ = progress.await;
+        let digest = result?;
+        let secs = t0.elapsed().as_secs_f64();
+        let (done, _) = job.transitions();
+        eprintln!(
+            "trained {kind} job {job_name} in {secs:.1} s ({:.2e} {}/s) into {}",
+            done as f64 / secs.max(1e-9),
+            unit(kind),
+            store.url()
+        );
+        println!("digest {digest}");
+        Ok(())
+    })
+}
+
+/// The job's context: the mesh and partition, or the uncoordinated grid.
+fn build_context(kind: JobKind, inputs: &ResolvedInputs, t0: Instant) -> Result<JobContext> {
     let (cfg, lib) = (&inputs.config, &inputs.library);
-    let context = match kind {
+    Ok(match kind {
         JobKind::Coordinated => {
             eprintln!("building the stochastic mesh and partition ...");
             let ctx = TrainingContext::with_inputs(
@@ -98,61 +171,6 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             );
             JobContext::uncoordinated(ctx)?
         }
-    };
-    let opts = JobOptions {
-        lease: LeaseConfig {
-            max_tasks_per_lease: args.lease_tasks as usize,
-            lease_ttl: Duration::from_millis(args.lease_ttl_ms),
-            lease_max: Duration::from_secs(args.lease_max_s),
-            worker_timeout: Duration::from_millis(args.worker_timeout_ms),
-            max_attempts: args.max_attempts,
-            max_deterministic: 3,
-        },
-        heartbeat_interval: Duration::from_millis(args.heartbeat_ms),
-        checkpoint_interval: Duration::from_millis(args.checkpoint_ms),
-        store_url: store.url().to_string(),
-    };
-    let job = Job::new(store.clone(), &opened, context, opts);
-    let listen = args.listen.clone().unwrap_or_else(|| {
-        if local {
-            "127.0.0.1:0".into()
-        } else {
-            "0.0.0.0:7070".into()
-        }
-    });
-
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let threads = args
-        .threads
-        .map(|t| t as usize)
-        .unwrap_or_else(|| (cores / (args.workers.max(1) as usize)).max(1));
-    let serve_opts = ServeOptions {
-        listen,
-        token,
-        tls,
-        local_workers: args.workers,
-        threads,
-    };
-    rt.block_on(async {
-        let progress = tokio::spawn(show_progress(Arc::clone(&job), args.quiet));
-        let result = local::run(Arc::clone(&job), opened.manifest, serve_opts, |url| {
-            // Announced on stderr so scripts and tests can find a port-0 server.
-            eprintln!("coordinator listening on {url} (job {job_name})");
-        })
-        .await;
-        progress.abort();
-        let _ = progress.await;
-        let digest = result?;
-        let secs = t0.elapsed().as_secs_f64();
-        let (done, _) = job.transitions();
-        eprintln!(
-            "trained {kind} job {job_name} in {secs:.1} s ({:.2e} {}/s) into {}",
-            done as f64 / secs.max(1e-9),
-            unit(kind),
-            store.url()
-        );
-        println!("digest {digest}");
-        Ok(())
     })
 }
 
