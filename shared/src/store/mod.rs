@@ -7,6 +7,8 @@
 //! jobs/<job>/manifest/<20-digit n>.json   commit log; written with
 //!                                         PutMode::Create: the name is the
 //!                                         commit point, a lost race re-reads
+//! jobs/<job>/damaged/<20-digit n>.json    damaged manifests set aside by a
+//!                                         resume (kept)
 //! ```
 //!
 //! A manifest names the job inputs (config TOML and roll library CSV blobs),
