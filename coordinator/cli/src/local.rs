@@ -224,4 +224,65 @@ mod tests {
         // Remote workers asking now are told the job is over.
         assert!(job.status().state == "failed", "{:?}", job.status());
     }
+
+    /// Issue 29: a damaged checkpoint (verify lists it and advises
+    /// `--resume`) failed every resume; its tasks are now computed again,
+    /// to the same digest.
+    #[test]
+    fn a_damaged_checkpoint_is_computed_again_on_resume() {
+        let cfg = tandem_e2e::tiny_config(42);
+        let lib = RollLibrary::for_config(&cfg).unwrap();
+        let reference = tandem_e2e::reference_digest(&cfg);
+        let rt = tokio::runtime::Runtime::new().unwrap();
+        let store = PolicyStore::open("memory://").unwrap();
+        let kind = tandem::store::JobKind::Coordinated;
+        // A flipped byte, a cut.
+        for (i, bad) in [&b"a checkpoinT"[..], b"a check"].into_iter().enumerate() {
+            let job = format!("ckpt{i}");
+            // A job interrupted mid-step with one checkpoint, then damaged.
+            let first = rt
+                .block_on(open_job(&store, &job, &cfg, &lib, kind, StartMode::New))
+                .unwrap();
+            let mut m = first.manifest.clone();
+            let hex = rt.block_on(store.put_blob(b"a checkpoint")).unwrap();
+            m.record_size(&hex, 12);
+            m.version = 1;
+            m.in_progress = Some(tandem::store::StepProgress {
+                k: cfg.timing.horizon - 1,
+                checkpoints: vec![hex.clone()],
+            });
+            rt.block_on(store.commit(&m)).unwrap();
+            rt.block_on(first.lease.unwrap().release()).unwrap();
+            rt.block_on(store.overwrite_raw(&format!("blobs/sha256/{hex}"), bad.to_vec()))
+                .unwrap();
+            let opened = rt
+                .block_on(open_job(&store, &job, &cfg, &lib, kind, StartMode::Resume))
+                .unwrap();
+            assert_eq!(
+                opened.manifest.in_progress.as_ref().unwrap().checkpoints,
+                vec![hex.clone()]
+            );
+            let ctx = TrainingContext::new(&cfg, &lib).unwrap();
+            let job = Job::new(
+                store.clone(),
+                &opened,
+                JobContext::Coordinated(Arc::new(ctx)),
+                JobOptions::default(),
+            );
+            let opts = ServeOptions {
+                listen: "127.0.0.1:0".into(),
+                token: "t".into(),
+                tls: None,
+                local_workers: 1,
+                threads: 1,
+            };
+            let listening = rt.block_on(listen(&opts)).unwrap();
+            let run = run(Arc::clone(&job), opened.manifest, opts, listening, |_| {});
+            let digest = rt
+                .block_on(async { tokio::time::timeout(Duration::from_secs(120), run).await })
+                .expect("the resumed job ends")
+                .expect("a damaged checkpoint does not fail the resume");
+            assert_eq!(digest, reference, "damage {i}");
+        }
+    }
 }

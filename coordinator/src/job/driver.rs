@@ -203,7 +203,16 @@ impl Job {
             return Ok(out);
         };
         for hex in &p.checkpoints {
-            let bytes = self.store.get_blob_sized(hex, m.size_of(hex)).await?;
+            // A damaged checkpoint costs its tasks, computed again (pure
+            // functions: the same results), not the job.
+            let bytes = match self.store.get_blob_sized(hex, m.size_of(hex)).await {
+                Ok(b) => b,
+                Err(e) if e.is_damage() => {
+                    tracing::warn!(k, error = %e, "a checkpoint is unreadable; its tasks are computed again");
+                    continue;
+                }
+                Err(e) => return Err(e.into()),
+            };
             let results = ctx
                 .decode_checkpoint(&bytes, k)
                 .with_context(|| format!("checkpoint blob {hex}"))?;
