@@ -141,8 +141,8 @@ pub async fn open_job(
             check_resume(store, &m, cfg, &config_blob, &roll_library_blob, lib).await?;
             m
         }
-        // No intact manifest (every one damaged): the job starts again from
-        // its inputs, committing above the damaged ones.
+        // No intact manifest (every one damaged, set aside below): the job
+        // starts again from its inputs.
         (None, _) => Manifest {
             schema: MANIFEST_SCHEMA,
             job: job.to_string(),
