@@ -132,7 +132,8 @@ fn distributed_job_on_s3_matches_and_resumes() {
         .unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains(&hex) && err.contains("corrupt"), "{err}");
+    // Refused on its size (the manifest records it) before its hash.
+    assert!(err.contains(&hex) && err.contains("bytes are expected"), "{err}");
 
     // A resume with a changed config is refused, naming the field.
     let mut changed = cfg.clone();
