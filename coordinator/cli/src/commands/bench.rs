@@ -222,7 +222,8 @@ fn run_mode(cfg: &tandem::Config, inputs_store: &str, mode: &str) -> Result<Mode
             local_workers: n,
             threads: 1,
         };
-        timed(|| rt.block_on(local::run(job, opened.manifest, serve, |_| {})))?
+        let listening = rt.block_on(local::listen(&serve))?;
+        timed(|| rt.block_on(local::run(job, opened.manifest, serve, listening, |_| {})))?
     };
     Ok(ModeResult {
         wall,
@@ -449,6 +450,7 @@ pub fn store(args: &BenchStoreArgs) -> Result<()> {
         policy_blob: None,
         policy_digest: None,
         in_progress: None,
+        sizes: Default::default(),
     };
     let n = args.manifests;
     let t0 = Instant::now();
