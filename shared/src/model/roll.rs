@@ -2,7 +2,7 @@
 //! `Phi(r, u)` (SPEC 2.1): synthesis from the reduced roll-loop model, CSV
 //! import with full validation, CSV export, and a content hash.
 
-use crate::model::config::{Config, LIBRARY_CONTENT_PREFIX};
+use crate::model::config::{Config, DEFAULT_PRESET, LIBRARY_CONTENT_PREFIX};
 use crate::num::rng::{Purpose, StreamKey};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
@@ -134,6 +134,9 @@ pub struct RollLibrary {
     pub ts: f64,
     /// Indexed by [`RollSet::pair_slot`]; unused slots are empty.
     slots: Vec<Vec<RollTrajectory>>,
+    /// The file's metadata header (`# tandem-roll-library: key=value ...`),
+    /// sorted by key; empty for the synthetic library and a file without one.
+    meta: BTreeMap<String, String>,
 }
 
 /// A roll-library problem; CSV errors carry the 1-based line number.
@@ -160,6 +163,21 @@ pub enum RollLibraryError {
 pub const START_TOL_DEG: f64 = 0.01;
 /// Relative tolerance on the uniformity of a time grid.
 const GRID_TOL: f64 = 1e-6;
+
+/// A metadata line of a library file: a comment above the column header,
+/// `# tandem-roll-library: key=value key=value ...` (values without spaces).
+/// Other `#` lines above the column header are free comments, not kept.
+pub const META_PREFIX: &str = "# tandem-roll-library:";
+/// The metadata key of the airspeed a library was recorded at, m/s.
+pub const META_AIRSPEED: &str = "airspeed_mps";
+/// Largest difference between a library's recorded airspeed and
+/// `uav.airspeed_mean` accepted, m/s: a recorder trims to the requested
+/// speed and writes it with a few decimals, so any real difference (another
+/// speed, hence another turn rate `g tan(phi) / V` and another distance per
+/// period) is far above it, while 0.05 m/s (0.25% at 20 m/s) is well under
+/// the model's own per-period airspeed spread (`airspeed_std`, 0.8 m/s in
+/// the presets).
+pub const AIRSPEED_TOL_MPS: f64 = 0.05;
 
 /// Largest roll library file read, bytes (64 MiB): the paper's library is
 /// about 2 MB as CSV, so this leaves room for 30x more trajectories or a
@@ -275,6 +293,7 @@ impl RollLibrary {
             rolls,
             ts: cfg.timing.ts,
             slots,
+            meta: BTreeMap::new(),
         })
     }
 
@@ -286,9 +305,11 @@ impl RollLibrary {
                 msg: "roll_library.file names a library by content hash (a job's stored config); set it to the CSV file's path".into(),
             }),
             Some(path) => {
+                check_synthesis_fields_unset(path, cfg)?;
                 let text = read_bounded(path, MAX_CSV_BYTES)?;
                 let lib = Self::from_csv(&text, path, cfg)?;
                 lib.check_trajectory_counts(path, cfg)?;
+                lib.check_airspeed(path, cfg)?;
                 Ok(lib)
             }
             None => Self::synthesize(cfg),
@@ -340,9 +361,52 @@ impl RollLibrary {
         Ok(())
     }
 
-    /// CSV `r_deg,u_deg,traj,t_s,phi_deg`, one row per sample.
+    /// The metadata header's `key = value` pairs, sorted by key (empty
+    /// without a header).
+    pub fn metadata(&self) -> &BTreeMap<String, String> {
+        &self.meta
+    }
+
+    /// The airspeed the library was recorded at (`airspeed_mps` in its
+    /// header), m/s; `from_csv` checked it is a positive finite number.
+    pub fn recorded_airspeed(&self) -> Option<f64> {
+        self.meta.get(META_AIRSPEED).and_then(|v| v.parse().ok())
+    }
+
+    /// A header's `airspeed_mps` must be the config's `uav.airspeed_mean`
+    /// (within [`AIRSPEED_TOL_MPS`]): the responses are the aircraft's at
+    /// that speed. A file without the key is not checked.
+    fn check_airspeed(&self, origin: &str, cfg: &Config) -> Result<(), RollLibraryError> {
+        let Some(v) = self.recorded_airspeed() else {
+            return Ok(());
+        };
+        let want = cfg.uav.airspeed_mean;
+        if (v - want).abs() > AIRSPEED_TOL_MPS {
+            return Err(RollLibraryError::Library {
+                origin: origin.to_string(),
+                msg: format!(
+                    "was recorded at {META_AIRSPEED} = {v} m/s (its header), but uav.airspeed_mean = {want} m/s; \
+                     they must agree within {AIRSPEED_TOL_MPS} m/s (roll responses and turn rates depend on airspeed): \
+                     record the library at {want} m/s or set uav.airspeed_mean = {v}"
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// CSV `r_deg,u_deg,traj,t_s,phi_deg`, one row per sample, below the
+    /// metadata header when the library has one (so a job's stored copy
+    /// keeps it, and its content hash).
     pub fn to_csv(&self) -> String {
-        let mut s = String::from("r_deg,u_deg,traj,t_s,phi_deg\n");
+        let mut s = String::new();
+        if !self.meta.is_empty() {
+            s.push_str(META_PREFIX);
+            for (k, v) in &self.meta {
+                let _ = write!(s, " {k}={v}");
+            }
+            s.push('\n');
+        }
+        s.push_str("r_deg,u_deg,traj,t_s,phi_deg\n");
         for (r, u) in self.rolls.pairs() {
             for (j, tr) in self.trajectories(r, u).iter().enumerate() {
                 for (i, phi) in tr.phi_deg.iter().enumerate() {
@@ -385,9 +449,17 @@ impl RollLibrary {
             msg,
         };
         let mut lines = text.lines().enumerate();
+        // key -> (value, line): the metadata header, above the column header.
+        let mut meta: BTreeMap<String, (String, usize)> = BTreeMap::new();
         let header = loop {
             match lines.next() {
                 Some((_, l)) if l.trim().is_empty() => continue,
+                Some((i, l)) if l.trim_start().starts_with('#') => {
+                    if let Some(rest) = l.trim_start().strip_prefix(META_PREFIX) {
+                        parse_meta(rest, i + 1, &mut meta).map_err(|m| line_err(i + 1, m))?;
+                    }
+                    continue;
+                }
                 Some((i, l)) => break (i + 1, l),
                 None => {
                     return Err(lib_err(
@@ -551,11 +623,21 @@ impl RollLibrary {
                 )));
             }
         }
-        Ok(RollLibrary { rolls, ts, slots })
+        Ok(RollLibrary {
+            rolls,
+            ts,
+            slots,
+            meta: meta.into_iter().map(|(k, (v, _))| (k, v)).collect(),
+        })
     }
 
-    /// SHA-256 of the library's content (roll set, Ts, every sample's bits),
-    /// independent of how it was produced or formatted.
+    /// SHA-256 of the library's content (roll set, Ts, every sample's bits,
+    /// and the metadata header's pairs when there is one), independent of
+    /// how it was produced or formatted (key order, spacing, free comments).
+    /// The header is part of the content: it says what the library is (an
+    /// aircraft at an airspeed), and a config is checked against it, so one
+    /// set of samples under two headers is two inputs. Without a header
+    /// nothing is added, so the hash of such a file is what it always was.
     pub fn content_hash(&self) -> String {
         let mut h = Sha256::new();
         h.update(b"tandem-roll-library-v1\0");
@@ -576,8 +658,116 @@ impl RollLibrary {
                 }
             }
         }
+        if !self.meta.is_empty() {
+            h.update(b"meta\0");
+            h.update((self.meta.len() as u64).to_le_bytes());
+            for (k, v) in &self.meta {
+                for b in [k, v] {
+                    h.update((b.len() as u64).to_le_bytes());
+                    h.update(b.as_bytes());
+                }
+            }
+        }
         hex::encode(h.finalize())
     }
+}
+
+/// The `key=value` pairs of one metadata line (after [`META_PREFIX`]) into
+/// `meta`; the message says what is wrong with a pair.
+fn parse_meta(rest: &str, line: usize, meta: &mut BTreeMap<String, (String, usize)>) -> Result<(), String> {
+    for tok in rest.split_whitespace() {
+        let Some((k, v)) = tok.split_once('=') else {
+            return Err(format!(
+                "metadata `{tok}` is not key=value (the header is `{META_PREFIX} key=value key=value ...`, values without spaces)"
+            ));
+        };
+        let key_ok = !k.is_empty()
+            && k.bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-' || b == b'.');
+        if !key_ok {
+            return Err(format!(
+                "metadata key `{k}` must be letters, digits, `_`, `-` or `.`"
+            ));
+        }
+        if v.is_empty() {
+            return Err(format!("metadata `{k}` has an empty value"));
+        }
+        if k == META_AIRSPEED && !v.parse::<f64>().is_ok_and(|x| x.is_finite() && x > 0.0) {
+            return Err(format!(
+                "metadata {META_AIRSPEED} = `{v}` is not a positive number of m/s"
+            ));
+        }
+        if let Some((_, first)) = meta.get(k) {
+            return Err(format!("metadata key `{k}` is repeated (first on line {first})"));
+        }
+        meta.insert(k.to_string(), (v.to_string(), line));
+    }
+    Ok(())
+}
+
+/// With `file` set the library is the file's, so a synthesis field set to
+/// anything but its default (the presets' value, the same in every preset)
+/// would be ignored without a word: refused, naming the fields.
+fn check_synthesis_fields_unset(origin: &str, cfg: &Config) -> Result<(), RollLibraryError> {
+    let err = |msg: String| RollLibraryError::Library {
+        origin: origin.to_string(),
+        msg,
+    };
+    let d = Config::preset(DEFAULT_PRESET)
+        .map_err(|e| err(format!("the default preset does not load: {e}")))?
+        .roll_library;
+    let p = &cfg.roll_library;
+    let fmt2 = |x: [f64; 2]| format!("[{}, {}]", x[0], x[1]);
+    let fields = [
+        ("wn", fmt2(p.wn), fmt2(d.wn), p.wn == d.wn),
+        ("zeta", fmt2(p.zeta), fmt2(d.zeta), p.zeta == d.zeta),
+        (
+            "gust_tau",
+            p.gust_tau.to_string(),
+            d.gust_tau.to_string(),
+            p.gust_tau == d.gust_tau,
+        ),
+        (
+            "gust_std_deg",
+            p.gust_std_deg.to_string(),
+            d.gust_std_deg.to_string(),
+            p.gust_std_deg == d.gust_std_deg,
+        ),
+        (
+            "integration_dt",
+            p.integration_dt.to_string(),
+            d.integration_dt.to_string(),
+            p.integration_dt == d.integration_dt,
+        ),
+        (
+            "grid_dt",
+            p.grid_dt.to_string(),
+            d.grid_dt.to_string(),
+            p.grid_dt == d.grid_dt,
+        ),
+        (
+            "settle_tol_deg",
+            p.settle_tol_deg.to_string(),
+            d.settle_tol_deg.to_string(),
+            p.settle_tol_deg == d.settle_tol_deg,
+        ),
+    ];
+    let set: Vec<String> = fields
+        .iter()
+        .filter(|f| !f.3)
+        .map(|(name, got, default, _)| format!("roll_library.{name} = {got} (default {default})"))
+        .collect();
+    if set.is_empty() {
+        return Ok(());
+    }
+    Err(err(format!(
+        "roll_library.file is set, so the library comes from the file and the synthesis fields are not used, but {} {} set: \
+         remove {} or set {} to the default, or remove `file` to synthesise",
+        set.join(", "),
+        if set.len() == 1 { "is" } else { "are" },
+        if set.len() == 1 { "it" } else { "them" },
+        if set.len() == 1 { "it" } else { "them" },
+    )))
 }
 
 /// One settled trajectory from `r` toward `u` (redrawn while it does not settle).
@@ -919,5 +1109,223 @@ mod tests {
         let path = dir.path().join("ok.csv");
         std::fs::write(&path, "r_deg,u_deg,traj,t_s,phi_deg\n").unwrap();
         assert!(read_bounded(path.to_str().unwrap(), 1000).is_ok());
+    }
+
+    fn with_header(csv: &str, header: &str) -> String {
+        format!("{header}\n{csv}")
+    }
+
+    /// The metadata header is read, kept and hashed; a file without one
+    /// hashes as it always did.
+    #[test]
+    fn metadata_header_is_parsed_kept_and_hashed() {
+        let cfg = quick();
+        let lib = RollLibrary::synthesize(&cfg).unwrap();
+        let plain = lib.to_csv();
+        assert!(plain.starts_with("r_deg,"), "no header written without metadata");
+        let h0 = RollLibrary::from_csv(&plain, "plain", &cfg)
+            .unwrap()
+            .content_hash();
+        assert_eq!(h0, lib.content_hash());
+        let text = with_header(
+            &plain,
+            "# recorded for a test\n# tandem-roll-library: aircraft=J3Cub airspeed_mps=18.0 seed=7\n\n# tandem-roll-library: tool=jsbsim-1.3.3",
+        );
+        let a = RollLibrary::from_csv(&text, "meta", &cfg).unwrap();
+        let m = a.metadata();
+        assert_eq!(m.get("aircraft").map(String::as_str), Some("J3Cub"));
+        assert_eq!(m.get("tool").map(String::as_str), Some("jsbsim-1.3.3"));
+        assert_eq!(m.len(), 4);
+        assert_eq!(a.recorded_airspeed(), Some(18.0));
+        assert_ne!(a.content_hash(), h0, "the header is part of the content");
+        // Key order, spacing and free comments are formatting, not content.
+        let b = RollLibrary::from_csv(
+            &with_header(
+                &plain,
+                "# tandem-roll-library:   tool=jsbsim-1.3.3 seed=7 airspeed_mps=18.0  aircraft=J3Cub",
+            ),
+            "meta2",
+            &cfg,
+        )
+        .unwrap();
+        assert_eq!(a.content_hash(), b.content_hash());
+        // Another value is another library.
+        let c = RollLibrary::from_csv(
+            &with_header(
+                &plain,
+                "# tandem-roll-library: tool=jsbsim-1.3.3 seed=8 airspeed_mps=18.0 aircraft=J3Cub",
+            ),
+            "meta3",
+            &cfg,
+        )
+        .unwrap();
+        assert_ne!(a.content_hash(), c.content_hash());
+        // A job stores to_csv(): the header and the hash survive it.
+        let out = a.to_csv();
+        assert!(
+            out.starts_with(
+                "# tandem-roll-library: aircraft=J3Cub airspeed_mps=18.0 seed=7 tool=jsbsim-1.3.3\nr_deg,"
+            ),
+            "{out:.120}"
+        );
+        let back = RollLibrary::from_csv(&out, "back", &cfg).unwrap();
+        assert_eq!(back.content_hash(), a.content_hash());
+        assert_eq!(back, a);
+    }
+
+    #[test]
+    fn metadata_header_errors_name_the_line() {
+        let plain = RollLibrary::synthesize(&quick()).unwrap().to_csv();
+        for (header, what) in [
+            ("# tandem-roll-library: aircraft", "not key=value"),
+            ("# tandem-roll-library: =J3Cub", "metadata key ``"),
+            ("# tandem-roll-library: air speed=3", "not key=value"),
+            ("# tandem-roll-library: aircraft=", "empty value"),
+            (
+                "# tandem-roll-library: airspeed_mps=fast",
+                "not a positive number",
+            ),
+            ("# tandem-roll-library: airspeed_mps=-3", "not a positive number"),
+            ("# tandem-roll-library: airspeed_mps=inf", "not a positive number"),
+            (
+                "# tandem-roll-library: seed=1\n# tandem-roll-library: seed=2",
+                "repeated (first on line 1)",
+            ),
+        ] {
+            let e = bad(&with_header(&plain, header));
+            let line = header.lines().count();
+            assert!(
+                e.contains(&format!("line {line}:")) && e.contains(what),
+                "{header}: {e}"
+            );
+        }
+        // Metadata below the column header is a data row, refused as before.
+        let mut rows: Vec<&str> = plain.lines().collect();
+        rows.insert(1, "# tandem-roll-library: seed=1");
+        let e = bad(&rows.join("\n"));
+        assert!(e.contains("line 2") && e.contains("5 fields"), "{e}");
+    }
+
+    fn write_in(dir: &tempfile::TempDir, name: &str, text: &str) -> String {
+        let p = dir.path().join(name);
+        std::fs::write(&p, text).unwrap();
+        p.to_str().unwrap().to_string()
+    }
+
+    /// A library recorded at another airspeed than the config's is refused
+    /// where a user's config names it, with both numbers.
+    #[test]
+    fn a_library_recorded_at_another_airspeed_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = quick();
+        let plain = RollLibrary::synthesize(&cfg).unwrap().to_csv();
+        cfg.uav.airspeed_mean = 22.0;
+        let at = |v: &str| {
+            with_header(
+                &plain,
+                &format!("# tandem-roll-library: aircraft=J3Cub airspeed_mps={v}"),
+            )
+        };
+        cfg.roll_library.file = Some(write_in(&dir, "ok.csv", &at("22.0")));
+        let ok = RollLibrary::for_config(&cfg).unwrap();
+        assert_eq!(ok.recorded_airspeed(), Some(22.0));
+        cfg.roll_library.file = Some(write_in(&dir, "near.csv", &at("22.04")));
+        assert!(
+            RollLibrary::for_config(&cfg).is_ok(),
+            "within {AIRSPEED_TOL_MPS} m/s"
+        );
+        let path = write_in(&dir, "slow.csv", &at("18.5"));
+        cfg.roll_library.file = Some(path.clone());
+        let e = RollLibrary::for_config(&cfg).unwrap_err().to_string();
+        assert!(
+            e.contains(&path)
+                && e.contains("airspeed_mps = 18.5 m/s")
+                && e.contains("uav.airspeed_mean = 22 m/s"),
+            "{e}"
+        );
+        cfg.roll_library.file = Some(write_in(&dir, "off.csv", &at("22.06")));
+        let e = RollLibrary::for_config(&cfg).unwrap_err().to_string();
+        assert!(e.contains("22.06") && e.contains("0.05 m/s"), "{e}");
+        // Without the header (or without the key) nothing is checked, and
+        // the hash is the synthetic library's.
+        cfg.roll_library.file = Some(write_in(&dir, "plain.csv", &plain));
+        let mut synth_cfg = quick();
+        synth_cfg.roll_library.file = None;
+        assert_eq!(
+            RollLibrary::for_config(&cfg).unwrap().content_hash(),
+            RollLibrary::synthesize(&synth_cfg).unwrap().content_hash()
+        );
+        cfg.roll_library.file = Some(write_in(
+            &dir,
+            "nokey.csv",
+            &with_header(&plain, "# tandem-roll-library: aircraft=X"),
+        ));
+        assert!(RollLibrary::for_config(&cfg).is_ok());
+    }
+
+    /// With `file` set, a synthesis field away from its default would be
+    /// ignored: refused, naming each field; the defaults (every preset's
+    /// values) pass.
+    #[test]
+    fn synthesis_fields_set_beside_a_file_are_refused() {
+        let base = Config::preset(DEFAULT_PRESET).unwrap().roll_library;
+        for name in crate::model::config::PRESETS {
+            let mut p = Config::preset(name).unwrap().roll_library;
+            (p.file, p.trajectories) = (None, base.trajectories);
+            assert_eq!(p, base, "preset {name}: the synthesis defaults are one set");
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = quick();
+        let path = write_in(
+            &dir,
+            "rolls.csv",
+            &RollLibrary::synthesize(&cfg).unwrap().to_csv(),
+        );
+        cfg.roll_library.file = Some(path.clone());
+        assert!(RollLibrary::for_config(&cfg).is_ok());
+        type Edit = fn(&mut Config);
+        let edits: [(&str, Edit); 7] = [
+            ("roll_library.wn = [3, 5.5] (default [3.5, 5.5])", |c| {
+                c.roll_library.wn[0] = 3.0
+            }),
+            ("roll_library.zeta = [0.6, 0.9] (default [0.6, 1])", |c| {
+                c.roll_library.zeta[1] = 0.9
+            }),
+            ("roll_library.gust_tau = 0.4 (default 0.5)", |c| {
+                c.roll_library.gust_tau = 0.4
+            }),
+            ("roll_library.gust_std_deg = 0 (default 20)", |c| {
+                c.roll_library.gust_std_deg = 0.0
+            }),
+            ("roll_library.integration_dt = 0.005 (default 0.01)", |c| {
+                c.roll_library.integration_dt = 0.005
+            }),
+            ("roll_library.grid_dt = 0.02 (default 0.05)", |c| {
+                c.roll_library.grid_dt = 0.02
+            }),
+            ("roll_library.settle_tol_deg = 2 (default 3)", |c| {
+                c.roll_library.settle_tol_deg = 2.0
+            }),
+        ];
+        for (what, edit) in edits {
+            let mut c = cfg.clone();
+            edit(&mut c);
+            let e = RollLibrary::for_config(&c).unwrap_err().to_string();
+            assert!(
+                e.contains(&path) && e.contains(what) && e.contains("not used"),
+                "{what}: {e}"
+            );
+            // The synthetic library takes the same field.
+            c.roll_library.file = None;
+            assert!(RollLibrary::for_config(&c).is_ok(), "{what}");
+        }
+        let mut c = cfg.clone();
+        c.roll_library.gust_tau = 0.4;
+        c.roll_library.grid_dt = 0.02;
+        let e = RollLibrary::for_config(&c).unwrap_err().to_string();
+        assert!(
+            e.contains("gust_tau = 0.4") && e.contains("grid_dt = 0.02") && e.contains("are set"),
+            "{e}"
+        );
     }
 }
