@@ -3,7 +3,8 @@
 # target/ci-venv (the venv .ci/run creates) and runs the pytest suite,
 # which checks the package against the CLI. Run from anywhere; extra
 # arguments go to pytest. Needs python3 with venv/pip and PyPI (maturin,
-# numpy, pytest are installed into the venv on first use).
+# numpy, pytest and jsbsim, the optional extra tandem.rolls records with,
+# are installed into the venv on first use).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 root=$PWD
@@ -20,10 +21,14 @@ if ! "$py" -m pip --version >/dev/null 2>&1; then
 else
   pip=("$py" -m pip)
 fi
-if ! "$py" -c 'import maturin, numpy, pytest' >/dev/null 2>&1; then
+if ! "$py" -c 'import maturin, numpy, pytest, jsbsim' >/dev/null 2>&1; then
   "${pip[@]}" install -q --no-compile --disable-pip-version-check --no-input \
-    'maturin==1.13.1' 'numpy>=1.21,<3' 'pytest==9.2.0'
+    'maturin==1.13.1' 'numpy>=1.21,<3' 'pytest==9.2.0' 'jsbsim==1.3.3'
 fi
+# The JSBSim tests (tandem[jsbsim], test_rolls.py) fail rather than skip
+# when jsbsim is missing: this script installs it, so a skip would hide a
+# broken install. Set TANDEM_REQUIRE_JSBSIM=0 to let them skip.
+export TANDEM_REQUIRE_JSBSIM=${TANDEM_REQUIRE_JSBSIM:-1}
 
 # The dev profile is optimised in this workspace (Cargo.toml) and is what
 # `cargo test --workspace` builds: CI reuses its artifacts.
