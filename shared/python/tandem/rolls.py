@@ -681,18 +681,20 @@ def read_mavlink_log(path: str) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     m = mavutil.mavlink_connection(path)
     t, cmd, meas = [], [], []
     current = None
-    while True:
-        msg = m.recv_match(type=["ATTITUDE", "ATTITUDE_TARGET", "SET_ATTITUDE_TARGET"])
-        if msg is None:
-            break
-        kind = msg.get_type()
-        if kind in ("ATTITUDE_TARGET", "SET_ATTITUDE_TARGET"):
-            w, x, y, z = msg.q
-            current = math.degrees(math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)))
-        elif current is not None:
-            t.append(getattr(msg, "_timestamp", 0.0))
-            cmd.append(current)
-            meas.append(math.degrees(msg.roll))
+    try:
+        while True:
+            msg = m.recv_match(type=["ATTITUDE", "ATTITUDE_TARGET", "SET_ATTITUDE_TARGET"])
+            if msg is None:
+                break
+            if msg.get_type() in ("ATTITUDE_TARGET", "SET_ATTITUDE_TARGET"):
+                w, x, y, z = msg.q
+                current = math.degrees(math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)))
+            elif current is not None:
+                t.append(getattr(msg, "_timestamp", 0.0))
+                cmd.append(current)
+                meas.append(math.degrees(msg.roll))
+    finally:
+        m.close()
     return np.array(t), np.array(cmd), np.array(meas)
 
 
