@@ -176,6 +176,35 @@ mod tests {
     use tandem::RollLibrary;
     use tandem_coordinator::job::{open_job, JobContext, JobOptions, StartMode};
 
+    /// Runs `opened` with one local worker of one thread over loopback:
+    /// the job, and its end (`Err` if it has not ended within 120 s).
+    fn run_one_worker(
+        rt: &tokio::runtime::Runtime,
+        store: &PolicyStore,
+        opened: tandem_coordinator::job::OpenedJob,
+        cfg: &tandem::Config,
+        lib: &RollLibrary,
+    ) -> (Arc<Job>, Result<Result<String>, tokio::time::error::Elapsed>) {
+        let ctx = TrainingContext::new(cfg, lib).unwrap();
+        let job = Job::new(
+            store.clone(),
+            &opened,
+            JobContext::Coordinated(Arc::new(ctx)),
+            JobOptions::default(),
+        );
+        let opts = ServeOptions {
+            listen: "127.0.0.1:0".into(),
+            token: "t".into(),
+            tls: None,
+            local_workers: 1,
+            threads: 1,
+        };
+        let listening = rt.block_on(listen(&opts)).unwrap();
+        let run = run(Arc::clone(&job), opened.manifest, opts, listening, |_| {});
+        let end = rt.block_on(async { tokio::time::timeout(Duration::from_secs(120), run).await });
+        (job, end)
+    }
+
     #[test]
     fn a_local_worker_that_dies_fails_the_job() {
         let cfg = tandem_e2e::tiny_config(41);
@@ -197,25 +226,8 @@ mod tests {
         let hex = opened.manifest.roll_library_blob.clone();
         rt.block_on(store.overwrite_raw(&format!("blobs/sha256/{hex}"), b"trajectory,t\n".to_vec()))
             .unwrap();
-        let ctx = TrainingContext::new(&cfg, &lib).unwrap();
-        let job = Job::new(
-            store.clone(),
-            &opened,
-            JobContext::Coordinated(Arc::new(ctx)),
-            JobOptions::default(),
-        );
-        let opts = ServeOptions {
-            listen: "127.0.0.1:0".into(),
-            token: "t".into(),
-            tls: None,
-            local_workers: 1,
-            threads: 1,
-        };
-        let listening = rt.block_on(listen(&opts)).unwrap();
-        let run = run(Arc::clone(&job), opened.manifest, opts, listening, |_| {});
-        let result = rt
-            .block_on(async { tokio::time::timeout(Duration::from_secs(120), run).await })
-            .expect("the job must end when its only worker dies, not wait");
+        let (job, end) = run_one_worker(&rt, &store, opened, &cfg, &lib);
+        let result = end.expect("the job must end when its only worker dies, not wait");
         let e = format!("{:#}", result.unwrap_err());
         assert!(
             e.contains("local worker local-0 stopped") && e.contains("corrupt"),
@@ -262,24 +274,8 @@ mod tests {
                 opened.manifest.in_progress.as_ref().unwrap().checkpoints,
                 vec![hex.clone()]
             );
-            let ctx = TrainingContext::new(&cfg, &lib).unwrap();
-            let job = Job::new(
-                store.clone(),
-                &opened,
-                JobContext::Coordinated(Arc::new(ctx)),
-                JobOptions::default(),
-            );
-            let opts = ServeOptions {
-                listen: "127.0.0.1:0".into(),
-                token: "t".into(),
-                tls: None,
-                local_workers: 1,
-                threads: 1,
-            };
-            let listening = rt.block_on(listen(&opts)).unwrap();
-            let run = run(Arc::clone(&job), opened.manifest, opts, listening, |_| {});
-            let digest = rt
-                .block_on(async { tokio::time::timeout(Duration::from_secs(120), run).await })
+            let digest = run_one_worker(&rt, &store, opened, &cfg, &lib)
+                .1
                 .expect("the resumed job ends")
                 .expect("a damaged checkpoint does not fail the resume");
             assert_eq!(digest, reference, "damage {i}");

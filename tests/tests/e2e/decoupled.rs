@@ -150,15 +150,21 @@ fn decoupled_features_train_deterministically_and_are_refused_by_name() {
     );
     // `bench decide` times the fitted policy, the decoupled one and rollout
     // on it, idle and loaded; budgeted rows report the futures reached.
-    let decide = ok(&tandem(&[
-        "bench",
-        "decide",
-        "--job",
-        "p",
-        "--uncoordinated",
-        "u",
-        "--store",
-        &store,
+    let bench_decide = |extra: &[&str]| {
+        let mut a = vec![
+            "bench",
+            "decide",
+            "--job",
+            "p",
+            "--uncoordinated",
+            "u",
+            "--store",
+            &store,
+        ];
+        a.extend_from_slice(extra);
+        tandem(&a)
+    };
+    let decide = ok(&bench_decide(&[
         "--decisions",
         "40",
         "--budget-fractions",
@@ -181,18 +187,7 @@ fn decoupled_features_train_deterministically_and_are_refused_by_name() {
         decide.contains("8/8/8"),
         "unlimited rollout scores all 8 futures: {decide}"
     );
-    let refused = tandem(&[
-        "bench",
-        "decide",
-        "--job",
-        "p",
-        "--uncoordinated",
-        "u",
-        "--store",
-        &store,
-        "--budget-fractions",
-        "1.5",
-    ]);
+    let refused = bench_decide(&["--budget-fractions", "1.5"]);
     let e = String::from_utf8_lossy(&refused.stderr);
     assert!(
         !refused.status.success() && e.contains("--budget-fractions"),
