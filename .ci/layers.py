@@ -20,7 +20,7 @@ import sys
 
 # Bottom to top: the order of ARCHITECTURE.md, section "Layers".
 LAYERS = ["num", "store", "model", "regress", "job", "uncoordinated",
-          "decoupled", "rmc", "strategy", "eval"]
+          "decoupled", "rmc", "strategy", "eval", "deploy"]
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FIXTURES = os.path.join(ROOT, ".ci", "layers-fixtures")

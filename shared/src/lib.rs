@@ -29,6 +29,7 @@ macro_rules! dispatch_avx2 {
 // The library's layers, bottom to top (ARCHITECTURE.md, "Layers"): no
 // module imports a layer above its own, checked by `.ci/layers.py`.
 pub mod decoupled;
+pub mod deploy;
 pub mod eval;
 pub mod job;
 pub mod model;

@@ -1,7 +1,9 @@
 """End-to-end test of `tandem fly` against an independent MAVLink peer
-(pymavlink, harness.py): train a tiny policy, fly 200 s of flight time at
-10x real time over loopback UDP, then check the decision log against
-`tandem policy query`, the fallbacks and the garbage counts.
+(pymavlink, harness.py): train a tiny policy and a decoupled one, fly 200 s
+of flight time at 10x real time over loopback UDP for each deployment kind
+(a `.tdp`, a decoupled bundle, a rollout bundle), then check the decision
+log against `tandem policy query` (rollout: replayed from the log), the
+fallbacks and the garbage counts.
 
 Run: TANDEM_BIN=target/debug/tandem target/ci-venv/bin/python -m pytest tests/fly
 """
@@ -28,6 +30,7 @@ UAV2_SILENT = (60.0, 90.0)
 TARGET_FROZEN = (120.0, 145.0)
 STALE_S = 1.0
 HOLD_S = 4.0
+ROLLOUT_BUDGET_MS = 1.5
 
 
 def tandem_bin():
@@ -52,18 +55,42 @@ def small_config(path):
 
 
 @pytest.fixture(scope="module")
-def flight(tmp_path_factory):
+def trained(tmp_path_factory):
+    """The tiny preset's fitted policy and decoupled (uncoordinated) policy."""
     d = tmp_path_factory.mktemp("fly")
     cfg = small_config(d / "small.toml")
     store = str(d / "store")
-    tandem("train", "--config", str(d / "small.toml"), "--job", "fly", "--store", store,
-           "--workers", "1", "--threads", "1", "--quiet")
-    policy = str(d / "fly.tdp")
-    tandem("policy", "export", "fly", "--store", store, "--out", policy)
+    for job, extra in (("fly", []), ("dec", ["--baseline", "uncoordinated"])):
+        tandem("train", "--config", str(d / "small.toml"), "--job", job, "--store", store,
+               "--workers", "1", "--threads", "1", "--quiet", *extra)
+    return d, cfg, store
 
-    log = d / "fly.jsonl"
+
+# What each flight flies: the fitted Q_0 as a `.tdp` beside its config (the
+# format of earlier releases), and deployment bundles, which carry their
+# config, of the decoupled policy and of rollout on it.
+EXPORTS = {
+    "tdp": ["fly", "--tdp"],
+    "decoupled": ["dec"],
+    "rollout": ["--strategy", "rollout", "--base", "dec", "--rollout-futures", "16"],
+}
+
+
+@pytest.fixture(scope="module", params=list(EXPORTS))
+def flight(request, trained):
+    d, cfg, store = trained
+    kind = request.param
+    policy = str(d / f"{kind}.bundle")
+    export = tandem("policy", "export", *EXPORTS[kind], "--store", store, "--out", policy).stdout
+    config = ["--config", str(d / "small.toml")] if kind == "tdp" else []
+    if kind == "rollout":
+        # 0.15 ms of wall time at 10x: about a round or three of 4 futures
+        # per action, so decisions stop part-way and replay from the count.
+        config += ["--decision-budget-ms", str(ROLLOUT_BUDGET_MS)]
+
+    log = d / f"{kind}.jsonl"
     proc = subprocess.Popen(
-        [tandem_bin(), "fly", "--policy", policy, "--config", str(d / "small.toml"),
+        [tandem_bin(), "fly", "--policy", policy, *config,
          "--listen", "127.0.0.1:0", "--log", str(log), "--time-scale", str(SCALE),
          "--duration-s", str(FLIGHT_S), "--origin", "47,8",
          "--stale-s", str(STALE_S), "--hold-s", str(HOLD_S)],
@@ -87,6 +114,9 @@ def flight(tmp_path_factory):
         "summary": lines[-1],
         "harness": h,
         "policy": policy,
+        "kind": kind,
+        "config": str(d / "small.toml"),
+        "export": export,
         "stdout": out,
         "stderr": "".join(stderr),
     }
@@ -102,15 +132,49 @@ def normal_time(t):
 
 
 def test_policy_decisions_match_policy_query(flight):
+    """Every decision replays from the log: the deployment file's own
+    controller (`tandem policy query`) on the logged state gives the action
+    flown; a rollout decision from its sequence number (its futures'
+    stream) and the futures it scored, bit for bit (the gain too)."""
     pol = [d for d in flight["decisions"] if d["mode"] == "policy"]
     assert len(pol) >= 40, f"only {len(pol)} policy decisions"
     for d in pol:
         state = ",".join(repr(float(x)) for x in d["state"])
-        out = tandem("policy", "query", "--policy", flight["policy"], "--state", state).stdout
+        replay = []
+        if flight["kind"] == "rollout":
+            assert d["futures"] is not None and 0 <= d["futures"] <= 16, d
+            replay = ["--decision", str(d["seq"]), "--futures", str(d["futures"])]
+        out = tandem("policy", "query", "--policy", flight["policy"], "--state", state, *replay).stdout
         u = re.findall(r"(?m)^u([12]) (\S+)$", out)
         got = [float(v) for _, v in u]
         assert got == d["action"], f"seq {d['seq']}: fly {d['action']} query {got} for {state}"
-        assert d["q_margin"] is not None and d["q_margin"] >= 0.0
+        if flight["kind"] == "tdp":
+            assert d["q_margin"] is not None and d["q_margin"] >= 0.0
+        if flight["kind"] == "rollout":
+            base = [float(v) for v in re.search(r"(?m)^base (\S+) (\S+)$", out).groups()]
+            assert base == d["base_action"], (d, out)
+            gain = re.search(r"(?m)^gain (\S+) se (\S+)$", out).groups()
+            if d["gain"] is not None:
+                assert float(gain[0]) == d["gain"] and float(gain[1]) == d["gain_se"], (d, out)
+            assert d["scoring_ms"] is not None
+
+
+def test_rollout_scores_futures_within_its_budget(flight):
+    """The anytime rollout scores rounds of futures inside its budget and
+    says how it did; the other kinds score none."""
+    s = flight["summary"]
+    assert s["controller"] == {"tdp": "fitted", "decoupled": "decoupled",
+                               "rollout": "rollout(decoupled)"}[flight["kind"]], s
+    assert f"bundle {s['controller']}" in flight["export"] or flight["kind"] == "tdp"
+    pol = [d for d in flight["decisions"] if d["mode"] == "policy"]
+    if flight["kind"] != "rollout":
+        assert all(d["futures"] is None for d in pol)
+        return
+    scored = [d["futures"] for d in pol]
+    # Rounds of 4 per action, at most the bundle's N = 16.
+    assert all(f % 4 == 0 for f in scored) and max(scored) >= 4, scored
+    sc = s["scoring_ms"]
+    assert sc["budget"] == ROLLOUT_BUDGET_MS and sc["overruns"] >= 0 and sc["max"] >= sc["p50"], sc
 
 
 def test_commands_received_are_the_decisions(flight):
@@ -209,7 +273,7 @@ def test_latency_is_reported(flight):
 
 
 def test_bad_flags_and_configs_are_named(flight, tmp_path):
-    cfg = str(pathlib.Path(flight["policy"]).with_name("small.toml"))
+    cfg = flight["config"]
     base = [tandem_bin(), "fly", "--policy", flight["policy"],
             "--log", str(tmp_path / "x.jsonl"), "--duration-s", "1"]
     cases = [
@@ -221,7 +285,9 @@ def test_bad_flags_and_configs_are_named(flight, tmp_path):
         (["--config", cfg, "--origin", "95,8"], "LAT = `95`"),
         (["--config", cfg, "--listen", "nowhere"], "--listen `nowhere`"),
         # The preset is not the config the policy was trained with.
-        (["--preset", "quick", "--listen", "127.0.0.1:0"], "is not the policy's"),
+        (["--preset", "quick", "--listen", "127.0.0.1:0"],
+         "is not the policy's" if flight["kind"] == "tdp" else "is not the bundle's"),
+        (["--config", cfg, "--decision-budget-ms", "-1"], "--decision-budget-ms = -1"),
     ]
     for extra, want in cases:
         r = subprocess.run(base + extra, capture_output=True, text=True, timeout=30)

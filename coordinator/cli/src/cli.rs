@@ -277,16 +277,10 @@ pub enum PolicyCommand {
     },
     /// The roll setpoints mu_0 chooses for a state.
     Query(QueryArgs),
-    /// Write the compact deployment policy (Q_0 only) of a trained job.
-    Export {
-        #[arg(value_name = "JOB[@VERSION]")]
-        job: String,
-        #[command(flatten)]
-        store: StoreArg,
-        /// Output file (written atomically).
-        #[arg(long, value_name = "FILE")]
-        out: PathBuf,
-    },
+    /// Write a deployment bundle (one verified file: the controller and
+    /// everything it needs on the aircraft) of a trained job or of rollout
+    /// on one.
+    Export(ExportArgs),
     /// Compare two policies: inputs that differ, and per step how far
     /// their coefficients are apart.
     Diff {
@@ -300,6 +294,37 @@ pub enum PolicyCommand {
 }
 
 #[derive(Debug, Args)]
+pub struct ExportArgs {
+    /// The job to deploy: a coordinated job's fitted policy, an
+    /// uncoordinated job's decoupled policy (or, with --strategy rollout,
+    /// the base, as --base).
+    #[arg(value_name = "JOB[@VERSION]", required_unless_present = "base")]
+    pub job: Option<String>,
+    /// What the bundle flies, named as in `tandem simulate`: coordinated
+    /// (the fitted policy), uncoordinated (the decoupled policy) or rollout
+    /// on the --base job's policy [default: the job's own policy].
+    #[arg(long, value_name = "NAME", value_parser = ["coordinated", "uncoordinated", "rollout"])]
+    pub strategy: Option<String>,
+    /// Rollout's base job (coordinated or uncoordinated).
+    #[arg(long, value_name = "JOB[@VERSION]", conflicts_with = "job")]
+    pub base: Option<String>,
+    #[command(flatten)]
+    pub rollout_params: RolloutArgs,
+    /// Seed of rollout's futures [default: the base job's seed].
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Write the `.tdp` file of earlier releases instead (a coordinated
+    /// job's Q_0 alone; `tandem fly` then needs its --config beside it).
+    #[arg(long)]
+    pub tdp: bool,
+    #[command(flatten)]
+    pub store: StoreArg,
+    /// Output file (written atomically).
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+}
+
+#[derive(Debug, Args)]
 pub struct QueryArgs {
     /// Trained job in the store (JOB or JOB@VERSION).
     #[arg(
@@ -309,7 +334,8 @@ pub struct QueryArgs {
         required_unless_present = "policy"
     )]
     pub job: Option<String>,
-    /// A deployment policy file from `tandem policy export`.
+    /// A deployment file from `tandem policy export` (a bundle of any
+    /// kind, or a `.tdp`).
     #[arg(long, value_name = "FILE")]
     pub policy: Option<PathBuf>,
     /// Load a schema-2 policy file (written before files carried a
@@ -332,6 +358,14 @@ pub struct QueryArgs {
     /// clamping it into the nearest cell.
     #[arg(long)]
     pub strict: bool,
+    /// The decision's sequence number (`seq` in `tandem fly`'s log): a
+    /// rollout bundle's futures are drawn from the stream it keys.
+    #[arg(long, value_name = "SEQ", default_value_t = 0)]
+    pub decision: u64,
+    /// Futures per action a rollout decision scored (`futures` in the log)
+    /// [default: all N of the bundle].
+    #[arg(long, value_name = "N", value_parser = count_usize::<0, { MAX_ROLLOUT_FUTURES }>)]
+    pub futures: Option<usize>,
 }
 
 #[derive(Debug, Args)]
@@ -506,7 +540,8 @@ pub enum RolloutBase {
 
 #[derive(Debug, Args)]
 pub struct FlyArgs {
-    /// The deployment policy file (`tandem policy export`).
+    /// The deployment file (`tandem policy export`): a bundle of any kind,
+    /// or a `.tdp` with its --config.
     #[arg(long, value_name = "FILE")]
     pub policy: PathBuf,
     /// Load a schema-2 policy file (written before files carried a
@@ -515,9 +550,21 @@ pub struct FlyArgs {
     pub accept_unchecked_policy: bool,
     /// The config the policy was trained with (its hash must match the
     /// policy's provenance): Ts, altitudes, airspeed and the standoff
-    /// fallback come from it.
+    /// fallback come from it. A bundle carries its own: a flag given
+    /// beside one must agree with it.
     #[command(flatten)]
     pub source: ConfigSource,
+    /// A rollout bundle's decision budget (flight ms, scaled like Ts by
+    /// --time-scale): futures are scored in rounds until another would
+    /// overrun it; the base action is flown with fewer than two. Other
+    /// kinds decide in microseconds and ignore it.
+    #[arg(
+        long,
+        value_name = "MS",
+        default_value_t = 100.0,
+        allow_negative_numbers = true
+    )]
+    pub decision_budget_ms: f64,
     /// UDP address to receive MAVLink on (commands go back to the address
     /// each aircraft's telemetry comes from, or --uav1-addr/--uav2-addr).
     #[arg(long, value_name = "HOST:PORT", default_value = "0.0.0.0:14550")]
@@ -829,7 +876,7 @@ mod tests {
         assert!(parse("11").unwrap_err().contains("over the bound 10"));
     }
 
-    /// Every integer argument of every command but seeds refuses a huge
+    /// Every integer argument of every command but stream keys refuses a huge
     /// count (`simulate --steps 1000000000000` and `eval --runs` of as
     /// many used to run on without a word): found by walking the command
     /// tree, so a new count flag without a bound fails here.
@@ -843,7 +890,9 @@ mod tests {
                 let integer = [TypeId::of::<u64>(), TypeId::of::<u32>(), TypeId::of::<usize>()]
                     .iter()
                     .any(|t| ty == *t);
-                if !integer || arg.get_id() == "seed" {
+                // Seeds and a decision's sequence number key streams: any
+                // u64 is a valid key, none is a count.
+                if !integer || ["seed", "decision"].contains(&arg.get_id().as_str()) {
                     continue;
                 }
                 let name = format!("{path} --{}", arg.get_id());

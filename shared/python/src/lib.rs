@@ -5,6 +5,7 @@
 //! with the GIL released.
 
 mod arrays;
+mod controller;
 mod cost;
 mod error;
 mod model;
@@ -25,6 +26,7 @@ pyo3::create_exception!(
 #[pyo3(name = "_native")]
 fn native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<policy::Policy>()?;
+    m.add_class::<controller::Controller>()?;
     m.add_function(wrap_pyfunction!(cost::cost, m)?)?;
     m.add_function(wrap_pyfunction!(simulate::simulate, m)?)?;
     m.add("DomainWarning", m.py().get_type::<DomainWarning>())?;

@@ -10,8 +10,9 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::path::PathBuf;
 use std::sync::Arc;
+use tandem::deploy::{BundleBase, Loaded};
 use tandem::num::bounded::BoundedError;
-use tandem::rmc::policy::{Controller, DeployedPolicy, PolicyError, Provenance};
+use tandem::rmc::policy::{Controller, PolicyError, Provenance};
 use tandem::{RollSet, State};
 
 const STATE_COLUMNS: &str = "x1,y1,psi1,r1,x2,y2,psi2,r2,v";
@@ -85,7 +86,7 @@ impl Policy {
     /// the batch (a `DomainWarning`), as the CLI warns per state.
     fn check_domain(&self, py: Python<'_>, states: &[State], strict: bool, parallel: bool) -> PyResult<()> {
         let ctrl = &self.ctrl;
-        let out = py.detach(|| states::out_of_domain(ctrl, states, parallel));
+        let out = py.detach(|| states::out_of_domain(|s| ctrl.out_of_domain(s), states, parallel));
         let Some((row, first)) = out.first() else {
             return Ok(());
         };
@@ -108,6 +109,20 @@ impl Policy {
     }
 }
 
+/// A deployment file read as the CLI reads one: an I/O problem as an
+/// OSError (FileNotFoundError for a missing file), anything else as a
+/// ValueError naming the file.
+pub(crate) fn read_deployment(path: &std::path::Path, accept_unchecked: bool) -> Result<Loaded, Error> {
+    let what = format!("policy file {}", path.display());
+    tandem::deploy::read_file(path, accept_unchecked).map_err(|e| match e {
+        PolicyError::Read {
+            source: BoundedError::Io(io),
+            ..
+        } => Error::io(&what, &io),
+        e => Error::value(format!("{what}: {e}")),
+    })
+}
+
 #[pymethods]
 impl Policy {
     /// Loads a policy file written by `tandem policy export` (verified: a
@@ -128,13 +143,20 @@ impl Policy {
     ) -> PyResult<Self> {
         py.detach(|| -> Result<Policy, Error> {
             let what = format!("policy file {}", path.display());
-            let d = DeployedPolicy::read_file(&path, accept_unchecked).map_err(|e| match e {
-                PolicyError::Read {
-                    source: BoundedError::Io(io),
-                    ..
-                } => Error::io(&what, &io),
-                e => Error::value(format!("{what}: {e}")),
-            })?;
+            // A `.tdp`, or a bundle whose policy is fitted (what `tandem
+            // policy export` writes for a coordinated job).
+            let d = match read_deployment(&path, accept_unchecked)? {
+                Loaded::Policy(d) => *d,
+                Loaded::Bundle(b) => match b.base {
+                    BundleBase::Fitted(d) if b.rollout.is_none() => *d,
+                    _ => {
+                        return Err(Error::value(format!(
+                            "{what}: a {} bundle has no fitted Q_0 to query: load it with tandem.Controller",
+                            b.kind()
+                        )))
+                    }
+                },
+            };
             let ctrl = Controller::from_deployed(&d).map_err(|e| Error::value(format!("{what}: {e}")))?;
             let model = if config.is_some() || preset.is_some() {
                 let cfg = model::resolve_config(config.as_deref(), preset.as_deref())?;
@@ -319,7 +341,7 @@ impl Policy {
     ) -> PyResult<Bound<'py, PyDict>> {
         let (st, _) = self.states(states)?;
         let ctrl = &self.ctrl;
-        let out = py.detach(|| states::out_of_domain(ctrl, &st, parallel));
+        let out = py.detach(|| states::out_of_domain(|s| ctrl.out_of_domain(s), &st, parallel));
         let d = PyDict::new(py);
         let col = |f: fn(&tandem::rmc::policy::OutOfDomain) -> f64| -> Vec<f64> {
             out.iter().map(|(_, o)| f(o)).collect()

@@ -3,7 +3,7 @@
 
 use crate::error::{Error, Result};
 use rayon::prelude::*;
-use tandem::rmc::policy::{Controller, OutOfDomain};
+use tandem::rmc::policy::OutOfDomain;
 use tandem::{RollSet, State, UavRel};
 
 /// Column names, in order (the CLI's `--state` fields).
@@ -69,8 +69,12 @@ pub fn for_rows<T: Send>(n: usize, parallel: bool, f: impl Fn(usize) -> T + Sync
 }
 
 /// The rows outside the policy's domain, with what is outside, in row order.
-pub fn out_of_domain(ctrl: &Controller, states: &[State], parallel: bool) -> Vec<(usize, OutOfDomain)> {
-    for_rows(states.len(), parallel, |i| ctrl.out_of_domain(&states[i]))
+pub fn out_of_domain(
+    domain: impl Fn(&State) -> Vec<OutOfDomain> + Sync + Send,
+    states: &[State],
+    parallel: bool,
+) -> Vec<(usize, OutOfDomain)> {
+    for_rows(states.len(), parallel, |i| domain(&states[i]))
         .into_iter()
         .enumerate()
         .flat_map(|(i, d)| d.into_iter().map(move |o| (i, o)))

@@ -1,7 +1,7 @@
 """Type stubs of the native module (see the docstrings for the details)."""
 
 import os
-from typing import Dict, List, Optional, Tuple, Union
+from typing import Any, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 import numpy.typing as npt
@@ -13,6 +13,25 @@ __version__: str
 STATE_FIELDS: List[str]
 
 class DomainWarning(UserWarning): ...
+
+class Controller:
+    @staticmethod
+    def load(path: _Path, *, accept_unchecked: bool = ...) -> "Controller": ...
+    @property
+    def kind(self) -> str: ...
+    @property
+    def roll_set_deg(self) -> List[float]: ...
+    @property
+    def rollout(self) -> Optional[Dict[str, Any]]: ...
+    def decide(
+        self,
+        states: _Array,
+        *,
+        first_seq: int = ...,
+        futures: Optional[int] = ...,
+        strict: bool = ...,
+        parallel: bool = ...,
+    ) -> npt.NDArray[np.float64]: ...
 
 class Policy:
     @staticmethod

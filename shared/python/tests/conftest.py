@@ -3,7 +3,8 @@
 The policy is the tests' one small problem, the `tiny` preset
 (shared/presets/tiny.toml, which the Rust tests read too) with seed 11,
 trained with `tandem train` into a temporary store and exported with
-`tandem policy export`, once per session.
+`tandem policy export --tdp` (the `.tdp` of earlier releases; the
+deployment bundles are exported in test_controller.py), once per session.
 """
 
 import os
@@ -56,7 +57,7 @@ def trained(tmp_path_factory) -> Trained:
     t = Trained(tmp_path_factory.mktemp("trained"))
     t.config.write_text(tiny_toml(seed=11))
     run("train", "--config", str(t.config), "--job", t.job, "--store", t.store, "--quiet")
-    out = run("policy", "export", t.job, "--store", t.store, "--out", str(t.tdp)).stdout
+    out = run("policy", "export", t.job, "--tdp", "--store", t.store, "--out", str(t.tdp)).stdout
     m = re.search(r"^digest (\w+)$", out, flags=re.M)
     assert m, out
     t.digest = m.group(1)

@@ -148,6 +148,25 @@ impl<'a> Rollout<'a> {
         })
     }
 
+    /// As [`new`](Self::new), with the anytime loop's round-time estimate
+    /// (ns) carried over from an earlier `Rollout` on the same machine: a
+    /// deployed controller builds one per decision.
+    pub fn with_round_estimate(
+        kernel: &'a TransitionKernel,
+        base: &'a dyn Strategy,
+        params: RolloutParams,
+        round_ns: u64,
+    ) -> Result<Self, RolloutError> {
+        let r = Self::new(kernel, base, params)?;
+        r.last_round_ns.store(round_ns, Ordering::Relaxed);
+        Ok(r)
+    }
+
+    /// The round-time estimate (ns) the next budgeted decision starts from.
+    pub fn round_estimate(&self) -> u64 {
+        self.last_round_ns.load(Ordering::Relaxed)
+    }
+
     pub fn params(&self) -> &RolloutParams {
         &self.params
     }

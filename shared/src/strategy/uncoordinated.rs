@@ -15,9 +15,18 @@ pub struct UncoordinatedStrategy {
 
 impl UncoordinatedStrategy {
     pub fn new(p: &UncoordinatedPolicy) -> Self {
+        Self::from_actions(
+            p.grid.clone(),
+            [p.altitudes[0].actions.clone(), p.altitudes[1].actions.clone()],
+        )
+    }
+
+    /// The strategy of a grid and its `pi_0` tables alone (a deployment
+    /// bundle carries no values).
+    pub fn from_actions(grid: GridSpec, actions: [Vec<u8>; 2]) -> Self {
         UncoordinatedStrategy {
-            grid: p.grid.clone(),
-            actions: [p.altitudes[0].actions.clone(), p.altitudes[1].actions.clone()],
+            grid,
+            actions,
             name: "uncoordinated".to_string(),
         }
     }

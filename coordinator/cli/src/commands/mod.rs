@@ -35,9 +35,7 @@ pub fn run(cmd: Command) -> Result<()> {
         Command::Policy(PolicyCommand::List { store }) => policy::list(&store.store),
         Command::Policy(PolicyCommand::Show { job, store }) => policy::show(&job, &store.store),
         Command::Policy(PolicyCommand::Query(args)) => policy::query(&args),
-        Command::Policy(PolicyCommand::Export { job, store, out }) => {
-            policy::export(&job, &store.store, &out)
-        }
+        Command::Policy(PolicyCommand::Export(args)) => policy::export(&args),
         Command::Policy(PolicyCommand::Diff { a, b, store }) => policy::diff(&a, &b, &store.store),
         Command::Status(args) => status::run(&args),
         Command::Store(StoreCommand::Verify { jobs, store }) => store::verify(&jobs, &store.store),

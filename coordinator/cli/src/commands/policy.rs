@@ -1,11 +1,12 @@
-//! `tandem policy list | show | query | export`. Uncoordinated baseline
-//! jobs are listed and shown; query, export and diff take coordinated jobs.
+//! `tandem policy list | show | query | export | diff`. Every job kind is
+//! listed, shown and exported (a deployment bundle); query takes a
+//! coordinated job or any deployment file, diff coordinated jobs.
 
-use crate::cli::QueryArgs;
+use crate::cli::{ExportArgs, QueryArgs};
 use crate::output;
 use anyhow::{bail, Context, Result};
-use std::path::Path;
-use tandem::rmc::policy::{Controller, DeployedPolicy, PolicyData, Provenance};
+use tandem::deploy::{Bundle, BundleRollout, Deployed, Loaded};
+use tandem::rmc::policy::{PolicyData, Provenance};
 use tandem::store::{JobKind, Manifest, PolicyStore};
 use tandem::uncoordinated::UncoordinatedPolicy;
 use tandem::{RollLibrary, RollSet, State, UavRel};
@@ -154,15 +155,92 @@ fn show_uncoordinated(store: &PolicyStore, rt: &tokio::runtime::Runtime, job_ref
     output::emit(None, &s)
 }
 
-pub fn export(job_ref: &str, store_url: &str, out: &Path) -> Result<()> {
-    output::check_output(out, "--out")?;
-    let store = PolicyStore::open_existing(store_url)?;
+pub fn export(args: &ExportArgs) -> Result<()> {
+    output::check_output(&args.out, "--out")?;
+    let rollout = args.strategy.as_deref() == Some("rollout");
+    let (job_ref, flag) = match (&args.job, &args.base) {
+        (_, Some(b)) if !rollout => {
+            bail!("--base {b} is rollout's base: give --strategy rollout, or the job alone")
+        }
+        (Some(j), _) => (j.as_str(), "JOB"),
+        (None, Some(b)) => (b.as_str(), "--base"),
+        (None, None) => bail!("give the job to export (or --strategy rollout --base JOB)"),
+    };
+    let store = PolicyStore::open_existing(&args.store.store)?;
     let rt = super::runtime()?;
-    let (_, p) = load_policy(&store, &rt, job_ref)?;
-    let d = p.export();
-    let bytes = d.to_bytes()?;
-    output::write_atomic(out, &bytes)?;
-    println!("digest {}", d.policy_digest);
+    let m = manifest(&store, &rt, job_ref)?;
+    let want = match m.kind {
+        JobKind::Coordinated => "coordinated",
+        JobKind::Uncoordinated => "uncoordinated",
+    };
+    if let Some(s) = args.strategy.as_deref().filter(|s| *s != "rollout" && *s != want) {
+        bail!("--strategy {s}: {flag} {job_ref} is a {want} job (its policy is --strategy {want})");
+    }
+    if args.tdp {
+        if rollout || m.kind != JobKind::Coordinated {
+            bail!(
+                "--tdp writes a coordinated job's Q_0 alone; a {} bundle has no .tdp form",
+                if rollout { "rollout" } else { want }
+            );
+        }
+        let (_, p) = load_policy(&store, &rt, job_ref)?;
+        let d = p.export();
+        let bytes = d.to_bytes()?;
+        output::write_atomic(&args.out, &bytes)?;
+        println!("digest {}", d.policy_digest);
+        println!("file_sha256 {}", tandem::rmc::policy::file_sha256(&bytes));
+        return Ok(());
+    }
+    // The roll library rollout simulates: the job's own, checked against
+    // the policy's provenance like every stored input.
+    let library = |cfg: &tandem::Config, prov: &Provenance| -> Result<RollLibrary> {
+        let bytes = rt.block_on(store.get_blob(&m.roll_library_blob))?;
+        let origin = format!("roll library blob {} of job `{}`", m.roll_library_blob, m.job);
+        let lib = RollLibrary::from_csv_bytes(bytes, &origin, cfg)?;
+        if lib.content_hash() != prov.roll_library_hash {
+            bail!(
+                "{origin}: content hash {} does not match the policy's provenance {}",
+                lib.content_hash(),
+                prov.roll_library_hash
+            );
+        }
+        Ok(lib)
+    };
+    let with_rollout = |cfg: &tandem::Config, prov: &Provenance| -> Result<Option<BundleRollout>> {
+        if !rollout {
+            return Ok(None);
+        }
+        Ok(Some(BundleRollout {
+            params: args.rollout_params.params(args.seed.unwrap_or(cfg.seed))?,
+            library: library(cfg, prov)?,
+        }))
+    };
+    let bundle = match m.kind {
+        JobKind::Coordinated => {
+            let (_, p) = load_policy(&store, &rt, job_ref)?;
+            Bundle::fitted(&p.config, p.export(), with_rollout(&p.config, &p.provenance)?)?
+        }
+        JobKind::Uncoordinated => {
+            let (_, p) = load_uncoordinated_policy(&store, &rt, job_ref)?;
+            Bundle::decoupled(&p, with_rollout(&p.config, &p.provenance)?)?
+        }
+    };
+    let bytes = bundle.to_bytes()?;
+    // Refuse to write what would not load (the same checks as the aircraft's).
+    Bundle::from_bytes(&bytes).context("the bundle does not read back")?;
+    output::write_atomic(&args.out, &bytes)?;
+    println!("bundle {} ({} bytes)", bundle.kind(), bytes.len());
+    // The base policy's content digest, as `tandem train` and `policy
+    // show` print it.
+    println!("digest {}", bundle.base_digest);
+    println!("config_hash {}", bundle.provenance.config_hash);
+    println!("roll_library_hash {}", bundle.provenance.roll_library_hash);
+    if let Some(r) = &bundle.rollout {
+        println!(
+            "rollout futures {} horizon {} threshold {} seed {}",
+            r.params.futures, r.params.horizon, r.params.threshold, r.params.seed
+        );
+    }
     // The whole file's hash, as `sha256sum` prints it: check the copy on
     // the aircraft against it (loading verifies the embedded checksum too).
     println!("file_sha256 {}", tandem::rmc::policy::file_sha256(&bytes));
@@ -172,18 +250,33 @@ pub fn export(job_ref: &str, store_url: &str, out: &Path) -> Result<()> {
 pub fn query(args: &QueryArgs) -> Result<()> {
     let controller = match (&args.policy, &args.job) {
         (Some(path), _) => {
-            let d = DeployedPolicy::read_file(path, args.accept_unchecked_policy)
-                .with_context(|| format!("--policy {}", path.display()))?;
-            Controller::from_deployed(&d)?
+            let shown = || format!("--policy {}", path.display());
+            match tandem::deploy::read_file(path, args.accept_unchecked_policy).with_context(shown)? {
+                Loaded::Bundle(b) => Deployed::from_bundle(&b).with_context(shown)?,
+                Loaded::Policy(d) => Deployed::from_policy(&d).with_context(shown)?,
+            }
         }
         (None, Some(job_ref)) => {
             let store = PolicyStore::open_existing(&args.store.store)?;
             let rt = super::runtime()?;
             let (_, p) = load_policy(&store, &rt, job_ref)?;
-            Controller::from_policy(&p)?
+            Deployed::from_policy(&p.export())?
         }
         (None, None) => bail!("give --job or --policy"),
     };
+    let rollout = controller.rollout_params().copied();
+    if rollout.is_none() && args.futures.is_some() {
+        bail!(
+            "--futures: the {} controller scores no futures (a rollout bundle does)",
+            controller.kind()
+        );
+    }
+    if args.values && controller.kind() != "fitted" {
+        bail!(
+            "--values: the {} controller has no Q_0 values (a fitted policy does)",
+            controller.kind()
+        );
+    }
     let state = state_from_cli(&args.state, controller.rolls())?;
     let clamps: Vec<String> = controller
         .out_of_domain(&state)
@@ -201,9 +294,23 @@ pub fn query(args: &QueryArgs) -> Result<()> {
     for c in &clamps {
         eprintln!("warning: {c}");
     }
-    let a = controller.decide(&state);
+    // A rollout decision replays from its sequence number and the futures
+    // it scored (`tandem fly`'s log: `seq`, `futures`); all N without.
+    let d = match rollout {
+        Some(p) => controller.replay(&state, args.decision, args.futures.unwrap_or(p.futures)),
+        None => controller.replay(&state, args.decision, 0),
+    };
     let rolls = controller.rolls();
+    let a = d.action;
     let mut out = format!("u1 {}\nu2 {}\n", rolls.deg(a.0[0]), rolls.deg(a.0[1]));
+    if let (Some(f), Some((gain, se))) = (d.futures, d.gain) {
+        let b = d.base_action;
+        out.push_str(&format!(
+            "base {} {}\nfutures {f}\ngain {gain} se {se}\n",
+            rolls.deg(b.0[0]),
+            rolls.deg(b.0[1])
+        ));
+    }
     if args.values {
         let mut vals = controller.action_values(&state);
         // Stable: equal values keep slot order, like the controller's ties.

@@ -442,16 +442,32 @@ fn eval_with_an_uncoordinated_job_from_the_store() {
         list.contains("u v") && list.contains("uncoordinated complete"),
         "{list}"
     );
+    // The decoupled policy deploys as a bundle of its action tables.
+    let bundle = dir.path().join("u.bundle");
+    let ex = ok(&["policy", "export", "u", "--store", &store, "--out", p(&bundle)]);
+    assert!(ex.contains("bundle decoupled ("), "{ex}");
+    let q = ok(&[
+        "policy",
+        "query",
+        "--policy",
+        p(&bundle),
+        "--state",
+        "60,10,-90,0,-20,70,45,15,8.5",
+    ]);
+    assert!(q.starts_with("u1 ") && !q.contains("futures"), "{q}");
     let e = err(&[
         "policy",
         "export",
         "u",
+        "--strategy",
+        "coordinated",
         "--store",
         &store,
         "--out",
         p(&dir.path().join("x.bin")),
     ]);
-    assert!(e.contains("uncoordinated"), "{e}");
+    assert!(e.contains("is a uncoordinated job"), "{e}");
+    assert!(!dir.path().join("x.bin").exists());
 
     let out = dir.path().join("eval_u");
     let stdout = ok(&[

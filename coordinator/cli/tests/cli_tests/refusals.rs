@@ -35,7 +35,8 @@ fn p(path: &Path) -> &str {
     path.to_str().expect("temp paths are UTF-8")
 }
 
-/// A tiny job `t` in `dir/store`, exported to `dir/t.tdp`.
+/// A tiny job `t` in `dir/store`, exported to `dir/t.tdp` (the `.tdp`
+/// format of earlier releases, which still loads and flies).
 fn trained(dir: &Path) -> (String, PathBuf) {
     let cfg = tandem_e2e::write_tiny_preset(dir, "tiny.toml", 20240601);
     let store = p(&dir.join("store")).to_string();
@@ -43,7 +44,16 @@ fn trained(dir: &Path) -> (String, PathBuf) {
         "train", "--config", &cfg, "--job", "t", "--store", &store, "--quiet",
     ]);
     let tdp = dir.join("t.tdp");
-    ok(&["policy", "export", "t", "--store", &store, "--out", p(&tdp)]);
+    ok(&[
+        "policy",
+        "export",
+        "t",
+        "--tdp",
+        "--store",
+        &store,
+        "--out",
+        p(&tdp),
+    ]);
     (store, tdp)
 }
 

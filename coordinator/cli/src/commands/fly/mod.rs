@@ -19,7 +19,7 @@ use std::io::Write;
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
-use tandem::rmc::policy::{Controller, DeployedPolicy};
+use tandem::deploy::{Deployed, Loaded};
 use tandem::strategy::standoff::StandoffStrategy;
 
 static STOP: AtomicBool = AtomicBool::new(false);
@@ -82,22 +82,51 @@ pub fn run(args: &FlyArgs) -> Result<()> {
         .map(|d| check("--duration-s", d, 0.0, 1e9, "s"))
         .transpose()?;
 
-    let deployed = DeployedPolicy::read_file(&args.policy, args.accept_unchecked_policy)
-        .with_context(|| format!("--policy {}", args.policy.display()))?;
-    let cfg = super::resolve_config(&args.source)?;
-    // The deployment file carries Q_0, not the models: the config gives Ts,
-    // the altitudes and the standoff fallback, so it must be the one the
-    // policy was trained with.
-    let hash =
-        tandem::rmc::policy::config_hash(&cfg.with_library_content(&deployed.provenance.roll_library_hash));
-    if hash != deployed.provenance.config_hash {
-        bail!(
-            "--config/--preset: config hash {hash} is not the policy's ({}): give the config it was trained with (`tandem config show` of its job)",
-            deployed.provenance.config_hash
-        );
-    }
-    let controller = Controller::from_deployed(&deployed)?;
+    let shown = || format!("--policy {}", args.policy.display());
+    let loaded = tandem::deploy::read_file(&args.policy, args.accept_unchecked_policy).with_context(shown)?;
+    let given = args.source.config.is_some() || args.source.preset.is_some();
+    // The config must be the one the policy was trained with: it gives Ts,
+    // the altitudes and the standoff fallback. A bundle carries it; a
+    // `.tdp` carries Q_0 alone, so its config comes from the flags.
+    let hash_of = |cfg: &tandem::Config, library: &str| {
+        tandem::rmc::policy::config_hash(&cfg.with_library_content(library))
+    };
+    let (cfg, controller, what) = match loaded {
+        Loaded::Bundle(b) => {
+            if given {
+                let hash = hash_of(
+                    &super::resolve_config(&args.source)?,
+                    &b.provenance.roll_library_hash,
+                );
+                if hash != b.provenance.config_hash {
+                    bail!(
+                        "--config/--preset: config hash {hash} is not the bundle's ({}): the bundle carries its own config, leave the flag out",
+                        b.provenance.config_hash
+                    );
+                }
+            }
+            let c = Deployed::from_bundle(&b).with_context(shown)?;
+            (
+                b.config.clone(),
+                c,
+                format!("{} bundle, base {}", b.kind(), b.base_digest),
+            )
+        }
+        Loaded::Policy(d) => {
+            let cfg = super::resolve_config(&args.source)?;
+            let hash = hash_of(&cfg, &d.provenance.roll_library_hash);
+            if hash != d.provenance.config_hash {
+                bail!(
+                    "--config/--preset: config hash {hash} is not the policy's ({}): give the config it was trained with (`tandem config show` of its job), or fly a bundle (`tandem policy export`), which carries it",
+                    d.provenance.config_hash
+                );
+            }
+            let c = Deployed::from_policy(&d).with_context(shown)?;
+            (cfg, c, format!("policy {}", d.policy_digest))
+        }
+    };
     let rolls = controller.rolls().clone();
+    let controller_kind = controller.kind().to_string();
     let fallback_roll = match args.fallback_roll_deg {
         Some(deg) => rolls.index_of_deg(deg).with_context(|| {
             format!(
@@ -129,6 +158,17 @@ pub fn run(args: &FlyArgs) -> Result<()> {
     if max_wait_s >= ts {
         bail!("--max-wait-s = {max_wait_s} must be shorter than the policy's period timing.ts = {ts} s");
     }
+    // Flight milliseconds, like every duration here: the wall budget is
+    // scaled with the clock.
+    let budget_ms = check(
+        "--decision-budget-ms",
+        args.decision_budget_ms,
+        0.0,
+        ts * 1e3,
+        "ms (at most Ts)",
+    )?;
+    let wall_budget = Duration::from_secs_f64(budget_ms / 1e3 / scale);
+    let budget = Some(wall_budget);
     let mut rt = Runtime::new(
         controller,
         StandoffStrategy::new(&cfg),
@@ -142,6 +182,7 @@ pub fn run(args: &FlyArgs) -> Result<()> {
             altitudes: cfg.uav.altitudes,
             sysids,
             origin: args.origin,
+            budget,
         },
     );
     let style = SetpointStyle {
@@ -157,9 +198,8 @@ pub fn run(args: &FlyArgs) -> Result<()> {
     install_signal_handlers();
     // Tests start us on port 0 and read the port from this line.
     eprintln!(
-        "listening on {} (policy {}, Ts {ts} s, time scale {scale})",
-        link.local_addr()?,
-        deployed.policy_digest
+        "listening on {} ({what}, Ts {ts} s, time scale {scale})",
+        link.local_addr()?
     );
 
     let start = Instant::now();
@@ -180,6 +220,9 @@ pub fn run(args: &FlyArgs) -> Result<()> {
     let mut current: Option<([u8; 2], [Option<f64>; 2], u32)> = None;
     let mut latencies = Vec::new();
     let mut computes = Vec::new();
+    // Rollout's scoring time per decision (ms) and the decisions past the budget.
+    let mut scoring = Vec::new();
+    let mut overruns = 0u64;
     let mut modes = [0u64; 4];
     let mut missed_ticks = 0u64;
     let mut send_errors = 0u64;
@@ -242,6 +285,10 @@ pub fn run(args: &FlyArgs) -> Result<()> {
             if d.mode == Mode::Policy {
                 latencies.extend(latency);
                 computes.push(compute);
+                if let Some(t) = d.scoring {
+                    scoring.push(ms(t));
+                    overruns += u64::from(t > wall_budget);
+                }
             }
             modes[d.mode as usize] += 1;
             for w in &d.new_warnings {
@@ -317,12 +364,15 @@ pub fn run(args: &FlyArgs) -> Result<()> {
 
     latencies.sort_by(f64::total_cmp);
     computes.sort_by(f64::total_cmp);
+    scoring.sort_by(f64::total_cmp);
     let c = rt.counters;
     let summary = json!({
         "summary": true,
         "decisions": {"wait": modes[0], "policy": modes[1], "hold": modes[2], "fallback": modes[3]},
         "latency_ms": {"p50": percentile(&latencies, 50.0), "p99": percentile(&latencies, 99.0), "n": latencies.len()},
         "compute_ms": {"p50": percentile(&computes, 50.0), "p99": percentile(&computes, 99.0)},
+        "controller": controller_kind,
+        "scoring_ms": {"p50": percentile(&scoring, 50.0), "p99": percentile(&scoring, 99.0), "max": scoring.last(), "budget": budget_ms, "overruns": overruns},
         "garbage_datagrams": c.garbage_datagrams,
         "invalid_messages": c.invalid_messages,
         "other_messages": c.other_messages,

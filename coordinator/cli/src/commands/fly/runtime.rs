@@ -26,8 +26,9 @@ use super::estimate::{
 use super::link::Telemetry;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
-use std::time::Instant;
-use tandem::rmc::policy::{Controller, OutOfDomain};
+use std::time::{Duration, Instant};
+use tandem::deploy::Deployed;
+use tandem::rmc::policy::OutOfDomain;
 use tandem::strategy::standoff::StandoffStrategy;
 use tandem::{RollIndex, RollSet, State, TargetState, UavPose};
 
@@ -45,6 +46,8 @@ pub struct Params {
     /// System ids of UAV 1, UAV 2 and the target.
     pub sysids: [u8; 3],
     pub origin: Option<[f64; 2]>,
+    /// Rollout's decision budget (wall time), `None` for all N futures.
+    pub budget: Option<Duration>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -87,8 +90,16 @@ pub struct Decision {
     /// takes it (the policy decided on exactly these numbers).
     pub state: Option<[f64; 9]>,
     pub action: Option<[RollIndex; 2]>,
-    /// Second-best minus best `Q_0` (m^2), policy decisions only.
+    /// Second-best minus best `Q_0` (m^2), fitted policy decisions only.
     pub q_margin: Option<f64>,
+    /// Rollout decisions: futures scored per action (the decision replays
+    /// from `seq` and this count), the base policy's action, the best
+    /// action's gain over it with its standard error (m^2), and the time
+    /// spent scoring.
+    pub futures: Option<usize>,
+    pub base_action: Option<[RollIndex; 2]>,
+    pub gain: Option<(f64, f64)>,
+    pub scoring: Option<Duration>,
     pub clamped: Vec<OutOfDomain>,
     /// Age of each source's latest fix (s), `None` before the first.
     pub ages: [Option<f64>; 3],
@@ -133,7 +144,7 @@ struct Built {
 }
 
 pub struct Runtime {
-    controller: Controller,
+    controller: Deployed,
     standoff: StandoffStrategy,
     rolls: RollSet,
     p: Params,
@@ -165,7 +176,7 @@ pub fn describe_clamp(d: &OutOfDomain) -> String {
 }
 
 impl Runtime {
-    pub fn new(controller: Controller, standoff: StandoffStrategy, p: Params) -> Runtime {
+    pub fn new(controller: Deployed, standoff: StandoffStrategy, p: Params) -> Runtime {
         let rolls = controller.rolls().clone();
         Runtime {
             origin: p.origin.map(|[lat, lon]| Origin::new(lat, lon)),
@@ -358,6 +369,10 @@ impl Runtime {
             state: None,
             action: None,
             q_margin: None,
+            futures: None,
+            base_action: None,
+            gain: None,
+            scoring: None,
             clamped: Vec::new(),
             ages,
             fix_ms: [
@@ -426,15 +441,15 @@ impl Runtime {
                             names.join(", ")
                         );
                     } else {
-                        let a = self.controller.decide(&b.state);
-                        let mut q: Vec<f64> = self
-                            .controller
-                            .action_values(&b.state)
-                            .iter()
-                            .map(|x| x.1)
-                            .collect();
-                        q.sort_by(f64::total_cmp);
-                        d.q_margin = (q.len() >= 2).then(|| q[1] - q[0]);
+                        let dec = self.controller.decide(&b.state, self.seq, self.p.budget);
+                        let a = dec.action;
+                        d.q_margin = dec.q_margin;
+                        if dec.futures.is_some() {
+                            d.futures = dec.futures;
+                            d.base_action = Some(dec.base_action.0);
+                            d.gain = dec.gain;
+                            d.scoring = dec.elapsed;
+                        }
                         d.mode = Mode::Policy;
                         d.action = Some(a.0);
                         d.newest_arrival = Some(b.newest);
@@ -528,6 +543,11 @@ impl Decision {
             "state": self.state,
             "action": self.action.map(deg),
             "q_margin": self.q_margin,
+            "futures": self.futures,
+            "base_action": self.base_action.map(deg),
+            "gain": self.gain.map(|g| g.0),
+            "gain_se": self.gain.map(|g| g.1),
+            "scoring_ms": self.scoring.map(|t| t.as_secs_f64() * 1e3),
             "clamped": self.clamped.iter().map(|c| json!({
                 "field": c.field, "value": c.value, "lo": c.lo, "hi": c.hi, "clamped": c.clamped,
             })).collect::<Vec<_>>(),
@@ -548,7 +568,7 @@ impl Decision {
 mod tests {
     use super::super::estimate::EARTH_RADIUS_M;
     use super::*;
-    use tandem::rmc::policy::{DeployedPolicy, PolicyData};
+    use tandem::rmc::policy::{Controller, DeployedPolicy, PolicyData};
 
     const LAT0: f64 = 47.0;
     const LON0: f64 = 8.0;
@@ -556,9 +576,14 @@ mod tests {
     /// A tiny policy trained in-process (the e2e crate's small quick
     /// config at one step), with its config.
     fn controller() -> (Controller, tandem::Config) {
+        let (d, cfg) = trained();
+        (Controller::from_deployed(d).unwrap(), cfg.clone())
+    }
+
+    fn trained() -> &'static (DeployedPolicy, tandem::Config) {
         use std::sync::OnceLock;
         static P: OnceLock<(DeployedPolicy, tandem::Config)> = OnceLock::new();
-        let (d, cfg) = P.get_or_init(|| {
+        P.get_or_init(|| {
             let mut cfg = tandem_e2e::tiny_preset(5);
             cfg.timing.horizon = 1;
             cfg.validate().unwrap();
@@ -566,15 +591,14 @@ mod tests {
             let ctx = tandem::rmc::training::TrainingContext::new(&cfg, &lib).unwrap();
             let p: PolicyData = ctx.backward_pass(&|_| {}, &mut |_, _| {}).unwrap();
             (p.export(), cfg)
-        });
-        (Controller::from_deployed(d).unwrap(), cfg.clone())
+        })
     }
 
     fn runtime(strict: bool) -> Runtime {
         let (c, cfg) = controller();
         let rolls = c.rolls().clone();
         Runtime::new(
-            c,
+            Deployed::from_policy(&trained().0).unwrap(),
             StandoffStrategy::new(&cfg),
             Params {
                 stale_s: 1.0,
@@ -586,6 +610,7 @@ mod tests {
                 altitudes: cfg.uav.altitudes,
                 sysids: [1, 2, 3],
                 origin: Some([LAT0, LON0]),
+                budget: None,
             },
         )
     }
