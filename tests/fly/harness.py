@@ -69,7 +69,8 @@ def model_of(cfg, v=8.5):
 class Harness:
     def __init__(self, port, cfg, origin=(47.0, 8.0), seed=7, scale=10.0,
                  sysids=(1, 2, 3), uav2_silent=None, target_frozen=None,
-                 garbage_every_s=2.0, garbage_until=math.inf, telemetry_hz=10.0):
+                 garbage_every_s=2.0, garbage_until=math.inf, telemetry_hz=10.0,
+                 reversed_roll=()):
         self.scale = scale
         self.origin = origin
         self.cos_lat0 = math.cos(math.radians(origin[0]))
@@ -85,6 +86,10 @@ class Harness:
         self.garbage_until = garbage_until
         self.telemetry_dt = 1.0 / telemetry_hz
         self.sysids = sysids
+        # Aircraft whose autopilot flies the opposite of the commanded roll
+        # (a reversed sign): the runtime must notice.
+        self.reversed_roll = set(reversed_roll)
+        self.statustexts = []  # (sim_t, uav index, text)
         # Target at the origin heading east; UAVs near it (the state of
         # the README's query example).
         self.target = {"x": 0.0, "y": 0.0, "psi": 0.0, "v": cfg["v"], "w": 0.0}
@@ -186,11 +191,14 @@ class Harness:
     def poll_commands(self, sim_t):
         for j in range(2):
             while True:
-                m = self.links[j].recv_match(type="SET_ATTITUDE_TARGET", blocking=False)
+                m = self.links[j].recv_match(type=["SET_ATTITUDE_TARGET", "STATUSTEXT"], blocking=False)
                 if m is None:
                     break
+                if m.get_type() == "STATUSTEXT":
+                    self.statustexts.append((sim_t, j, m.text))
+                    continue
                 roll = roll_of_quaternion(m.q)
-                self.uavs[j]["cmd"] = roll
+                self.uavs[j]["cmd"] = -roll if j in self.reversed_roll else roll
                 self.commands.append((sim_t, j, math.degrees(roll), m.time_boot_ms, m.type_mask, m.target_system))
 
     def run(self, seconds, alive=lambda: True):

@@ -288,6 +288,9 @@ def test_bad_flags_and_configs_are_named(flight, tmp_path):
         (["--preset", "quick", "--listen", "127.0.0.1:0"],
          "is not the policy's" if flight["kind"] == "tdp" else "is not the bundle's"),
         (["--config", cfg, "--decision-budget-ms", "-1"], "--decision-budget-ms = -1"),
+        (["--config", cfg, "--own-sysid", "2"], "must differ (system id 2"),
+        (["--config", cfg, "--follow-margin-deg", "0"], "--follow-margin-deg = 0"),
+        (["--config", cfg, "--level-s", "-2"], "--level-s = -2"),
     ]
     for extra, want in cases:
         r = subprocess.run(base + extra, capture_output=True, text=True, timeout=30)
@@ -296,3 +299,46 @@ def test_bad_flags_and_configs_are_named(flight, tmp_path):
     r = subprocess.run([tandem_bin(), "fly", "--policy", str(tmp_path / "none.tdp"), "--config", cfg],
                        capture_output=True, text=True, timeout=30)
     assert r.returncode != 0 and "--policy" in r.stderr, r.stderr
+
+
+def test_a_reversed_roll_raises_an_alarm_then_hands_the_aircraft_back(trained):
+    """UAV 1's autopilot flies the opposite of every commanded roll: the
+    runtime notices within a few periods, says so (stderr, log, STATUSTEXT
+    to the ground station), commands it wings level for --level-s, then
+    sends it nothing, while UAV 2 keeps flying the fallback."""
+    d, cfg, store = trained
+    policy = str(d / "reversed.bundle")
+    tandem("policy", "export", "fly", "--store", store, "--out", policy)
+    log = d / "reversed.jsonl"
+    level_s, flight_s = 6.0, 60.0
+    proc = subprocess.Popen(
+        [tandem_bin(), "fly", "--policy", policy, "--listen", "127.0.0.1:0", "--log", str(log),
+         "--time-scale", str(SCALE), "--duration-s", str(flight_s), "--origin", "47,8",
+         "--level-s", str(level_s)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = proc.stderr.readline()
+    m = re.search(r"listening on 127\.0\.0\.1:(\d+)", first)
+    assert m, f"no listening line: {first!r}"
+    h = Harness(int(m.group(1)), model_of(cfg), scale=SCALE, garbage_every_s=0.0, reversed_roll=(0,))
+    h.run(flight_s + 5.0, alive=lambda: proc.poll() is None)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, first + err
+    assert "ALARM: uav1: roll does not follow" in err, err
+    lines = [json.loads(x) for x in log.read_text().splitlines()]
+    ds = [x for x in lines if "seq" in x]
+    raised = [x for x in ds if x["alarms"]]
+    assert len(raised) == 1 and lines[-1]["alarms"] == 1, raised
+    t_alarm = raised[0]["t"]
+    assert t_alarm < 20.0, f"noticed only at {t_alarm} s"
+    after = [x for x in ds if x["t"] >= t_alarm]
+    assert all(x["mode"] == "fallback" for x in after), [x["mode"] for x in after]
+    kinds = [x["fallback"][0] for x in after]
+    assert kinds[0] == "level" and kinds[-1] == "handback", kinds
+    assert all(x["action"][0] == 0.0 for x in after if x["fallback"][0] == "level")
+    # The ground station heard it from both links.
+    assert any("tandem: uav1" in text for _, _, text in h.statustexts), h.statustexts
+    # After the wings-level phase (and a resend period of slack) UAV 1 gets
+    # no setpoints; UAV 2 still does.
+    quiet_from = t_alarm + level_s + 1.0
+    assert not [c for c in h.commands if c[1] == 0 and c[0] > quiet_from + 0.5]
+    assert [c for c in h.commands if c[1] == 1 and c[0] > quiet_from + 0.5]

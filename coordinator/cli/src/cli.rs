@@ -651,6 +651,33 @@ pub struct FlyArgs {
     /// clamping it with a warning.
     #[arg(long)]
     pub strict: bool,
+    /// Refuse (hold, then fall back) a state whose position lies more
+    /// than this beyond the policy's domain (m), even without --strict.
+    #[arg(
+        long,
+        value_name = "M",
+        default_value_t = 150.0,
+        allow_negative_numbers = true
+    )]
+    pub domain_margin_m: f64,
+    /// A measured roll farther than this (deg) from the roll commanded a
+    /// period earlier is a miss; --follow-periods misses among the last
+    /// twice as many decisions raise an alarm (STATUSTEXT), level the
+    /// aircraft for --level-s and hand it back to its autopilot.
+    #[arg(
+        long,
+        value_name = "DEG",
+        default_value_t = 15.0,
+        allow_negative_numbers = true
+    )]
+    pub follow_margin_deg: f64,
+    /// Misses that raise the roll-following alarm (see --follow-margin-deg).
+    #[arg(long, value_name = "N", default_value_t = 3, value_parser = count_usize::<1, 100>)]
+    pub follow_periods: usize,
+    /// Wings level this long (flight s) after a roll-following alarm,
+    /// then no setpoints: the autopilot's own mode takes over.
+    #[arg(long, value_name = "S", default_value_t = 10.0, allow_negative_numbers = true)]
+    pub level_s: f64,
     /// Decision log, one JSON object a line (replace an existing file).
     #[arg(long, value_name = "FILE", default_value = "fly-log.jsonl")]
     pub log: PathBuf,

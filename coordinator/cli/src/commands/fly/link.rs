@@ -205,6 +205,19 @@ pub fn set_attitude_target(
     })
 }
 
+/// STATUSTEXT at CRITICAL severity (an alarm a ground station shows),
+/// cut to the message's 50 bytes at a character boundary.
+pub fn statustext(text: &str) -> MavMessage {
+    let mut end = text.len().min(50);
+    while !text.is_char_boundary(end) {
+        end -= 1;
+    }
+    MavMessage::STATUSTEXT(common::STATUSTEXT_DATA {
+        severity: common::MavSeverity::MAV_SEVERITY_CRITICAL,
+        text: text[..end].into(),
+    })
+}
+
 /// HEARTBEAT of an onboard controller (PX4 expects one from an offboard
 /// source; ground stations list us by it).
 pub fn heartbeat() -> MavMessage {

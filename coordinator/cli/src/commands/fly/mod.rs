@@ -139,9 +139,15 @@ pub fn run(args: &FlyArgs) -> Result<()> {
             .unwrap_or_else(|| rolls.zero()),
     };
     let sysids = [args.uav1_sysid, args.uav2_sysid, args.target_sysid];
-    for (i, a) in sysids.iter().enumerate() {
-        if sysids[..i].contains(a) {
-            bail!("--uav1-sysid, --uav2-sysid and --target-sysid must differ (all of {a} is used twice)");
+    let all = [
+        args.uav1_sysid,
+        args.uav2_sysid,
+        args.target_sysid,
+        args.own_sysid,
+    ];
+    for (i, a) in all.iter().enumerate() {
+        if all[..i].contains(a) {
+            bail!("--uav1-sysid, --uav2-sysid, --target-sysid and --own-sysid must differ (system id {a} is used twice)");
         }
     }
     let configured: [Option<SocketAddr>; 2] = [
@@ -183,6 +189,11 @@ pub fn run(args: &FlyArgs) -> Result<()> {
             sysids,
             origin: args.origin,
             budget,
+            follow_margin_deg: check("--follow-margin-deg", args.follow_margin_deg, 1.0, 180.0, "deg")?,
+            follow_periods: args.follow_periods,
+            level_s: check("--level-s", args.level_s, 0.0, 600.0, "s")?,
+            domain_margin_m: check("--domain-margin-m", args.domain_margin_m, 0.0, 1e6, "m")?,
+            airspeed: cfg.uav.airspeed_mean,
         },
     );
     let style = SetpointStyle {
@@ -217,7 +228,7 @@ pub fn run(args: &FlyArgs) -> Result<()> {
     let mut next_heartbeat = start;
     let mut learned: [Option<SocketAddr>; 2] = [None; 2];
     // The setpoints now in force, with their decision's time_boot_ms.
-    let mut current: Option<([u8; 2], [Option<f64>; 2], u32)> = None;
+    let mut current: Option<([u8; 2], u32)> = None;
     let mut latencies = Vec::new();
     let mut computes = Vec::new();
     // Rollout's scoring time per decision (ms) and the decisions past the budget.
@@ -226,22 +237,31 @@ pub fn run(args: &FlyArgs) -> Result<()> {
     let mut modes = [0u64; 4];
     let mut missed_ticks = 0u64;
     let mut send_errors = 0u64;
+    let mut alarms = 0u64;
     let mut invalid_shown = 0;
 
+    // Each setpoint carries the aircraft's yaw now (the type mask has no
+    // yaw-only bit, so the quaternion's yaw must be current); an aircraft
+    // handed back after a roll-following fault gets none.
     let send_setpoints = |link: &mut Link,
+                          rt: &Runtime,
+                          t: f64,
                           learned: &[Option<SocketAddr>; 2],
-                          cmd: &([u8; 2], [Option<f64>; 2], u32),
+                          cmd: &([u8; 2], u32),
                           errors: &mut u64| {
         for j in 0..2 {
             let Some(to) = configured[j].or(learned[j]) else {
                 continue;
             };
+            if rt.handed_back(j, t) {
+                continue;
+            }
             let m = link::set_attitude_target(
                 &style,
                 sysids[j],
-                cmd.2,
+                cmd.1,
                 rolls.rad(cmd.0[j]),
-                cmd.1[j].unwrap_or(0.0),
+                rt.yaw_now(j, t).unwrap_or(0.0),
             );
             if link.send(to, &m).is_err() {
                 *errors += 1;
@@ -274,8 +294,8 @@ pub fn run(args: &FlyArgs) -> Result<()> {
             // The setpoint's time: ours (ms since start), never the senders'.
             let boot_ms = t0.saturating_duration_since(start).as_millis() as u32;
             if let Some(a) = d.action {
-                let cmd = (a, d.yaw, boot_ms);
-                send_setpoints(&mut link, &learned, &cmd, &mut send_errors);
+                let cmd = (a, boot_ms);
+                send_setpoints(&mut link, &rt, d.t, &learned, &cmd, &mut send_errors);
                 current = Some(cmd);
                 next_resend = Instant::now() + resend;
             }
@@ -294,6 +314,17 @@ pub fn run(args: &FlyArgs) -> Result<()> {
             for w in &d.new_warnings {
                 eprintln!("warning: {w}");
             }
+            for a in &d.alarms {
+                eprintln!("ALARM: {a}");
+                alarms += 1;
+                // To both aircraft (ground stations show it from either).
+                let text = link::statustext(&format!("tandem: {a}"));
+                for to in configured.iter().zip(learned).filter_map(|(c, l)| c.or(l)) {
+                    if link.send(to, &text).is_err() {
+                        send_errors += 1;
+                    }
+                }
+            }
             let mut rec = d.to_json(&rolls);
             rec["unix_time"] = json!(unix0 + sent.saturating_duration_since(start).as_secs_f64());
             rec["time_boot_ms"] = json!(boot_ms);
@@ -311,7 +342,7 @@ pub fn run(args: &FlyArgs) -> Result<()> {
         let now = Instant::now();
         if now >= next_resend {
             if let Some(cmd) = &current {
-                send_setpoints(&mut link, &learned, cmd, &mut send_errors);
+                send_setpoints(&mut link, &rt, flight_t(now), &learned, cmd, &mut send_errors);
             }
             next_resend = now + resend;
         }
@@ -381,6 +412,7 @@ pub fn run(args: &FlyArgs) -> Result<()> {
         "used_messages": c.used_messages,
         "missed_ticks": missed_ticks,
         "send_errors": send_errors,
+        "alarms": alarms,
         "origin": rt.origin().map(|o| o.lat_lon()),
     });
     writeln!(log, "{summary}").context("writing --log")?;

@@ -19,6 +19,19 @@
 //!   at most one roll step per period, like the policy.
 //! - `wait`: before the first policy decision nothing is commanded: the
 //!   aircraft fly whatever their autopilots fly.
+//!
+//! Two faults override every mode. An aircraft whose measured roll misses
+//! the roll commanded a period earlier by more than `follow_margin_deg` in
+//! `follow_periods` of the last `2 follow_periods` decisions (a reversed
+//! roll sign, a stuck aileron) raises an alarm (latched, logged, sent as
+//! `STATUSTEXT`): it is commanded wings level, the one command that does
+//! not depend on the roll's sign, for `level_s`, then handed back (no more
+//! setpoints: the autopilot's own offboard-loss behaviour, ArduPlane
+//! GUIDED's loiter or PX4's offboard failsafe, takes over), while the other
+//! aircraft flies the fallback. A state beyond the policy's domain by more
+//! than `domain_margin_m` is refused like `--strict` refuses any clamp
+//! (hold, then fallback): far outside, the clamped policy steers by a
+//! state it never saw.
 
 use super::estimate::{
     roll_state, uav_course, AttitudeFix, Origin, PositionFix, RollSource, Track, MIN_COURSE_SPEED,
@@ -48,6 +61,14 @@ pub struct Params {
     pub origin: Option<[f64; 2]>,
     /// Rollout's decision budget (wall time), `None` for all N futures.
     pub budget: Option<Duration>,
+    /// The roll-following check (see the module's doc).
+    pub follow_margin_deg: f64,
+    pub follow_periods: usize,
+    pub level_s: f64,
+    pub domain_margin_m: f64,
+    /// The config's mean airspeed, m/s: the turn rate a bank gives (the
+    /// yaw of a re-sent setpoint is extrapolated with it).
+    pub airspeed: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -74,6 +95,28 @@ impl Mode {
 pub enum Fallback {
     Standoff,
     Loiter,
+    /// A roll-following fault: wings level for `level_s` ...
+    Level,
+    /// ... then no setpoints at all: the autopilot flies its own.
+    Handback,
+}
+
+impl Fallback {
+    fn name(self) -> &'static str {
+        match self {
+            Fallback::Standoff => "standoff",
+            Fallback::Loiter => "loiter",
+            Fallback::Level => "level",
+            Fallback::Handback => "handback",
+        }
+    }
+}
+
+/// A latched roll-following fault of one aircraft.
+#[derive(Debug, Clone)]
+struct Fault {
+    since: f64,
+    reason: String,
 }
 
 const SOURCES: [&str; 3] = ["uav1", "uav2", "target"];
@@ -111,14 +154,14 @@ pub struct Decision {
     /// Reported height above the target minus the config's, m.
     pub alt_error: [Option<f64>; 2],
     pub roll_source: [Option<RollSource>; 2],
+    /// Alarms raised at this decision (roll-following faults): logged,
+    /// printed and sent as `STATUSTEXT`.
+    pub alarms: Vec<String>,
     /// Every warning that holds now, and those that did not last time.
     pub warnings: Vec<String>,
     pub new_warnings: Vec<String>,
     /// Arrival of the newest message the state used (policy decisions).
     pub newest_arrival: Option<Instant>,
-    /// Each aircraft's last reported yaw (rad, clockwise from north), for
-    /// the setpoint's quaternion.
-    pub yaw: [Option<f64>; 2],
 }
 
 /// Counts of what the link delivered.
@@ -156,6 +199,9 @@ pub struct Runtime {
     target_psi: Option<f64>,
     last_cmd: Option<[RollIndex; 2]>,
     last_policy_t: Option<f64>,
+    /// Per aircraft, whether each of the last checks missed (newest last).
+    follow: [std::collections::VecDeque<bool>; 2],
+    faults: [Option<Fault>; 2],
     active_warnings: BTreeMap<String, String>,
     seq: u64,
     pub counters: Counters,
@@ -190,6 +236,8 @@ impl Runtime {
             target_psi: None,
             last_cmd: None,
             last_policy_t: None,
+            follow: Default::default(),
+            faults: [None, None],
             active_warnings: BTreeMap::new(),
             seq: 0,
             counters: Counters::default(),
@@ -357,6 +405,95 @@ impl Runtime {
             .unwrap_or(r)
     }
 
+    /// Each aircraft's fallback law: standoff guidance where it and the
+    /// target are fresh, else a loiter step from its roll (`c`: the last
+    /// command, the roll where no state could be built).
+    fn fallback_actions(
+        &self,
+        state: Option<State>,
+        ages: [Option<f64>; 3],
+        c: [RollIndex; 2],
+    ) -> ([Fallback; 2], [RollIndex; 2]) {
+        let target_fresh = self.fresh(ages[2]);
+        let mut kinds = [Fallback::Loiter; 2];
+        let mut u = [0; 2];
+        let guidance = state.map(|s| self.standoff.guidance(&s).action.0);
+        for j in 0..2 {
+            let r = state.map_or(c[j], |s| s.uav[j].roll);
+            match guidance {
+                Some(g) if target_fresh && self.fresh(ages[j]) => {
+                    kinds[j] = Fallback::Standoff;
+                    u[j] = g[j];
+                }
+                _ => u[j] = self.loiter_step(r),
+            }
+        }
+        (kinds, u)
+    }
+
+    /// Compares each aircraft's fresh measured roll with the roll commanded
+    /// at the previous decision (a period to settle); latches a fault after
+    /// `follow_periods` misses among the last `2 follow_periods` checks.
+    /// The alarms raised now.
+    fn check_following(&mut self, t: f64) -> Vec<String> {
+        let mut alarms = Vec::new();
+        let Some(cmd) = self.last_cmd else {
+            return alarms;
+        };
+        let n = self.p.follow_periods.max(1);
+        for j in 0..2 {
+            if self.faults[j].is_some() {
+                continue;
+            }
+            let Some(a) = self.uav_att[j].latest().filter(|a| t - a.t <= self.p.stale_s) else {
+                continue;
+            };
+            let (measured, want) = (a.fix.roll.to_degrees(), self.rolls.deg(cmd[j]));
+            let w = &mut self.follow[j];
+            w.push_back((measured - want).abs() > self.p.follow_margin_deg);
+            while w.len() > 2 * n {
+                w.pop_front();
+            }
+            let misses = w.iter().filter(|&&m| m).count();
+            if misses >= n {
+                let reason = format!(
+                    "{}: roll does not follow the command ({misses} of the last {} checks off by more than {} deg; now {measured:.1} deg for {want} deg): wings level for {} s, then handed back to the autopilot",
+                    SOURCES[j],
+                    w.len(),
+                    self.p.follow_margin_deg,
+                    self.p.level_s
+                );
+                self.faults[j] = Some(Fault {
+                    since: t,
+                    reason: reason.clone(),
+                });
+                alarms.push(reason);
+            }
+        }
+        alarms
+    }
+
+    /// Whether aircraft `j` has been handed back (no setpoints go to it).
+    pub fn handed_back(&self, j: usize, t: f64) -> bool {
+        self.faults[j]
+            .as_ref()
+            .is_some_and(|f| t - f.since > self.p.level_s)
+    }
+
+    /// Aircraft `j`'s yaw now (rad, clockwise from north): its last
+    /// reported yaw advanced by the turn rate `g tan(roll) / V` of the
+    /// roll commanded since (its reported roll before any command), so a
+    /// re-sent setpoint's quaternion follows the aircraft's course.
+    pub fn yaw_now(&self, j: usize, t: f64) -> Option<f64> {
+        let a = self.uav_att[j].latest()?;
+        let roll = match self.last_cmd {
+            Some(c) => self.rolls.rad(c[j]),
+            None => a.fix.roll,
+        };
+        let rate = 9.81 * roll.tan() / self.p.airspeed.max(1.0);
+        Some(tandem::wrap_angle(a.fix.yaw + rate * (t - a.t).max(0.0)))
+    }
+
     /// The decision at flight time `t`.
     pub fn decide(&mut self, t: f64) -> Decision {
         self.seq += 1;
@@ -381,13 +518,14 @@ impl Runtime {
                 self.target.sender_ms(),
             ],
             fallback: None,
+            alarms: Vec::new(),
             alt_error: self.alt_errors(),
             roll_source: [None; 2],
             warnings: Vec::new(),
             new_warnings: Vec::new(),
             newest_arrival: None,
-            yaw: [0, 1].map(|j| self.uav_att[j].latest().map(|a| a.fix.yaw)),
         };
+        d.alarms = self.check_following(t);
         let mut warnings: Vec<(String, String)> = Vec::new();
         for ((name, err), h) in SOURCES.iter().zip(d.alt_error).zip(self.p.altitudes) {
             if let Some(e) = err.filter(|e| e.abs() > self.p.alt_tolerance_m) {
@@ -434,11 +572,23 @@ impl Runtime {
                     for c in &d.clamped {
                         warnings.push((format!("clamp:{}", c.field), describe_clamp(c)));
                     }
+                    let far: Vec<String> = d
+                        .clamped
+                        .iter()
+                        .filter(|c| c.field != "v" && (c.value - c.clamped).abs() > self.p.domain_margin_m)
+                        .map(|c| format!("{} {:.0} m", c.field, (c.value - c.clamped).abs()))
+                        .collect();
                     if self.p.strict && !d.clamped.is_empty() {
                         let names: Vec<&str> = d.clamped.iter().map(|c| c.field).collect();
                         why = format!(
                             "state refused (--strict): {} outside the policy's domain",
                             names.join(", ")
+                        );
+                    } else if !far.is_empty() {
+                        why = format!(
+                            "state refused: beyond the policy's domain by more than --domain-margin-m {} m ({})",
+                            self.p.domain_margin_m,
+                            far.join(", ")
                         );
                     } else {
                         let dec = self.controller.decide(&b.state, self.seq, self.p.budget);
@@ -480,21 +630,8 @@ impl Runtime {
                     );
                 }
                 (Some(c), Some(tp)) => {
-                    let target_fresh = self.fresh(ages[2]);
-                    let mut kinds = [Fallback::Loiter; 2];
-                    let mut u = [0; 2];
                     let state = built.as_ref().and_then(|b| b.as_ref().ok()).map(|b| b.state);
-                    let guidance = state.map(|s| self.standoff.guidance(&s).action.0);
-                    for j in 0..2 {
-                        let r = state.map_or(c[j], |s| s.uav[j].roll);
-                        match guidance {
-                            Some(g) if target_fresh && self.fresh(ages[j]) => {
-                                kinds[j] = Fallback::Standoff;
-                                u[j] = g[j];
-                            }
-                            _ => u[j] = self.loiter_step(r),
-                        }
-                    }
+                    let (kinds, u) = self.fallback_actions(state, ages, c);
                     d.mode = Mode::Fallback;
                     d.action = Some(u);
                     d.fallback = Some(kinds);
@@ -502,6 +639,27 @@ impl Runtime {
                     self.last_cmd = Some(u);
                 }
             }
+        }
+        if self.faults.iter().any(Option::is_some) {
+            let state = built.as_ref().and_then(|b| b.as_ref().ok()).map(|b| b.state);
+            let c = self.last_cmd.unwrap_or([self.rolls.zero(); 2]);
+            let (mut kinds, mut u) = self.fallback_actions(state, ages, c);
+            let mut why = Vec::new();
+            for (j, f) in self.faults.iter().enumerate() {
+                let Some(f) = f else { continue };
+                u[j] = self.rolls.zero();
+                kinds[j] = if t - f.since <= self.p.level_s {
+                    Fallback::Level
+                } else {
+                    Fallback::Handback
+                };
+                why.push(f.reason.clone());
+            }
+            d.mode = Mode::Fallback;
+            d.action = Some(u);
+            d.fallback = Some(kinds);
+            d.reason = why.join("; ");
+            self.last_cmd = Some(u);
         }
         // Warnings that were not active at the previous decision are new.
         let now: BTreeMap<String, String> = warnings.into_iter().collect();
@@ -553,10 +711,8 @@ impl Decision {
             })).collect::<Vec<_>>(),
             "ages_s": ages,
             "fix_ms": fix_ms,
-            "fallback": self.fallback.map(|f| f.map(|k| match k {
-                Fallback::Standoff => "standoff",
-                Fallback::Loiter => "loiter",
-            })),
+            "fallback": self.fallback.map(|f| f.map(Fallback::name)),
+            "alarms": self.alarms,
             "alt_error_m": self.alt_error.map(|e| e.map(r6)),
             "roll_source": self.roll_source.map(|s| s.map(RollSource::name)),
             "warnings": self.warnings,
@@ -611,6 +767,13 @@ mod tests {
                 sysids: [1, 2, 3],
                 origin: Some([LAT0, LON0]),
                 budget: None,
+                // Off in these tests (the fed rolls are constant); its own
+                // test turns it on.
+                follow_margin_deg: 360.0,
+                follow_periods: 3,
+                level_s: 10.0,
+                domain_margin_m: 1e6,
+                airspeed: cfg.uav.airspeed_mean,
             },
         )
     }
@@ -839,6 +1002,89 @@ mod tests {
         }
         // Every source is fresh: both fly the standoff law.
         assert_eq!(last.unwrap().fallback, Some([Fallback::Standoff; 2]));
+    }
+
+    #[test]
+    fn far_beyond_the_domain_is_refused_without_strict() {
+        let mut rt = runtime(false);
+        rt.p.domain_margin_m = 150.0;
+        feed(&mut rt, 0.0, [true, true, true], 0.0);
+        assert_eq!(rt.decide(0.1).mode, Mode::Policy);
+        // 5 km: far beyond the margin; falls back like --strict.
+        feed(&mut rt, 0.5, [true, true, true], -5000.0);
+        let d = rt.decide(0.6);
+        assert_eq!(d.mode, Mode::Hold);
+        assert!(d.reason.contains("--domain-margin-m 150 m (x1"), "{}", d.reason);
+        // Just outside (within the margin): clamped and flown.
+        let mut rt = runtime(false);
+        rt.p.domain_margin_m = 1e5;
+        feed(&mut rt, 0.0, [true, true, true], -5000.0);
+        assert_eq!(rt.decide(0.1).mode, Mode::Policy);
+    }
+
+    /// A world whose UAV 1 flies the opposite of each command (a reversed
+    /// roll sign), every source fresh: an alarm after `follow_periods`
+    /// misses, then wings level for `level_s`, then no setpoints for it,
+    /// while UAV 2 flies the fallback; a UAV that follows raises none.
+    #[test]
+    fn a_roll_that_does_not_follow_raises_an_alarm_levels_then_hands_back() {
+        let mut rt = runtime(false);
+        rt.p.follow_margin_deg = 15.0;
+        rt.p.level_s = 4.0;
+        let now = Instant::now();
+        let mut alarms = Vec::new();
+        let mut t = 0.0;
+        let mut last = None;
+        for k in 0..16 {
+            t = k as f64 * 2.0;
+            feed(&mut rt, t, [true, true, true], 0.0);
+            // UAV 1 rolls the mirror of what it was told, UAV 2 as told.
+            let cmd = rt.last_cmd.map_or([0.0; 2], |c| c.map(|r| rt.rolls.rad(r)));
+            for (sysid, roll) in [(1, -cmd[0]), (2, cmd[1])] {
+                rt.observe(
+                    t,
+                    now,
+                    Telemetry::Attitude {
+                        sysid,
+                        fix: AttitudeFix {
+                            roll,
+                            yaw: 1.5,
+                            sender_ms: (t * 1000.0) as u64 + 3_000_000_500,
+                        },
+                    },
+                );
+            }
+            let d = rt.decide(t + 0.1);
+            alarms.extend(d.alarms.iter().map(|a| (t, a.clone())));
+            last = Some(d);
+        }
+        let d = last.unwrap();
+        assert_eq!(alarms.len(), 1, "latched, raised once: {alarms:?}");
+        let (at, text) = &alarms[0];
+        assert!(text.starts_with("uav1: roll does not follow"), "{text}");
+        assert_eq!(d.mode, Mode::Fallback);
+        assert_eq!(d.fallback.unwrap()[0], Fallback::Handback);
+        assert!(rt.handed_back(0, t + 0.1) && !rt.handed_back(1, t + 0.1));
+        assert!(!rt.handed_back(0, at + 0.1 + 4.0), "level for level_s first");
+        assert_eq!(d.action.unwrap()[0], rt.rolls.zero());
+        assert!(d.to_json(&rt.rolls)["alarms"].as_array().unwrap().is_empty());
+    }
+
+    #[test]
+    fn a_resent_setpoint_carries_the_yaw_of_now() {
+        let mut rt = runtime(false);
+        feed(&mut rt, 0.0, [true, true, true], 0.0);
+        let d = rt.decide(0.1);
+        let u = d.action.unwrap();
+        let v = rt.p.airspeed;
+        for (j, &uj) in u.iter().enumerate() {
+            let reported = rt.uav_att[j].latest().unwrap().fix.yaw;
+            let rate = 9.81 * rt.rolls.rad(uj).tan() / v;
+            // 3 s after the fix: the commanded bank's turn since.
+            let got = rt.yaw_now(j, 3.0).unwrap();
+            let want = tandem::wrap_angle(reported + rate * 3.0);
+            assert!((got - want).abs() < 1e-12, "uav{} {got} {want}", j + 1);
+        }
     }
 
     #[test]
