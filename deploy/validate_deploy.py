@@ -42,7 +42,7 @@ K8S_VERSIONS = ("1.30.0", "1.37.0")
 TRAIN_FLAGS = {
     "--preset": "value", "--config": "value", "--job": "value", "--store": "value",
     "--workers": "value", "--listen": "value", "--threads": "value",
-    "--resume": None, "--resume-if-exists": None, "--log-json": None, "--quiet": None,
+    "--resume": None, "--resume-if-exists": None, "--log-json": None, "--quiet": None, "--log-lines": None,
     "--tls-cert": "value", "--tls-key": "value",
     "--lease-tasks": "value", "--heartbeat-ms": "value", "--worker-timeout-ms": "value",
     "--lease-ttl-ms": "value", "--lease-max-s": "value", "--max-attempts": "value",

@@ -150,6 +150,29 @@ pub async fn connect(url: &str, ca: Option<&[u8]>, token: &str) -> Result<Client
     )
 }
 
+/// Whether an error from a call says the server is no gRPC server: an
+/// HTTP/1 server (the HTTP/2 preface answered with an HTTP/1 response),
+/// or an HTTP/2 one answering without a gRPC status (a web server or a
+/// proxy on the port). Retrying cannot help, so callers fail at once,
+/// naming the URL.
+pub fn not_grpc(error_text: &str) -> bool {
+    const SIGNS: [&str; 5] = [
+        "frame with invalid size",
+        "grpc-status header missing",
+        "invalid HTTP version",
+        "HTTP/1",
+        "protocol error: http2",
+    ];
+    SIGNS.iter().any(|s| error_text.contains(s))
+}
+
+/// The message for [`not_grpc`]: what is at `url`, and what to check.
+pub fn not_grpc_message(url: &str, error_text: &str) -> String {
+    format!(
+        "--coordinator {url}: the server there does not speak gRPC, so it is not a Tandem coordinator (check the host, port and scheme, http:// or https://): {error_text}"
+    )
+}
+
 /// A wire message that does not convert.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{field}: {msg}")]

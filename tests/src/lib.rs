@@ -279,7 +279,7 @@ impl Coordinator {
     fn try_start(args: &[&str], listen: &str, env: &[(&str, &str)]) -> Result<Started, String> {
         let mut cmd = Command::new(tandem_bin());
         cmd.arg("train")
-            .args(["--workers", "0", "--listen", listen, "--quiet"])
+            .args(["--workers", "0", "--listen", listen, "--log-lines"])
             .args(FAST)
             .args(args)
             .env("TANDEM_TOKEN", TOKEN)

@@ -57,6 +57,13 @@ impl Worker {
                             );
                         }
                     }
+                    let text = format!("{e:#}");
+                    if tandem_proto::not_grpc(&text) {
+                        bail!(
+                            "{}",
+                            tandem_proto::not_grpc_message(&self.opts.coordinator, &text)
+                        );
+                    }
                     if t0.elapsed() > self.opts.give_up_after {
                         return Err(e.context(format!(
                             "coordinator {} unreachable for {:.0} s",

@@ -96,7 +96,7 @@ pub struct BenchDecideArgs {
     #[arg(long, value_name = "CPU", value_parser = count_usize::<0, 1023>)]
     pub core: Option<usize>,
     /// Seed of the states' run and of rollout's futures.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, allow_negative_numbers = true, value_parser = parse_seed, default_value_t = 0)]
     pub seed: u64,
     #[command(flatten)]
     pub rollout_params: RolloutArgs,
@@ -199,9 +199,14 @@ pub struct TrainArgs {
     /// orchestrator).
     #[arg(long)]
     pub resume_if_exists: bool,
-    /// No progress bar (logs one line per step instead).
-    #[arg(long)]
+    /// Errors only on stderr: no progress bar, no step lines, no log below
+    /// ERROR (the result still goes to stdout).
+    #[arg(long, conflicts_with = "log_lines")]
     pub quiet: bool,
+    /// No progress bar: one line per committed step and the INFO log
+    /// instead (for log files and orchestrators).
+    #[arg(long)]
+    pub log_lines: bool,
     /// JSON log lines on stderr (for clusters).
     #[arg(long)]
     pub log_json: bool,
@@ -311,7 +316,7 @@ pub struct ExportArgs {
     #[command(flatten)]
     pub rollout_params: RolloutArgs,
     /// Seed of rollout's futures [default: the base job's seed].
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true, value_parser = parse_seed)]
     pub seed: Option<u64>,
     /// Write the `.tdp` file of earlier releases instead (a coordinated
     /// job's Q_0 alone; `tandem fly` then needs its --config beside it).
@@ -391,7 +396,7 @@ pub struct EvalArgs {
     #[arg(long, value_name = "N", value_parser = count::<1, { MAX_RUNS }>)]
     pub runs: Option<u64>,
     /// Seed of the evaluation streams [default: the job's seed].
-    #[arg(long, value_name = "S")]
+    #[arg(long, allow_negative_numbers = true, value_parser = parse_seed, value_name = "S")]
     pub seed: Option<u64>,
     /// Transient runs [default: evaluation.transient_runs].
     #[arg(long, value_name = "N", value_parser = count::<1, { MAX_RUNS }>)]
@@ -403,7 +408,8 @@ pub struct EvalArgs {
     /// (transient.csv): runs x steps rows, large at the paper's N.
     #[arg(long)]
     pub raw: bool,
-    /// No progress bar.
+    /// Errors only on stderr: no progress bar (warnings about the
+    /// results, such as states outside a domain, still print).
     #[arg(long)]
     pub quiet: bool,
     /// Output directory (created if absent).
@@ -435,7 +441,7 @@ pub struct DiagnoseArgs {
     #[arg(long, value_name = "N", value_parser = count::<0, { MAX_STEPS }>)]
     pub warmup: Option<u64>,
     /// Seed of the runs and the futures [default: the job's seed].
-    #[arg(long, value_name = "S")]
+    #[arg(long, allow_negative_numbers = true, value_parser = parse_seed, value_name = "S")]
     pub seed: Option<u64>,
     /// Rollout: futures per action (N, at least 2).
     #[arg(long, value_name = "N", default_value_t = 32, value_parser = count::<2, { MAX_ROLLOUT_FUTURES }>)]
@@ -508,7 +514,7 @@ pub struct SimulateArgs {
     #[arg(long, value_name = "T", value_parser = count::<1, { MAX_STEPS }>)]
     pub steps: u64,
     /// Seed: the run is steady-state run 0 of `tandem eval --seed S`.
-    #[arg(long, value_name = "S")]
+    #[arg(long, allow_negative_numbers = true, value_parser = parse_seed, value_name = "S")]
     pub seed: u64,
     /// Output CSV (written atomically).
     #[arg(long, value_name = "FILE")]
@@ -683,6 +689,14 @@ pub struct FlyArgs {
     pub log: PathBuf,
 }
 
+/// Parses a seed: any integer from 0 to 2^64 - 1 (a negative one is
+/// refused by name, not as an unexpected argument).
+pub fn parse_seed(s: &str) -> Result<u64, String> {
+    s.trim()
+        .parse::<u64>()
+        .map_err(|_| format!("a seed is an integer from 0 to {}, got `{s}`", u64::MAX))
+}
+
 /// Parses `LAT,LON` in degrees.
 pub fn parse_lat_lon(s: &str) -> Result<[f64; 2], String> {
     let parts: Vec<&str> = s.split(',').map(str::trim).collect();
@@ -800,7 +814,7 @@ pub struct SampleCommon {
     #[arg(long, value_name = "N", value_parser = count::<1, { MAX_RUNS }>)]
     pub n: u64,
     /// Seed of the sampling streams (sample i uses stream i).
-    #[arg(long, value_name = "S")]
+    #[arg(long, allow_negative_numbers = true, value_parser = parse_seed, value_name = "S")]
     pub seed: u64,
     /// Write the CSV here (atomically) instead of to stdout.
     #[arg(long, value_name = "FILE")]

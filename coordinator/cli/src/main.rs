@@ -3,11 +3,13 @@
 // Every failure a user can cause must be reported, not panic.
 #![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used))]
 
+// First: its `outln!`/`out!` serve every module below.
+#[macro_use]
+mod output;
 mod cli;
 mod commands;
 mod figures;
 mod local;
-mod output;
 mod plot;
 
 use clap::Parser;

@@ -126,6 +126,33 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 }
 
 /// Writes `text` to `out` atomically, or to stdout when `out` is `None`.
+/// `println!` for results on stdout: a reader that went away (`tandem
+/// ... | head -1`) ends the output quietly instead of panicking (Rust
+/// ignores SIGPIPE, and `println!` panics on the EPIPE that follows).
+macro_rules! outln {
+    ($($arg:tt)*) => {
+        $crate::output::stdout_text(&format!("{}\n", format_args!($($arg)*)))
+    };
+}
+
+/// `print!` as [`outln!`] does `println!`.
+macro_rules! out {
+    ($($arg:tt)*) => {
+        $crate::output::stdout_text(&format!($($arg)*))
+    };
+}
+
+/// Writes `text` to stdout; a closed pipe is not an error of ours (the
+/// rest of the output is dropped), any other failure is reported once.
+pub fn stdout_text(text: &str) {
+    let mut so = std::io::stdout().lock();
+    match so.write_all(text.as_bytes()).and_then(|_| so.flush()) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => {}
+        Err(e) => eprintln!("warning: cannot write to stdout: {e}"),
+    }
+}
+
 pub fn emit(out: Option<&Path>, text: &str) -> Result<()> {
     match out {
         Some(p) => write_atomic(p, text.as_bytes()),

@@ -216,7 +216,7 @@ async fn decoupled_values(
             let ctx = UncoordinatedContext::new(&p.config, &lib)?;
             let t0 = Instant::now();
             // One build serves the features, the iteration base, or both.
-            eprintln!(
+            tracing::info!(
                 "decoupled tables ({field}): Q_unc of job `{name}` (K = {}) for {steps} step(s) ...",
                 ctx.horizon
             );
@@ -240,7 +240,7 @@ async fn decoupled_values(
     });
     let (bytes, d, t0) = build.await.context("building the decoupled-value tables")??;
     let hex = store.put_blob(&bytes).await?;
-    eprintln!(
+    tracing::info!(
         "decoupled-value tables: blob {hex} ({:.1} s)",
         t0.elapsed().as_secs_f64()
     );

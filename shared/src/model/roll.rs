@@ -198,6 +198,10 @@ fn read_bounded(path: &str, limit: u64) -> Result<String, RollLibraryError> {
             origin: path.to_string(),
             msg: format!("{too_big} for a roll library"),
         },
+        e @ BoundedError::NoWriter => RollLibraryError::Library {
+            origin: path.to_string(),
+            msg: e.to_string(),
+        },
     })?;
     utf8(bytes, path)
 }

@@ -17,6 +17,9 @@ pub enum BoundedError {
     /// past the limit.
     #[error("{}, over the limit of {limit} bytes ({})", size_text(*size, *limit), mib(*limit))]
     TooLarge { size: Option<u64>, limit: u64 },
+    /// A FIFO nothing writes to: reading it would wait forever.
+    #[error("a FIFO with no writer: nothing to read (give a regular file, or start the writer first)")]
+    NoWriter,
 }
 
 fn size_text(size: Option<u64>, limit: u64) -> String {
@@ -37,14 +40,17 @@ pub fn mib(limit: u64) -> String {
 
 /// An open file whose reads together stop one byte past `limit`.
 pub struct BoundedFile {
-    reader: std::io::Take<File>,
+    reader: std::io::Take<std::io::Chain<std::io::Cursor<Vec<u8>>, File>>,
     limit: u64,
 }
 
 /// Opens `path` for a read of at most `limit` bytes; a regular file
-/// longer than that is refused here, before anything is read.
+/// longer than that is refused here, before anything is read. A FIFO is
+/// opened without blocking (opening one blocks until a writer comes): one
+/// with no writer is [`BoundedError::NoWriter`]; with one, the read
+/// blocks as for any pipe (a shell's `<(...)` works).
 pub fn open(path: &Path, limit: u64) -> Result<BoundedFile, BoundedError> {
-    let file = File::open(path)?;
+    let (file, first) = open_file(path)?;
     let meta = file.metadata()?;
     if meta.is_file() && meta.len() > limit {
         return Err(BoundedError::TooLarge {
@@ -53,9 +59,48 @@ pub fn open(path: &Path, limit: u64) -> Result<BoundedFile, BoundedError> {
         });
     }
     Ok(BoundedFile {
-        reader: file.take(limit.saturating_add(1)),
+        reader: std::io::Cursor::new(first)
+            .chain(file)
+            .take(limit.saturating_add(1)),
         limit,
     })
+}
+
+/// The open file and any bytes already read from it (a FIFO's first).
+#[cfg(unix)]
+fn open_file(path: &Path) -> Result<(File, Vec<u8>), BoundedError> {
+    use std::os::unix::fs::{FileTypeExt, OpenOptionsExt};
+    use std::os::unix::io::AsRawFd;
+    if !std::fs::metadata(path)?.file_type().is_fifo() {
+        return Ok((File::open(path)?, Vec::new()));
+    }
+    let mut file = std::fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NONBLOCK)
+        .open(path)?;
+    let mut first = vec![0u8; 4096];
+    let n = match file.read(&mut first) {
+        // End of file at once: no writer has the FIFO open.
+        Ok(0) => return Err(BoundedError::NoWriter),
+        Ok(n) => n,
+        // A writer, no data yet: read on, blocking.
+        Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => 0,
+        Err(e) => return Err(e.into()),
+    };
+    first.truncate(n);
+    let fd = file.as_raw_fd();
+    // SAFETY: `fd` is the open descriptor `file` owns for this whole
+    // block; F_GETFL/F_SETFL only read and set its status flags.
+    let flags = unsafe { libc::fcntl(fd, libc::F_GETFL) };
+    if flags < 0 || unsafe { libc::fcntl(fd, libc::F_SETFL, flags & !libc::O_NONBLOCK) } < 0 {
+        return Err(std::io::Error::last_os_error().into());
+    }
+    Ok((file, first))
+}
+
+#[cfg(not(unix))]
+fn open_file(path: &Path) -> Result<(File, Vec<u8>), BoundedError> {
+    Ok((File::open(path)?, Vec::new()))
 }
 
 impl BoundedFile {
@@ -114,5 +159,36 @@ mod tests {
         assert_eq!(head, b"0123");
         assert_eq!(f.read_rest(head).unwrap(), b"0123456789");
         assert_eq!(mib(64 << 20), "64 MiB");
+    }
+
+    #[test]
+    fn a_fifo_without_a_writer_is_refused_and_one_with_a_writer_is_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let fifo = dir.path().join("fifo");
+        let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+        // SAFETY: `c` is a valid NUL-terminated path for the call.
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        assert!(matches!(read(&fifo, 100), Err(BoundedError::NoWriter)));
+        let path = fifo.clone();
+        let writer = std::thread::spawn(move || {
+            use std::io::Write;
+            // A reader that gave up (no writer yet) makes this write fail
+            // (EPIPE): open and write again until one stays.
+            while std::fs::OpenOptions::new()
+                .write(true)
+                .open(&path)
+                .and_then(|mut w| w.write_all(b"seed = 1\n"))
+                .is_err()
+            {}
+        });
+        // The writer may open after us: retry until it has.
+        let got = loop {
+            match read(&fifo, 100) {
+                Err(BoundedError::NoWriter) => std::thread::sleep(std::time::Duration::from_millis(5)),
+                other => break other.unwrap(),
+            }
+        };
+        writer.join().unwrap();
+        assert_eq!(got, b"seed = 1\n");
     }
 }

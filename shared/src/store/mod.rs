@@ -74,7 +74,7 @@ pub enum StoreError {
         "object {path} is a manifest of schema {schema}; this build reads schemas {MANIFEST_SCHEMA_MIN}..={MANIFEST_SCHEMA} (written by a newer tandem?)"
     )]
     ManifestSchema { path: String, schema: u64 },
-    #[error("job name `{0}` is invalid: use letters, digits, '-', '_' or '.', not starting with '.'")]
+    #[error("job name {0} is invalid: use 1 to {MAX_JOB_NAME} letters, digits, '-', '_' or '.', not starting with '.'")]
     BadJobName(String),
     #[error("job `{job}` has no manifest version {version}")]
     NoVersion { job: String, version: u64 },
@@ -261,17 +261,27 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     hex::encode(Sha256::digest(bytes))
 }
 
+/// Longest job name, bytes: it is part of every object key.
+pub const MAX_JOB_NAME: usize = 128;
+
 fn check_job(job: &str) -> Result<(), StoreError> {
     let ok = !job.is_empty()
-        && job.len() <= 128
+        && job.len() <= MAX_JOB_NAME
         && !job.starts_with('.')
         && job
             .chars()
             .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'));
     if ok {
         Ok(())
+    } else if job.chars().count() > 40 {
+        // A long name is shown by its start and length, not echoed whole.
+        let head: String = job.chars().take(24).collect();
+        Err(StoreError::BadJobName(format!(
+            "`{head}...` ({} bytes)",
+            job.len()
+        )))
     } else {
-        Err(StoreError::BadJobName(job.to_string()))
+        Err(StoreError::BadJobName(format!("`{job}`")))
     }
 }
 
@@ -356,6 +366,12 @@ impl PolicyStore {
             url: location.to_string(),
             msg,
         };
+        if location.trim().is_empty() {
+            return Err(StoreError::Open {
+                url: "\"\"".into(),
+                msg: "empty: give a directory, file:///dir or s3://bucket/prefix".into(),
+            });
+        }
         let inner: Arc<dyn ObjectStore> = if location == "memory://" {
             Arc::new(InMemory::new())
         } else if let Some(rest) = location.strip_prefix("s3://") {

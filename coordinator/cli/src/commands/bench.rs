@@ -111,9 +111,15 @@ pub fn workers(args: &BenchWorkersArgs) -> Result<()> {
         cfg.timing.horizon = h as usize;
         cfg.validate()?;
         let r = run_mode(&cfg, &args.store.store, mode)?;
-        println!(
+        outln!(
             "{RESULT} wall={} cpu={} digest={} tasks={} transitions={} cells={} points={}",
-            r.wall, r.cpu, r.digest, r.tasks, r.transitions, r.cells, r.points
+            r.wall,
+            r.cpu,
+            r.digest,
+            r.tasks,
+            r.transitions,
+            r.cells,
+            r.points
         );
         return Ok(());
     }
@@ -125,11 +131,11 @@ pub fn workers(args: &BenchWorkersArgs) -> Result<()> {
         horizon(args, h, &args.workers)?;
     }
     let after = (reference_seconds(), memory_reference_ns());
-    println!(
+    outln!(
         "machine reference, before / after the modes (independent of Tandem's code; compare wall times only between runs with similar references): latency {:.3} / {:.3} s ({REFERENCE_ITERS:.0e} dependent multiply-adds), throughput {:.3} / {:.3} s (8 chains of them), memory {:.0} / {:.0} ns per dependent load (64 MiB)",
         before.0 .0, after.0 .0, before.0 .1, after.0 .1, before.1, after.1
     );
-    println!("(each mode ran in a fresh process; cpu: its CPU seconds / wall seconds, 100% = one core busy; efficiency: 1-worker wall (or, without a 1-worker run, the single pass's) / (n x n-worker wall); range: fastest-slowest wall over the rounds; overhead/task: (1-worker - single) / tasks, incl. the worker's own mesh build; single process xN: the in-process pass on N threads, its efficiency against the 1-thread pass: the ceiling N workers can reach here)");
+    outln!("(each mode ran in a fresh process; cpu: its CPU seconds / wall seconds, 100% = one core busy; efficiency: 1-worker wall (or, without a 1-worker run, the single pass's) / (n x n-worker wall); range: fastest-slowest wall over the rounds; overhead/task: (1-worker - single) / tasks, incl. the worker's own mesh build; single process xN: the in-process pass on N threads, its efficiency against the 1-thread pass: the ceiling N workers can reach here)");
     Ok(())
 }
 
@@ -367,9 +373,12 @@ fn horizon(args: &BenchWorkersArgs, h: u64, counts: &[u32]) -> Result<()> {
             let r = child(args, h, &m.name)?;
             match &reference {
                 None => {
-                    println!(
+                    outln!(
                         "config: horizon {h}, {} cells x {} points, {} tasks, {:.3e} transitions",
-                        r.cells, r.points, r.tasks, r.transitions
+                        r.cells,
+                        r.points,
+                        r.tasks,
+                        r.transitions
                     );
                     reference = Some(r.digest.clone());
                 }
@@ -387,9 +396,9 @@ fn horizon(args: &BenchWorkersArgs, h: u64, counts: &[u32]) -> Result<()> {
     let one_worker = modes.iter().position(|m| m.workers == 1);
     let (tasks, transitions) = (runs[0][0].tasks, runs[0][0].transitions);
     if rounds > 1 {
-        println!("{rounds} rounds: each row is the median over the rounds (range: fastest-slowest wall), its speedup, efficiency and overhead the medians of the rounds' own values");
+        outln!("{rounds} rounds: each row is the median over the rounds (range: fastest-slowest wall), its speedup, efficiency and overhead the medians of the rounds' own values");
     }
-    println!(
+    outln!(
         "mode               wall_s   range_s        transitions/s  cpu    speedup  efficiency  overhead/task"
     );
     for (i, m) in modes.iter().enumerate() {
@@ -408,7 +417,7 @@ fn horizon(args: &BenchWorkersArgs, h: u64, counts: &[u32]) -> Result<()> {
             1 => format!("{:.3} ms", col(&|r| (r[i].wall - r[0].wall) / tasks as f64 * 1e3)),
             _ => "-".into(),
         };
-        println!(
+        outln!(
             "{:<18} {wall:<8.2} {:<14} {:<14.3e} {:<6} {:<8.2} {:<11.2} {overhead}",
             m.label,
             format!("{lo:.2}-{hi:.2}"),
@@ -418,7 +427,7 @@ fn horizon(args: &BenchWorkersArgs, h: u64, counts: &[u32]) -> Result<()> {
             col(&|r| r[base].wall / (m.n as f64 * r[i].wall)),
         );
     }
-    println!(
+    outln!(
         "all digests equal the single-process digest {}",
         reference.unwrap_or_default()
     );
@@ -498,9 +507,9 @@ pub fn store(args: &BenchStoreArgs) -> Result<()> {
     };
     let pointer = median(false)?;
     let listing = median(true)?;
-    println!("| store | manifests | latest() via pointer | by listing (before) |");
-    println!("|---|---|---|---|");
-    println!(
+    outln!("| store | manifests | latest() via pointer | by listing (before) |");
+    outln!("|---|---|---|---|");
+    outln!(
         "| {} | {n} | {:.1} ms | {:.1} ms |",
         store.url(),
         pointer * 1e3,

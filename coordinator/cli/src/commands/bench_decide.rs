@@ -82,16 +82,20 @@ struct Row {
 }
 
 fn print_rows(condition: &str, n: usize, rows: &[Row]) {
-    println!("{condition}: {n} decisions per strategy");
-    println!("strategy                          p50_ms    p99_ms    p99.9_ms  max_ms    futures(min/med/max)  overruns");
+    outln!("{condition}: {n} decisions per strategy");
+    outln!("strategy                          p50_ms    p99_ms    p99.9_ms  max_ms    futures(min/med/max)  overruns");
     for r in rows {
         let f = r.futures.map_or("-".into(), |[a, b, c]| format!("{a}/{b}/{c}"));
         let o = r
             .overruns
             .map_or("-".into(), |(k, b)| format!("{k} over {b:.3} ms"));
-        println!(
+        outln!(
             "{:<33} {:<9.4} {:<9.4} {:<9.4} {:<9.4} {f:<21} {o}",
-            r.label, r.q[0], r.q[1], r.q[2], r.q[3]
+            r.label,
+            r.q[0],
+            r.q[1],
+            r.q[2],
+            r.q[3]
         );
     }
 }
@@ -215,15 +219,19 @@ pub fn decide(args: &BenchDecideArgs) -> Result<()> {
         None => *cpus.last().context("no CPU in this process's affinity set")?,
     };
     pin_to(core)?;
-    println!(
+    outln!(
         "pinned to CPU {core} of {cpus:?}; job {}, decoupled {}, rollout N {} H {} c {}",
-        args.job, args.uncoordinated, params.futures, params.horizon, params.threshold
+        args.job,
+        args.uncoordinated,
+        params.futures,
+        params.horizon,
+        params.threshold
     );
     let rows = run_condition(&states, &fitted, decoupled.as_ref(), &rollout, &args.fractions);
     print_rows("idle", states.len(), &rows);
 
     match cpus.iter().find(|&&c| c != core) {
-        None => println!("loaded: skipped, no other CPU to saturate"),
+        None => outln!("loaded: skipped, no other CPU to saturate"),
         Some(&other) => {
             let stop = Arc::new(AtomicBool::new(false));
             let spinner = {
@@ -250,6 +258,6 @@ pub fn decide(args: &BenchDecideArgs) -> Result<()> {
             print_rows(&format!("loaded (CPU {other} spinning)"), states.len(), &rows);
         }
     }
-    println!("(one decision at a time on the pinned CPU; nearest-rank quantiles; overruns: decisions longer than the budget; futures: per action, a budgeted decision replays from its count: evaluate a budget's quality with `tandem eval --rollout-futures COUNT`)");
+    outln!("(one decision at a time on the pinned CPU; nearest-rank quantiles; overruns: decisions longer than the budget; futures: per action, a budgeted decision replays from its count: evaluate a budget's quality with `tandem eval --rollout-futures COUNT`)");
     Ok(())
 }

@@ -57,7 +57,7 @@ pub fn run(args: &DiagnoseArgs) -> Result<()> {
         s.push(b'\n');
         output::write_atomic(p, &s)?;
     }
-    print!("{}", table(&m.job, &report));
+    out!("{}", table(&m.job, &report));
     eprintln!(
         "{} states, {:.1e} transitions in {secs:.1} s ({:.0}% CPU)",
         report.states,

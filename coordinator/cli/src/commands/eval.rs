@@ -188,7 +188,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         }
         return Err(e);
     }
-    print!("{}", table_text(&summary));
+    out!("{}", table_text(&summary));
     for w in summary.strategies.iter().filter_map(|s| s.domain_warning()) {
         eprintln!("warning: {w}");
     }

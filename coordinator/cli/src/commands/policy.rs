@@ -187,8 +187,8 @@ pub fn export(args: &ExportArgs) -> Result<()> {
         let d = p.export();
         let bytes = d.to_bytes()?;
         output::write_atomic(&args.out, &bytes)?;
-        println!("digest {}", d.policy_digest);
-        println!("file_sha256 {}", tandem::rmc::policy::file_sha256(&bytes));
+        outln!("digest {}", d.policy_digest);
+        outln!("file_sha256 {}", tandem::rmc::policy::file_sha256(&bytes));
         return Ok(());
     }
     // The roll library rollout simulates: the job's own, checked against
@@ -229,21 +229,24 @@ pub fn export(args: &ExportArgs) -> Result<()> {
     // Refuse to write what would not load (the same checks as the aircraft's).
     Bundle::from_bytes(&bytes).context("the bundle does not read back")?;
     output::write_atomic(&args.out, &bytes)?;
-    println!("bundle {} ({} bytes)", bundle.kind(), bytes.len());
+    outln!("bundle {} ({} bytes)", bundle.kind(), bytes.len());
     // The base policy's content digest, as `tandem train` and `policy
     // show` print it.
-    println!("digest {}", bundle.base_digest);
-    println!("config_hash {}", bundle.provenance.config_hash);
-    println!("roll_library_hash {}", bundle.provenance.roll_library_hash);
+    outln!("digest {}", bundle.base_digest);
+    outln!("config_hash {}", bundle.provenance.config_hash);
+    outln!("roll_library_hash {}", bundle.provenance.roll_library_hash);
     if let Some(r) = &bundle.rollout {
-        println!(
+        outln!(
             "rollout futures {} horizon {} threshold {} seed {}",
-            r.params.futures, r.params.horizon, r.params.threshold, r.params.seed
+            r.params.futures,
+            r.params.horizon,
+            r.params.threshold,
+            r.params.seed
         );
     }
     // The whole file's hash, as `sha256sum` prints it: check the copy on
     // the aircraft against it (loading verifies the embedded checksum too).
-    println!("file_sha256 {}", tandem::rmc::policy::file_sha256(&bytes));
+    outln!("file_sha256 {}", tandem::rmc::policy::file_sha256(&bytes));
     Ok(())
 }
 

@@ -18,17 +18,28 @@ pub fn run(args: &StatusArgs) -> Result<()> {
             None => None,
         };
         let mut c = tandem_proto::connect(&args.coordinator, ca.as_deref(), &token).await?;
-        let r = c
-            .status(pb::StatusRequest {})
-            .await
-            .map_err(|s| anyhow!("status: {}", s.message()))?;
+        let r = c.status(pb::StatusRequest {}).await.map_err(|s| {
+            // The message may be just "transport error": the cause is in
+            // the source chain.
+            let mut text = s.message().to_string();
+            let mut src = std::error::Error::source(&s);
+            while let Some(e) = src {
+                text.push_str(&format!(": {e}"));
+                src = e.source();
+            }
+            if tandem_proto::not_grpc(&text) {
+                anyhow!("{}", tandem_proto::not_grpc_message(&args.coordinator, &text))
+            } else {
+                anyhow!("status: {text}")
+            }
+        })?;
         Ok::<_, anyhow::Error>(r.into_inner())
     })?;
     if args.json {
-        println!("{}", status_json(&s));
+        outln!("{}", status_json(&s));
         return Ok(());
     }
-    print!("{}", render(&s));
+    out!("{}", render(&s));
     Ok(())
 }
 

@@ -23,7 +23,7 @@ pub fn verify(jobs: &[String], location: &str) -> Result<()> {
         let found = match rt.block_on(store.latest_intact(job)) {
             Ok(l) => l,
             Err(e) => {
-                println!("job {job}: DAMAGED {e}");
+                outln!("job {job}: DAMAGED {e}");
                 damaged += 1;
                 continue;
             }
@@ -36,16 +36,16 @@ pub fn verify(jobs: &[String], location: &str) -> Result<()> {
         let Some(m) = found.manifest else {
             if bad.is_empty() {
                 if listed.contains(job) {
-                    println!("job {job}: never started (no manifest: a start refused or stopped before its first commit; nothing to repair)");
+                    outln!("job {job}: never started (no manifest: a start refused or stopped before its first commit; nothing to repair)");
                 } else {
-                    println!("job {job}: not found");
+                    outln!("job {job}: not found");
                     damaged += 1;
                 }
             } else {
                 damaged += 1;
-                println!("job {job}: DAMAGED: no intact manifest");
+                outln!("job {job}: DAMAGED: no intact manifest");
                 for b in &bad {
-                    println!("  {b}");
+                    outln!("  {b}");
                 }
             }
             continue;
@@ -58,13 +58,15 @@ pub fn verify(jobs: &[String], location: &str) -> Result<()> {
             "in progress"
         };
         if bad.is_empty() {
-            println!(
+            outln!(
                 "job {job}: ok ({} job, {state}, manifest {}, {} objects verified)",
-                m.kind, m.version, checked.objects
+                m.kind,
+                m.version,
+                checked.objects
             );
         } else {
             damaged += 1;
-            println!(
+            outln!(
                 "job {job}: DAMAGED ({} job, {state}, manifest {} intact): {} damaged of {} objects and {} manifests above it",
                 m.kind,
                 m.version,
@@ -73,7 +75,7 @@ pub fn verify(jobs: &[String], location: &str) -> Result<()> {
                 found.damaged.len()
             );
             for b in &bad {
-                println!("  {b}");
+                outln!("  {b}");
             }
         }
     }

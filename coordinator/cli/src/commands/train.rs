@@ -27,7 +27,21 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         .unwrap_or_else(|| super::default_job_name(&args.source));
     let store = PolicyStore::open(&args.store.store)?;
     let local = args.workers > 0;
-    let default_level = if local && !args.quiet { "warn" } else { "info" };
+    // Quiet is errors only; log lines (or a cluster's coordinator) the
+    // INFO log; the default for local work warnings beside the bar.
+    // (The decoupled tables' build, minutes on a large grid, is reported
+    // beside the bar too.)
+    let default_level = match (args.quiet, args.log_lines || !local) {
+        (true, _) => "error",
+        (false, true) => "info",
+        (false, false) => "warn,tandem_coordinator::job::inputs=info",
+    };
+    // What the default and --log-lines say on stderr besides the log.
+    let say = |line: String| {
+        if !args.quiet {
+            eprintln!("{line}");
+        }
+    };
     tandem_worker::init_tracing(args.log_json, default_level);
     let token = match std::env::var(tandem_proto::TOKEN_ENV) {
         Ok(t) if !t.is_empty() => t,
@@ -81,7 +95,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     // SPEC 6.1: the baseline job's tables, by content) as it opens it.
     let opened = rt.block_on(open_job(&store, &job_name, &cfg, &lib, kind, mode))?;
     if let Some(d) = &opened.manifest.policy_digest {
-        println!(
+        outln!(
             "job {job_name} is complete (manifest {}), policy digest {d}",
             opened.manifest.version
         );
@@ -90,7 +104,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let t0 = Instant::now();
     // A start refused after the job is opened (its context cannot be
     // built) gives the job lease back, so the next start need not wait.
-    let context = match build_context(kind, &opened.inputs, t0) {
+    let context = match build_context(kind, &opened.inputs, t0, &say) {
         Ok(c) => c,
         Err(e) => {
             if let Some(l) = opened.lease.clone() {
@@ -116,10 +130,16 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     };
     let job = Job::new(store.clone(), &opened, context, opts);
     rt.block_on(async {
-        let progress = tokio::spawn(show_progress(Arc::clone(&job), args.quiet));
+        let shown = match (args.quiet, args.log_lines) {
+            (true, _) => Shown::Nothing,
+            (false, true) => Shown::Lines,
+            (false, false) => Shown::Bar,
+        };
+        let progress = tokio::spawn(show_progress(Arc::clone(&job), shown));
         let result = local::run(Arc::clone(&job), opened.manifest, serve_opts, listening, |url| {
-            // Announced on stderr so scripts and tests can find a port-0 server.
-            eprintln!("coordinator listening on {url} (job {job_name})");
+            // Announced on stderr so scripts and tests can find a port-0
+            // server (not under --quiet: use --log-lines).
+            say(format!("coordinator listening on {url} (job {job_name})"));
         })
         .await;
         progress.abort();
@@ -127,42 +147,47 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         let digest = result?;
         let secs = t0.elapsed().as_secs_f64();
         let (done, _) = job.transitions();
-        eprintln!(
+        say(format!(
             "trained {kind} job {job_name} in {secs:.1} s ({:.2e} {}/s) into {}",
             done as f64 / secs.max(1e-9),
             unit(kind),
             store.url()
-        );
-        println!("digest {digest}");
+        ));
+        outln!("digest {digest}");
         Ok(())
     })
 }
 
 /// The job's context: the mesh and partition, or the uncoordinated grid.
-fn build_context(kind: JobKind, inputs: &ResolvedInputs, t0: Instant) -> Result<JobContext> {
+fn build_context(
+    kind: JobKind,
+    inputs: &ResolvedInputs,
+    t0: Instant,
+    say: &dyn Fn(String),
+) -> Result<JobContext> {
     let (cfg, lib) = (&inputs.config, &inputs.library);
     Ok(match kind {
         JobKind::Coordinated => {
-            eprintln!("building the stochastic mesh and partition ...");
+            say("building the stochastic mesh and partition ...".into());
             let ctx = TrainingContext::with_inputs(
                 cfg,
                 lib,
                 inputs.dependencies.decoupled.clone(),
                 inputs.dependencies.base.clone(),
             )?;
-            eprintln!(
+            say(format!(
                 "mesh: {} points, {} cells, {} roll pairs, {} (roll pair, action) combinations; {:.1} s",
                 ctx.mesh.len(),
                 ctx.n_cells(),
                 ctx.roll_pairs().len(),
                 ctx.n_combinations(),
                 t0.elapsed().as_secs_f64()
-            );
+            ));
             JobContext::Coordinated(Arc::new(ctx))
         }
         JobKind::Uncoordinated => {
             let ctx = UncoordinatedContext::new(cfg, lib)?;
-            eprintln!(
+            say(format!(
                 "uncoordinated grid: {} states per altitude ({} computed, mirror mode {:?}), {} chunks per altitude and step, K = {}, N_s = {}",
                 ctx.grid.n_states(),
                 ctx.computed_states(),
@@ -170,13 +195,25 @@ fn build_context(kind: JobKind, inputs: &ResolvedInputs, t0: Instant) -> Result<
                 ctx.n_chunks(),
                 ctx.horizon,
                 ctx.samples
-            );
+            ));
             JobContext::uncoordinated(ctx)?
         }
     })
 }
 
-/// Progress bar (or, with --quiet, one line per committed step).
+/// What `train` shows of its progress on stderr.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Shown {
+    /// `--quiet`: nothing.
+    Nothing,
+    /// `--log-lines`: one line per committed step.
+    Lines,
+    /// A progress bar with the step lines above it (lines only when
+    /// stderr is not a terminal).
+    Bar,
+}
+
+/// Progress bar, step lines or nothing (see [`Shown`]).
 /// What the job's throughput counts.
 fn unit(kind: JobKind) -> &'static str {
     match kind {
@@ -185,14 +222,14 @@ fn unit(kind: JobKind) -> &'static str {
     }
 }
 
-async fn show_progress(job: Arc<Job>, quiet: bool) {
+async fn show_progress(job: Arc<Job>, shown: Shown) {
     let (done, total) = job.transitions();
     let template = format!(
         "{{msg}} [{{elapsed_precise}}] {{wide_bar}} {{percent}}% {{tps}} {}/s, ETA {{eta}}",
         unit(job.context.kind())
     );
     let bar = ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::stderr());
-    if quiet {
+    if shown != Shown::Bar {
         bar.set_draw_target(ProgressDrawTarget::hidden());
     }
     bar.set_style(
@@ -251,12 +288,13 @@ async fn show_progress(job: Arc<Job>, quiet: bool) {
                 eta
             );
             (step_wall, step_cpu, step_done) = (Instant::now(), super::cpu_seconds(), done);
-            // A hidden bar (--quiet, or stderr not a terminal: a log file)
-            // drops `println`, and the per-step line is what a log needs.
-            if quiet || bar.is_hidden() {
-                eprintln!("{line}");
-            } else {
-                bar.println(line);
+            // A hidden bar (--log-lines, or stderr not a terminal: a log
+            // file) drops `println`, and the per-step line is what a log
+            // needs.
+            match shown {
+                Shown::Nothing => {}
+                _ if bar.is_hidden() => eprintln!("{line}"),
+                _ => bar.println(line),
             }
         }
         if matches!(job.lock().phase, Phase::Complete { .. } | Phase::Failed { .. }) {

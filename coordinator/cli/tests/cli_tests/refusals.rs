@@ -382,3 +382,175 @@ fn pem_files_are_read_bounded() {
         "{e}"
     );
 }
+
+/// A server on loopback that answers every connection with an HTTP/1.1
+/// error, as a web server on the wrong port would: its address.
+fn http1_server() -> String {
+    use std::io::{Read, Write};
+    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = l.local_addr().unwrap();
+    std::thread::spawn(move || {
+        for mut s in l.incoming().flatten() {
+            // Like a web server: answer the request line, then let the
+            // client read the answer before the connection goes.
+            std::thread::spawn(move || {
+                let mut buf = [0u8; 1024];
+                let _ = s.read(&mut buf);
+                let _ = s
+                    .write_all(b"HTTP/1.1 400 Bad Request\r\ncontent-length: 0\r\nconnection: close\r\n\r\n");
+                std::thread::sleep(std::time::Duration::from_secs(2));
+            });
+        }
+    });
+    format!("http://{addr}")
+}
+
+/// The weak messages of issue 29, each now naming what is wrong.
+#[test]
+fn weak_inputs_get_messages_that_name_the_problem() {
+    let dir = tempfile::tempdir().unwrap();
+    // An empty store location.
+    let e = refused(&["policy", "list", "--store", ""]);
+    assert!(e.contains("store \"\": empty: give a directory"), "{e}");
+    // A job name over the limit: the limit named, the name not echoed.
+    let long = "a".repeat(10_000);
+    let store = dir.path().join("s");
+    let e = refused(&[
+        "train",
+        "--preset",
+        "tiny",
+        "--job",
+        &long,
+        "--store",
+        p(&store),
+        "--quiet",
+    ]);
+    assert!(
+        e.contains("(10000 bytes)") && e.contains("1 to 128") && e.len() < 500,
+        "{e}"
+    );
+    // A FIFO nobody writes to, as the config: refused at once, not a hang.
+    let fifo = dir.path().join("config.fifo");
+    assert!(Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+    let e = refused(&["config", "show", "--config", p(&fifo)]);
+    assert!(e.contains("a FIFO with no writer"), "{e}");
+    // A negative seed: named as a seed, not as an unexpected argument.
+    let o = tandem(&[
+        "sample",
+        "uav",
+        "--preset",
+        "tiny",
+        "--roll",
+        "0",
+        "--setpoint",
+        "0",
+        "--n",
+        "1",
+        "--seed",
+        "-1",
+    ]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && e.contains("--seed") && e.contains("a seed is an integer from 0"),
+        "{e}"
+    );
+    // `status` at a server that does not speak gRPC: a sentence, at once.
+    let url = http1_server();
+    let started = std::time::Instant::now();
+    let o = Command::new(env!("CARGO_BIN_EXE_tandem"))
+        .args(["status", "--coordinator", &url])
+        .env("TANDEM_TOKEN", "t")
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("does not speak gRPC"), "{e}");
+    assert!(started.elapsed() < std::time::Duration::from_secs(30));
+}
+
+/// `--quiet` is errors only; the per-step lines have their own flag.
+#[test]
+fn quiet_training_prints_nothing_but_its_result() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("s");
+    let run = |job: &str, flag: &str| {
+        let o = tandem(&[
+            "train",
+            "--preset",
+            "tiny",
+            "--job",
+            job,
+            "--store",
+            p(&store),
+            "--workers",
+            "1",
+            flag,
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        (
+            String::from_utf8_lossy(&o.stdout).into_owned(),
+            String::from_utf8_lossy(&o.stderr).into_owned(),
+        )
+    };
+    let (out, err) = run("q", "--quiet");
+    assert!(err.is_empty(), "--quiet printed: {err}");
+    assert!(out.contains("digest "), "{out}");
+    let (_, err) = run("l", "--log-lines");
+    assert!(err.contains("INFO") && err.contains("worker registered"), "{err}");
+}
+
+/// Output into a pipe its reader closed (`tandem ... | head -1`) ends
+/// the process quietly (SIGPIPE), never with a panic's backtrace.
+#[test]
+fn a_closed_output_pipe_ends_quietly() {
+    use std::io::Read;
+    use std::process::Stdio;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_tandem"))
+        .args([
+            "sample",
+            "uav",
+            "--preset",
+            "tiny",
+            "--roll",
+            "0",
+            "--setpoint",
+            "0",
+            "--n",
+            "200000",
+            "--seed",
+            "1",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut out = child.stdout.take().unwrap();
+    let mut first = [0u8; 16];
+    out.read_exact(&mut first).unwrap();
+    drop(out);
+    let o = child.wait_with_output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !e.contains("panicked") && o.status.code() != Some(101),
+        "{:?}: {e}",
+        o.status
+    );
+    // A command's result lines, their reader gone before they are written.
+    let dir = tempfile::tempdir().unwrap();
+    let (store, _) = trained(dir.path());
+    let out = dir.path().join("t.bundle");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_tandem"))
+        .args(["policy", "export", "t", "--store", &store, "--out", p(&out)])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let o = child.wait_with_output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        o.status.success() && !e.contains("panicked"),
+        "{:?}: {e}",
+        o.status
+    );
+    assert!(out.exists());
+}

@@ -418,11 +418,14 @@ pub fn run(args: &FlyArgs) -> Result<()> {
     writeln!(log, "{summary}").context("writing --log")?;
     log.flush().context("writing --log")?;
     let f = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.3}"));
-    println!(
+    outln!(
         "decisions: {} policy, {} hold, {} fallback, {} wait",
-        modes[1], modes[2], modes[3], modes[0]
+        modes[1],
+        modes[2],
+        modes[3],
+        modes[0]
     );
-    println!(
+    outln!(
         "latency telemetry->command (ms): p50 {} p99 {} (n {}); decide+send p50 {} p99 {}",
         f(percentile(&latencies, 50.0)),
         f(percentile(&latencies, 99.0)),
@@ -430,9 +433,11 @@ pub fn run(args: &FlyArgs) -> Result<()> {
         f(percentile(&computes, 50.0)),
         f(percentile(&computes, 99.0))
     );
-    println!(
+    outln!(
         "ignored: {} garbage datagrams, {} invalid messages, {} from other systems",
-        c.garbage_datagrams, c.invalid_messages, c.foreign_messages
+        c.garbage_datagrams,
+        c.invalid_messages,
+        c.foreign_messages
     );
     Ok(())
 }
