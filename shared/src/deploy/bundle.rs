@@ -19,7 +19,7 @@
 use crate::model::config::Config;
 use crate::model::provenance::{config_hash, Provenance};
 use crate::model::roll::{RollIndex, RollLibrary, RollSet};
-use crate::rmc::policy::{DeployedPolicy, PolicyError, LEGACY_SCHEMA, MAX_POLICY_FILE_BYTES};
+use crate::rmc::policy::{open_policy_file, DeployedPolicy, PolicyError};
 use crate::store::codec::{self, Schema};
 use crate::strategy::rollout::RolloutParams;
 use crate::uncoordinated::{GridSpec, UncoordinatedPolicy};
@@ -27,7 +27,6 @@ use serde::{Deserialize, Serialize};
 
 /// The bundle's magic (a `.tdp` starts `TANDEMD\x01`).
 pub const MAGIC_BUNDLE: &[u8; 8] = b"TANDEMB\x01";
-const MAGIC_TDP: &[u8; 8] = b"TANDEMD\x01";
 const BUNDLE_SCHEMA: Schema = Schema {
     number: 1,
     checksummed: true,
@@ -302,27 +301,14 @@ fn check_decoupled(a: &DecoupledActions, cfg: &Config) -> Result<(), PolicyError
 /// bytes. A schema-2 `.tdp` (no checksum) is refused unless
 /// `accept_unchecked`. The one way the CLI and Python read one.
 pub fn read_file(path: &std::path::Path, accept_unchecked: bool) -> Result<Loaded, PolicyError> {
-    let shown = || path.display().to_string();
-    let read = |source| PolicyError::Read {
-        path: shown(),
-        source,
-    };
-    let mut f = crate::num::bounded::open(path, MAX_POLICY_FILE_BYTES).map_err(read)?;
-    let head = f.read_prefix(12).map_err(read)?;
-    if head.len() < 12 {
-        return Err(PolicyError::Magic);
-    }
-    if head[..8] == MAGIC_BUNDLE[..] {
-        let bytes = f.read_rest(head).map_err(read)?;
+    let (f, head) = open_policy_file(path)?;
+    if head.len() >= 8 && head[..8] == MAGIC_BUNDLE[..] {
+        let bytes = f.read_rest(head).map_err(|source| PolicyError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
         return Ok(Loaded::Bundle(Box::new(Bundle::from_bytes(&bytes)?)));
     }
-    if head[..8] != MAGIC_TDP[..] {
-        return Err(PolicyError::Magic);
-    }
-    let schema = u32::from_le_bytes([head[8], head[9], head[10], head[11]]);
-    if schema == LEGACY_SCHEMA && !accept_unchecked {
-        return Err(PolicyError::Unchecked { path: shown() });
-    }
-    let bytes = f.read_rest(head).map_err(read)?;
-    Ok(Loaded::Policy(Box::new(DeployedPolicy::from_bytes(&bytes)?)))
+    let d = DeployedPolicy::read_opened(path, f, head, accept_unchecked)?;
+    Ok(Loaded::Policy(Box::new(d)))
 }

@@ -383,6 +383,24 @@ fn pem_files_are_read_bounded() {
     );
 }
 
+/// `tandem sample uav` of `n` samples on the tiny preset with `seed`.
+fn sample_uav<'a>(n: &'a str, seed: &'a str) -> Vec<&'a str> {
+    vec![
+        "sample",
+        "uav",
+        "--preset",
+        "tiny",
+        "--roll",
+        "0",
+        "--setpoint",
+        "0",
+        "--n",
+        n,
+        "--seed",
+        seed,
+    ]
+}
+
 /// A server on loopback that answers every connection with an HTTP/1.1
 /// error, as a web server on the wrong port would: its address.
 fn http1_server() -> String {
@@ -435,20 +453,7 @@ fn weak_inputs_get_messages_that_name_the_problem() {
     let e = refused(&["config", "show", "--config", p(&fifo)]);
     assert!(e.contains("a FIFO with no writer"), "{e}");
     // A negative seed: named as a seed, not as an unexpected argument.
-    let o = tandem(&[
-        "sample",
-        "uav",
-        "--preset",
-        "tiny",
-        "--roll",
-        "0",
-        "--setpoint",
-        "0",
-        "--n",
-        "1",
-        "--seed",
-        "-1",
-    ]);
+    let o = tandem(&sample_uav("1", "-1"));
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(
         !o.status.success() && e.contains("--seed") && e.contains("a seed is an integer from 0"),
@@ -505,20 +510,7 @@ fn a_closed_output_pipe_ends_quietly() {
     use std::io::Read;
     use std::process::Stdio;
     let mut child = Command::new(env!("CARGO_BIN_EXE_tandem"))
-        .args([
-            "sample",
-            "uav",
-            "--preset",
-            "tiny",
-            "--roll",
-            "0",
-            "--setpoint",
-            "0",
-            "--n",
-            "200000",
-            "--seed",
-            "1",
-        ])
+        .args(sample_uav("200000", "1"))
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()

@@ -122,6 +122,23 @@ pub struct DeployedPolicy {
     pub decoupled: Option<Arc<DecoupledValues>>,
 }
 
+fn read_error(path: &std::path::Path, source: crate::num::bounded::BoundedError) -> PolicyError {
+    PolicyError::Read {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+/// Opens a deployment file under [`MAX_POLICY_FILE_BYTES`] and reads its
+/// 12-byte header (magic and schema; fewer bytes for a shorter file).
+pub fn open_policy_file(
+    path: &std::path::Path,
+) -> Result<(crate::num::bounded::BoundedFile, Vec<u8>), PolicyError> {
+    let mut f = crate::num::bounded::open(path, MAX_POLICY_FILE_BYTES).map_err(|e| read_error(path, e))?;
+    let head = f.read_prefix(12).map_err(|e| read_error(path, e))?;
+    Ok((f, head))
+}
+
 /// SHA-256 of a policy file's bytes, as `sha256sum` prints it: what
 /// `tandem policy export` reports, to check a copy on the aircraft.
 pub fn file_sha256(bytes: &[u8]) -> String {
@@ -201,27 +218,34 @@ impl DeployedPolicy {
         encode_policy(MAGIC_DEPLOY, self, self.decoupled.as_deref())
     }
 
-    /// Reads and validates a policy file (`tandem policy export`'s output)
-    /// with a size limit: its header is read and checked first, so a file
-    /// that is not a policy (`/dev/zero`, a disk image) fails after 12
-    /// bytes, and a schema-2 file (no checksum) is refused unless
-    /// `accept_unchecked`. The one way the CLI and Python read a file.
+    /// Reads and validates a `.tdp` with a size limit: its header is read
+    /// and checked first, so a file that is not a policy (`/dev/zero`, a
+    /// disk image) fails after 12 bytes, and a schema-2 file (no
+    /// checksum) is refused unless `accept_unchecked`. (The CLI and
+    /// Python read deployment files through `deploy::read_file`, which
+    /// also takes bundles and ends here for a `.tdp`.)
     pub fn read_file(path: &std::path::Path, accept_unchecked: bool) -> Result<Self, PolicyError> {
-        let shown = || path.display().to_string();
-        let read = |source| PolicyError::Read {
-            path: shown(),
-            source,
-        };
-        let mut f = crate::num::bounded::open(path, MAX_POLICY_FILE_BYTES).map_err(read)?;
-        let head = f.read_prefix(12).map_err(read)?;
+        let (f, head) = open_policy_file(path)?;
+        Self::read_opened(path, f, head, accept_unchecked)
+    }
+
+    /// The rest of a file [`open_policy_file`] opened, as [`read_file`](Self::read_file).
+    pub fn read_opened(
+        path: &std::path::Path,
+        f: crate::num::bounded::BoundedFile,
+        head: Vec<u8>,
+        accept_unchecked: bool,
+    ) -> Result<Self, PolicyError> {
         if head.len() < 12 || head[..8] != MAGIC_DEPLOY[..] {
             return Err(PolicyError::Magic);
         }
         let schema = u32::from_le_bytes([head[8], head[9], head[10], head[11]]);
         if schema == LEGACY_SCHEMA && !accept_unchecked {
-            return Err(PolicyError::Unchecked { path: shown() });
+            return Err(PolicyError::Unchecked {
+                path: path.display().to_string(),
+            });
         }
-        let bytes = f.read_rest(head).map_err(read)?;
+        let bytes = f.read_rest(head).map_err(|source| read_error(path, source))?;
         Self::from_bytes(&bytes)
     }
 

@@ -21,7 +21,10 @@ mod step_q;
 pub use crate::model::provenance::{config_hash, Provenance};
 pub use controller::Controller;
 pub use evaluator::{OutOfDomain, QEvaluator};
-pub use format::{file_sha256, DeployedPolicy, PolicyData, StepBlob, StepFitSummary, MAX_POLICY_FILE_BYTES};
+pub use format::{
+    file_sha256, open_policy_file, DeployedPolicy, PolicyData, StepBlob, StepFitSummary,
+    MAX_POLICY_FILE_BYTES,
+};
 pub(crate) use schema::{decode, encode};
 pub use schema::{PolicyError, LEGACY_SCHEMA, POLICY_SCHEMA};
 pub use slots::{action_slot, slot_action, ACTION_SLOTS};
