@@ -4,5 +4,6 @@
 
 mod commands;
 mod eval;
+mod fuzz;
 mod refusals;
 mod train;
