@@ -83,6 +83,11 @@ def flight(request, trained):
     policy = str(d / f"{kind}.bundle")
     export = tandem("policy", "export", *EXPORTS[kind], "--store", store, "--out", policy).stdout
     config = ["--config", str(d / "small.toml")] if kind == "tdp" else []
+    # These flights test the link, the modes and the replay: the tiny
+    # preset's policy (not one to fly) wanders a few hundred metres beyond
+    # its small domain, which the default --domain-margin-m would refuse
+    # (that refusal has its own tests in fly/runtime.rs). Clamped, it flies.
+    config += ["--domain-margin-m", "100000"]
     if kind == "rollout":
         # 0.15 ms of wall time at 10x: about a round or three of 4 futures
         # per action, so decisions stop part-way and replay from the count.
