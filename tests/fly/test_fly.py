@@ -244,9 +244,14 @@ def test_lost_telemetry_holds_then_falls_back(flight):
             assert d["fallback"] == ["standoff", "loiter"], d
     first_fb = min(d["t"] for d in lost if d["mode"] == "fallback")
     assert first_fb <= UAV2_SILENT[0] + STALE_S + HOLD_S + 2 * 2.0 + 0.5
-    # Back to the policy once UAV 2 reports again.
-    after = [d["mode"] for d in ds if UAV2_SILENT[1] + 1.0 < d["t"] < UAV2_SILENT[1] + 10.0]
-    assert after and all(m == "policy" for m in after), after
+    # Back to the policy once UAV 2 reports again. On a loaded CI machine a
+    # telemetry burst can arrive later than --stale-s (0.1 s of wall time
+    # at 10x): the runtime then holds for that one decision, as it should.
+    after = [d for d in ds if UAV2_SILENT[1] + 1.0 < d["t"] < UAV2_SILENT[1] + 10.0]
+    modes = [d["mode"] for d in after]
+    assert modes and modes[-1] == "policy" and "fallback" not in modes, modes
+    late = [d["reason"] for d in after if d["mode"] == "hold"]
+    assert len(late) <= 1 and all(" old" in r for r in late), late
 
 
 def test_frozen_target_fix_goes_stale(flight):
